@@ -1,0 +1,1 @@
+"""LightningCLI configuration files, shipped as package data."""
