@@ -1,0 +1,22 @@
+"""The DRAN network: VGG16 encoder, GeM retrieval head, localization head, U-Net decoder."""
+
+from .dran import DRAN
+from .dran_net import MULTISCALE, OUTPUT_NAMES, DRANNet, NetOutput, check_image
+from .hypercolumn import build_hypercolumn, hypercolumn_channels
+from .retrieval import GeM, RetrievalHead, fit_pca_whitening, l2n, whitening_from_lw
+
+__all__ = [
+    "DRAN",
+    "MULTISCALE",
+    "OUTPUT_NAMES",
+    "DRANNet",
+    "GeM",
+    "NetOutput",
+    "RetrievalHead",
+    "build_hypercolumn",
+    "check_image",
+    "fit_pca_whitening",
+    "hypercolumn_channels",
+    "l2n",
+    "whitening_from_lw",
+]

@@ -1,0 +1,48 @@
+"""Hypercolumns for sparse-to-dense re-ranking (spec 3).
+
+Tap sets, all post-activation maps of one forward pass:
+
+- ``"full"`` (2048 * width channels, the reference's "one-forward" variant, spec 3.1): the inputs of
+  tv-layers 14, 17, 21 (relu3_2, pool3, relu4_2) and of head layers 1 and 5 (head pool, ReLU after
+  head conv 2);
+- ``"light"`` (1280 * width, spec 3.2): encoder.2 output, encoder.3 output and the head output.
+
+Each tap is resized to the stride-4 size (that of the first tap) with bilinear
+``align_corners=True``, concatenated in tap order and L2-normalised per pixel in float32. Unlike the
+reference (spec 10.2) the norm is clamped at ``HYPERCOLUMN_EPS``, so an all-zero pixel gives zeros
+instead of NaN; every other pixel is unchanged.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+
+from .vgg import scaled_channels
+
+HypercolumnKind = Literal["full", "light"]
+HYPERCOLUMN_EPS = 1e-12
+# (encoder block, local layer) whose input is tapped: tv 14 -> (2, 5), 17 -> (3, 1), 21 -> (3, 5).
+FULL_ENCODER_TAPS = {2: (5,), 3: (1, 5)}
+FULL_HEAD_TAPS = (1, 5)
+
+
+def hypercolumn_channels(kind: HypercolumnKind, width: float = 1.0) -> int:
+    """Channel count of a hypercolumn at channel multiplier ``width``."""
+    c256, c512 = scaled_channels(256, width), scaled_channels(512, width)
+    return 2 * c256 + 3 * c512 if kind == "full" else c256 + 2 * c512
+
+
+def build_hypercolumn(taps: list[torch.Tensor]) -> torch.Tensor:
+    """taps: maps (B, C_i, H_i, W_i), the first at stride 4 -> (B, sum C_i, H_0, W_0) float32."""
+    size = taps[0].shape[-2:]
+    maps = [
+        t.float()
+        if t.shape[-2:] == size
+        else F.interpolate(t.float(), size=size, mode="bilinear", align_corners=True)
+        for t in taps
+    ]
+    hypercolumn = torch.cat(maps, dim=1)
+    return hypercolumn / hypercolumn.norm(dim=1, keepdim=True).clamp_min(HYPERCOLUMN_EPS)
