@@ -1,7 +1,7 @@
 """Geometry: batched Pose and Camera values, interpolation of dense maps, analytic Jacobians."""
 
 from .camera import CAMERA_MODELS, Camera
-from .interpolation import interpolate, map_gradients, sample_map, valid_points
+from .interpolation import interpolate, sample_map, valid_points
 from .jacobians import J_p2d_pose, J_p3d_pose
 from .pose import Pose, so3_exp
 
@@ -12,7 +12,6 @@ __all__ = [
     "J_p3d_pose",
     "Pose",
     "interpolate",
-    "map_gradients",
     "sample_map",
     "so3_exp",
     "valid_points",

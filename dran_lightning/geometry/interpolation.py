@@ -5,25 +5,21 @@ align_corners=True, padding zeros)`` after Kornia's ``normalize_pixel_coordinate
 the normalized grid to [-2, 2] (spec 5.2). A point is valid iff ``pad <= x <= W - 1 - pad`` and
 ``pad <= y <= H - 1 - pad``.
 
-Spatial gradients follow PixLoc's convention, central differences over +-1 px, computed once per
-map as ``kornia.filters.spatial_gradient(mode="diff", normalized=True)`` (replicate border) and
-sampled bilinearly at the points. This equals PixLoc's central difference of bilinear samples
-wherever ``pad >= 1`` (away from the border), and is a smooth, not piecewise-constant, derivative.
+Spatial gradients follow PixLoc's convention: central differences of bilinear samples at +-1 px,
+``(F(x + 1) - F(x - 1)) / 2`` and likewise in y, taken in one batched ``grid_sample`` of 5N points.
+Away from the border (``pad >= 1``) this equals sampling Kornia's
+``spatial_gradient(mode="diff", normalized=True)`` of the map, without filtering the whole map:
+for sparse points it is cheaper and needs no extra memory. It is a smooth derivative, not the
+piecewise-constant one autograd gives through ``grid_sample``.
 """
 
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from kornia.filters import spatial_gradient
 from kornia.geometry.conversions import normalize_pixel_coordinates
 
-__all__ = ["interpolate", "map_gradients", "sample_map", "valid_points"]
-
-
-def map_gradients(fmap: torch.Tensor) -> torch.Tensor:
-    """Central-difference gradients of a map, (B, C, H, W) -> (B, C, 2, H, W) as (d/dx, d/dy)."""
-    return spatial_gradient(fmap, mode="diff", order=1, normalized=True)
+__all__ = ["interpolate", "sample_map", "valid_points"]
 
 
 def sample_map(fmap: torch.Tensor, p2d: torch.Tensor) -> torch.Tensor:
@@ -63,11 +59,15 @@ def interpolate(
         )
     if pad < 0:
         raise ValueError(f"interpolate expects pad >= 0; got {pad}")
-    C, H, W = fmap.shape[1:]
+    H, W = fmap.shape[-2:]
     p2d = p2d.to(fmap.dtype)
     valid = valid_points(p2d, H, W, pad)
     if not return_gradients:
         return sample_map(fmap, p2d), valid, None
-    stacked = torch.cat([fmap, map_gradients(fmap).flatten(1, 2)], 1)
-    sampled = sample_map(stacked, p2d)
-    return sampled[..., :C], valid, sampled[..., C:].unflatten(-1, (C, 2))
+    offsets = torch.tensor(
+        [[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], dtype=p2d.dtype, device=p2d.device
+    )
+    sampled = sample_map(fmap, (p2d.unsqueeze(-2) + offsets).flatten(-3, -2))
+    values, x_plus, x_minus, y_plus, y_minus = sampled.unflatten(1, (-1, 5)).unbind(2)
+    grads = torch.stack([x_plus - x_minus, y_plus - y_minus], -1) / 2
+    return values, valid, grads
