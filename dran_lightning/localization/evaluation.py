@@ -1,0 +1,140 @@
+"""Pose accuracy: errors against ground truth, recall at thresholds, per condition.
+
+Errors follow the visuallocalization.net / PixLoc definition: translation error is the distance
+between camera centres ``|| -R_gt^T t_gt + R^T t ||`` and rotation error the angle of
+``R_gt^T R``. A query without an estimated pose counts as a failure (infinite error). The
+condition of a query is the directory part of its name (``query/night`` for
+``query/night/0003.png``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from dran_lightning.geometry import Pose
+from dran_lightning.io.lists import condition_of
+
+DEFAULT_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
+ALL = "all"
+
+
+def rotation_matrices(qvec_wxyz: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(N, 3, 3)`` float64 from quaternions ``(N, 4)`` (w, x, y, z)."""
+    q = torch.as_tensor(np.asarray(qvec_wxyz, dtype=np.float64))
+    return Pose.from_colmap(q, torch.zeros(*q.shape[:-1], 3, dtype=q.dtype)).R.numpy()
+
+
+def pose_errors(
+    R_gt: np.ndarray, t_gt: np.ndarray, R: np.ndarray, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Translation (model units) and rotation (degrees) errors of world-to-camera poses.
+
+    Args:
+        R_gt, R: ``(N, 3, 3)``; t_gt, t: ``(N, 3)``.
+
+    Returns:
+        ``(dt (N,), dR_deg (N,))``.
+    """
+    c_gt = -np.einsum("nji,nj->ni", R_gt, t_gt)
+    c = -np.einsum("nji,nj->ni", R, t)
+    dt = np.linalg.norm(c_gt - c, axis=-1)
+    cos = (np.einsum("nji,nji->n", R_gt, R) - 1.0) / 2.0
+    dR = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    return dt, dR
+
+
+@dataclass(frozen=True)
+class ConditionStats:
+    """Accuracy of one group of queries.
+
+    Attributes:
+        num_queries: queries in the group (those with ground truth).
+        num_missing: of them, without an estimated pose.
+        recall: fraction within each threshold pair, in the order of ``Evaluation.thresholds``.
+        median_t, median_R: median translation (model units) and rotation (degrees) errors,
+            missing poses counted as infinite.
+    """
+
+    num_queries: int
+    num_missing: int
+    recall: tuple[float, ...]
+    median_t: float
+    median_R: float
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Per-query errors and per-condition statistics (``stats[ALL]`` covers every query)."""
+
+    thresholds: tuple[tuple[float, float], ...]
+    errors: dict[str, tuple[float, float]]
+    stats: dict[str, ConditionStats]
+
+    def format(self, title: str = "") -> str:
+        """A fixed-width text table, one row per condition."""
+        heads = [f"{t:g}m,{r:g}deg" for t, r in self.thresholds]
+        width = max([len(c) for c in self.stats] + [9])
+        lines = [title] if title else []
+        lines.append(
+            f"{'condition':<{width}} {'n':>5} "
+            + " ".join(f"{h:>12}" for h in heads)
+            + f" {'med t':>9} {'med R':>8}"
+        )
+        for cond, s in self.stats.items():
+            lines.append(
+                f"{cond:<{width}} {s.num_queries:>5} "
+                + " ".join(f"{100 * r:>11.1f}%" for r in s.recall)
+                + f" {s.median_t:>9.3f} {s.median_R:>8.2f}"
+            )
+        return "\n".join(lines)
+
+
+def evaluate_poses(
+    gt: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    estimates: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    thresholds: Sequence[tuple[float, float]] = DEFAULT_THRESHOLDS,
+) -> Evaluation:
+    """Compare estimated poses with ground truth (both ``{name: (qvec_wxyz, tvec)}``).
+
+    Every ground-truth query is evaluated; a missing estimate is a failure. Estimates of names
+    without ground truth are ignored.
+
+    Raises:
+        ValueError: empty ground truth or non-positive thresholds.
+    """
+    if not gt:
+        raise ValueError("the ground truth has no poses")
+    thresholds = tuple((float(t), float(r)) for t, r in thresholds)
+    if not thresholds or any(t <= 0 or r <= 0 for t, r in thresholds):
+        raise ValueError(f"thresholds must be positive (meters, degrees) pairs, got {thresholds}")
+    names = list(gt)
+    found = [n for n in names if n in estimates]
+    dt = np.full(len(names), np.inf)
+    dR = np.full(len(names), 180.0)
+    if found:
+        idx = np.array([names.index(n) for n in found])
+        q_gt = np.stack([gt[n][0] for n in found])
+        t_gt = np.stack([gt[n][1] for n in found])
+        q = np.stack([estimates[n][0] for n in found])
+        t = np.stack([estimates[n][1] for n in found])
+        dt[idx], dR[idx] = pose_errors(rotation_matrices(q_gt), t_gt, rotation_matrices(q), t)
+    missing = np.array([n not in estimates for n in names])
+    conditions = np.array([condition_of(n) for n in names])
+    groups = [ALL, *sorted(set(conditions.tolist()))]
+    stats = {}
+    for cond in groups:
+        sel = np.ones(len(names), bool) if cond == ALL else conditions == cond
+        recall = tuple(float(np.mean((dt[sel] <= t) & (dR[sel] <= r))) for t, r in thresholds)
+        stats[cond] = ConditionStats(
+            num_queries=int(sel.sum()),
+            num_missing=int(missing[sel].sum()),
+            recall=recall,
+            median_t=float(np.median(dt[sel])),
+            median_R=float(np.median(dR[sel])),
+        )
+    errors = {n: (float(dt[i]), float(dR[i])) for i, n in enumerate(names)}
+    return Evaluation(thresholds=thresholds, errors=errors, stats=stats)

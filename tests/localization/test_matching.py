@@ -1,0 +1,110 @@
+import numpy as np
+import pytest
+import torch
+
+from dran_lightning.geometry import Camera, Pose
+from dran_lightning.localization.matching import match_sparse_to_dense, ratio_test_k
+from dran_lightning.localization.pnp import estimate_pose_pnp
+
+
+def brute_force(ref, q, factor, ratio=0.9):
+    """The reference's per-point loop (spec 4.2 step 6): topk(k), best vs k-th."""
+    C, h, w = q.shape
+    sim = ref @ q.reshape(C, -1)
+    k = max(1, int(factor * h * w))
+    out = []
+    for row in sim:
+        top = torch.topk(row, k).values
+        cell = int(torch.argmax(row))
+        out.append((cell, bool(ratio**2 * top[0] >= top[-1])))
+    return out
+
+
+@pytest.mark.parametrize("factor", [0.006, 0.12, 0.5])
+def test_ratio_test_matches_brute_force(factor):
+    g = torch.Generator().manual_seed(0)
+    C, h, w, N = 32, 24, 40, 300
+    q = torch.nn.functional.normalize(torch.randn(C, h, w, generator=g), dim=0)
+    # half the points are noisy copies of query cells (distinctive), half are random
+    cells = torch.randint(0, h * w, (N // 2,), generator=g)
+    ref = torch.cat([q.reshape(C, -1)[:, cells].T, torch.randn(N // 2, C, generator=g)])
+    ref = ref + 0.1 * torch.randn(N, C, generator=g)
+    m = match_sparse_to_dense(ref[None], q, factor=factor, max_chunk_bytes=4 * h * w * 37)
+    expected = brute_force(ref, q, factor)
+    assert m.cell[0].tolist() == [c for c, _ in expected]
+    assert m.valid[0].tolist() == [v for _, v in expected]
+    assert m.valid.any()
+    if factor == 0.006:  # a strict rank: random points fail, copies of query cells pass
+        assert m.valid[0, : N // 2].float().mean() > 0.5 > m.valid[0, N // 2 :].float().mean()
+    # pixel = 4 a + 1.5 at the best cell
+    a_x, a_y = m.cell[0] % w, m.cell[0] // w
+    torch.testing.assert_close(m.p2d[0], torch.stack([4 * a_x + 1.5, 4 * a_y + 1.5], -1).float())
+
+
+def test_ratio_test_boundary_and_ties():
+    # With an identity query (C = h*w) the similarity rows are the reference rows themselves.
+    h, w = 4, 5
+    q = torch.eye(h * w).reshape(h * w, h, w)
+    base = torch.full((h * w,), 0.5)
+    rows = []
+    for kth in (0.81, 0.8101, 1.0, 0.2):  # exactly at the bound, just above, ties, far below
+        row = base.clone()
+        row[3] = 1.0
+        row[4:7] = kth  # ranks 2..4
+        rows.append(row)
+    ref = torch.stack(rows)
+    factor = 4 / (h * w)  # k = 4: the k-th best is the third copy of `kth`
+    m = match_sparse_to_dense(ref[None], q, factor=factor)
+    assert m.valid[0].tolist() == [True, False, False, True]
+    assert m.valid[0].tolist() == [v for _, v in brute_force(ref, q, factor)]
+
+
+def test_matching_batch_mask_and_shared_query():
+    g = torch.Generator().manual_seed(1)
+    q = torch.nn.functional.normalize(torch.randn(2, 8, 6, 7, generator=g), dim=1)
+    ref = torch.randn(2, 10, 8, generator=g)
+    mask = torch.ones(2, 10, dtype=torch.bool)
+    mask[1, 5:] = False
+    batched = match_sparse_to_dense(ref, q, mask, factor=0.1)
+    for b in range(2):
+        single = match_sparse_to_dense(ref[b : b + 1], q[b], factor=0.1)
+        assert torch.equal(single.cell[0], batched.cell[b])
+        assert torch.equal(single.valid[0] & mask[b], batched.valid[b])
+    assert not batched.valid[1, 5:].any()
+    with pytest.raises(ValueError, match="query_hypercolumn must be"):
+        match_sparse_to_dense(ref, q[:, :4])
+    with pytest.raises(ValueError, match="factor must be in"):
+        ratio_test_k(4, 4, 0.0)
+
+
+def test_pnp_recovers_known_pose_with_outliers():
+    rng = np.random.default_rng(0)
+    camera = Camera.from_model("SIMPLE_RADIAL", 640, 480, [500.0, 320.0, 240.0, -0.05])
+    q_from_world = Pose.from_aa(torch.tensor([0.1, -0.2, 0.05]), torch.tensor([0.3, -0.1, 0.5]))
+    p3d = rng.uniform([-4, -3, 6], [4, 3, 12], (400, 3))
+    p2d, valid = camera.project(q_from_world.double().transform(torch.from_numpy(p3d)))
+    p2d = p2d.numpy() + rng.normal(0, 0.5, (400, 2))
+    outliers = rng.random(400) < 0.5
+    p2d[outliers] = rng.uniform([0, 0], [640, 480], (outliers.sum(), 2))
+    res = estimate_pose_pnp(p2d[valid], p3d[valid.numpy()], camera, max_error=4.0)
+    assert res.success and res.num_inliers >= 0.9 * (~outliers & valid.numpy()).sum()
+    dR, dt = (res.q_from_world.inv() @ q_from_world.double()).magnitude()
+    assert dR < 0.1 and dt < 0.02
+    # inliers are the true correspondences
+    assert res.inlier_mask[outliers[valid.numpy()]].mean() < 0.05
+
+
+def test_pnp_gates_noise_and_few_matches():
+    rng = np.random.default_rng(1)
+    camera = Camera.from_model("PINHOLE", 640, 480, [500.0, 500.0, 320.0, 240.0])
+    noise = estimate_pose_pnp(
+        rng.uniform(0, 640, (60, 2)),
+        rng.normal(size=(60, 3)) + np.array([0, 0, 5]),
+        camera,
+        max_error=2.0,
+    )
+    assert not noise.success and noise.q_from_world is not None
+    few = estimate_pose_pnp(np.zeros((5, 2)), np.ones((5, 3)), camera)
+    assert not few.success and few.q_from_world is None and few.num_inliers == 0
+    with pytest.raises(ValueError, match="expected p2d"):
+        estimate_pose_pnp(np.zeros((5, 3)), np.ones((5, 3)), camera)
