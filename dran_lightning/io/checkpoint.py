@@ -1,0 +1,192 @@
+"""dran_lightning checkpoints: a Lightning-compatible dict around a :class:`DRAN` state_dict.
+
+Layout written by :func:`save_dran`::
+
+    {"state_dict": {"model.<reference key>": tensor},     # e.g. model.extractor.encoder.0.0.weight
+     "hyper_parameters": DRAN kwargs (+ metadata),          # DRAN(**kwargs) rebuilds the network
+     "dran_lightning": {"format": 1, "kind": "dran", "head_init": ..., "source": ...},
+     "pytorch-lightning_version": ..., "epoch": 0, "global_step": 0}
+
+so a LightningModule whose ``__init__`` takes the DRAN kwargs and sets ``self.model = DRAN(**kw)``
+loads it with ``load_from_checkpoint``, and :func:`load_dran` reads both these files and Lightning
+training checkpoints of such a module. Everything is loaded with ``weights_only=True``.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import inspect
+import logging
+import os
+import pickle
+from collections.abc import Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import torch
+from torch import nn
+
+if TYPE_CHECKING:
+    from dran_lightning.models import DRAN
+
+logger = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+KIND = "dran"
+STATE_PREFIX = "model."
+PRIMITIVES = (str, int, float, bool, type(None))
+
+
+def _check_primitive(name: str, value) -> None:
+    if isinstance(value, PRIMITIVES):
+        return
+    if isinstance(value, (list, tuple)):
+        for item in value:
+            _check_primitive(name, item)
+        return
+    if isinstance(value, Mapping):
+        for key, item in value.items():
+            _check_primitive(f"{name}.{key}", item)
+        return
+    raise ValueError(
+        f"checkpoint metadata {name!r} must be made of str/int/float/bool/None/list/dict, "
+        f"got {type(value).__name__}"
+    )
+
+
+def save_dran(model: DRAN, path: str | os.PathLike, **meta) -> Path:
+    """Write ``model`` as a dran_lightning checkpoint; returns the path.
+
+    Args:
+        model: the network with its per-level optimizers.
+        path: output file (parent folders are created).
+        meta: primitive metadata added to ``hyper_parameters``; ``source`` (where the weights came
+            from) is also recorded in the ``dran_lightning`` block.
+    """
+    for key, value in meta.items():
+        _check_primitive(key, value)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    config = model.config
+    checkpoint = {
+        "state_dict": {STATE_PREFIX + k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "hyper_parameters": {**config, **meta},
+        "dran_lightning": {
+            "format": FORMAT_VERSION,
+            "kind": KIND,
+            "head_init": config["head_init"],
+            "source": meta.get("source", "dran_lightning"),
+        },
+        "pytorch-lightning_version": importlib.metadata.version("pytorch-lightning"),
+        "epoch": 0,
+        "global_step": 0,
+    }
+    torch.save(checkpoint, path)
+    return path
+
+
+def describe_checkpoint(checkpoint) -> str:
+    """A short human description of what kind of file a loaded checkpoint looks like."""
+    if not isinstance(checkpoint, Mapping):
+        return f"a {type(checkpoint).__name__}, not a dict"
+    keys = sorted(map(str, checkpoint))
+    if "dran_lightning" in checkpoint:
+        return "a dran_lightning checkpoint"
+    if "model" in checkpoint and "conf" in checkpoint:
+        return "an official DRAN training checkpoint (convert it: dran import-weights --dran)"
+    state = checkpoint.get("state_dict")
+    if isinstance(state, Mapping) and any(str(k).startswith("features.") for k in state):
+        return "a cirtorch retrieval checkpoint (convert it: dran import-weights --retrieval)"
+    if any(k.startswith("features.") for k in keys):
+        return "a torchvision VGG16 state dict (convert it: dran import-weights --vgg)"
+    shown = ", ".join(keys[:8]) + (", ..." if len(keys) > 8 else "")
+    return f"a dict with top-level keys [{shown}]"
+
+
+def load_checkpoint_file(path: str | os.PathLike, map_location="cpu"):
+    """torch.load with ``weights_only=True`` and clear errors for missing or foreign files."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError) as error:
+        raise ValueError(
+            f"{path} cannot be read as a tensor checkpoint with weights_only=True: {error}"
+        ) from error
+
+
+def check_state_dict(
+    module: nn.Module, state: Mapping[str, torch.Tensor], source: str, allow_missing=()
+) -> list[str]:
+    """Raise ValueError naming every unknown, missing or mis-shaped key of ``state``.
+
+    Keys in ``allow_missing`` may be absent (they keep their initialisation); the missing ones
+    among them are returned.
+    """
+    expected = module.state_dict()
+    unknown = sorted(set(state) - set(expected))
+    missing = sorted(set(expected) - set(state))
+    shapes = [
+        f"{k}: expected {tuple(expected[k].shape)}, got {tuple(state[k].shape)}"
+        for k in expected
+        if k in state and tuple(state[k].shape) != tuple(expected[k].shape)
+    ]
+    problems = []
+    if unknown:
+        problems.append(f"unknown keys: {', '.join(unknown)}")
+    if [k for k in missing if k not in allow_missing]:
+        problems.append(f"missing keys: {', '.join(k for k in missing if k not in allow_missing)}")
+    if shapes:
+        problems.append(f"wrong shapes: {'; '.join(shapes)}")
+    if problems:
+        raise ValueError(f"{source} does not match the DRAN layout: " + " | ".join(problems))
+    return missing
+
+
+def _model_kwargs(hyper_parameters: Mapping, state: Mapping[str, torch.Tensor]) -> dict:
+    from dran_lightning.models import DRAN
+
+    names = set(inspect.signature(DRAN.__init__).parameters) - {"self"}
+    kwargs = {k: v for k, v in hyper_parameters.items() if k in names}
+    whiten = state.get("extractor.embedding.whiten.weight")
+    if whiten is not None:
+        kwargs["whitening_dim"] = whiten.shape[0]
+    return kwargs
+
+
+def load_dran(path: str | os.PathLike, map_location="cpu") -> DRAN:
+    """Rebuild a :class:`DRAN` (in eval mode) from a dran_lightning or Lightning checkpoint.
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        ValueError: the file is another kind of checkpoint (named in the message), or its
+            state_dict has unknown, missing or mis-shaped keys (named).
+    """
+    from dran_lightning.models import DRAN
+
+    checkpoint = load_checkpoint_file(path, map_location)
+    state = checkpoint.get("state_dict") if isinstance(checkpoint, Mapping) else None
+    if not isinstance(state, Mapping) or not any(str(k).startswith(STATE_PREFIX) for k in state):
+        raise ValueError(
+            f"{path} is not a dran_lightning checkpoint (expected 'state_dict' with 'model.*' "
+            f"keys); found {describe_checkpoint(checkpoint)}"
+        )
+    info = checkpoint.get("dran_lightning", {})
+    if info and (info.get("kind") != KIND or info.get("format", 0) > FORMAT_VERSION):
+        raise ValueError(
+            f"{path}: unsupported dran_lightning checkpoint kind {info.get('kind')!r} / format "
+            f"{info.get('format')!r}; expected kind {KIND!r}, format <= {FORMAT_VERSION}"
+        )
+    model_state = {
+        k[len(STATE_PREFIX) :]: v for k, v in state.items() if k.startswith(STATE_PREFIX)
+    }
+    skipped = len(state) - len(model_state)
+    if skipped:
+        logger.info("%s: ignoring %d state_dict entries outside 'model.'", path, skipped)
+    model = DRAN(**_model_kwargs(checkpoint.get("hyper_parameters") or {}, model_state))
+    check_state_dict(model, model_state, str(path))
+    model.load_state_dict(model_state)
+    if isinstance(map_location, (str, torch.device)):
+        model = model.to(map_location)
+    return model.eval()

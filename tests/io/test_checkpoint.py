@@ -1,0 +1,139 @@
+"""save_dran / load_dran: round trip, Lightning compatibility, clear errors for foreign files."""
+
+from __future__ import annotations
+
+import pytest
+import pytorch_lightning as pl
+import torch
+
+from dran_lightning.io.checkpoint import load_dran, save_dran
+from dran_lightning.models import DRAN
+from tests.models.reference import feature_metric_lm  # noqa: F401
+
+pytestmark = pytest.mark.usefixtures("feature_metric_lm")
+SMALL = {"width": 0.125, "output_dims": (8, 16, 16), "decoder_dims": (8, 8, 8, 4)}
+
+
+class LocModule(pl.LightningModule):
+    """The minimal LightningModule of the contract: network kwargs in, ``self.model = DRAN``."""
+
+    def __init__(
+        self,
+        width: float = 1.0,
+        head_init: str = "random",
+        output_dims=(32, 128, 128),
+        decoder_dims=(64, 64, 64, 32),
+        whitening_dim: int = 0,
+        num_iters: int = 15,
+        pad: int = 2,
+        lr: float = 1e-3,
+    ):
+        super().__init__()
+        self.save_hyperparameters()
+        self.model = DRAN(
+            width, head_init, output_dims, decoder_dims, whitening_dim, num_iters, pad
+        )
+
+
+def randomized(model: DRAN) -> DRAN:
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for tensor in model.state_dict().values():
+            if tensor.is_floating_point():
+                tensor.copy_(torch.randn(tensor.shape, generator=generator))
+    return model
+
+
+def assert_same_weights(a: DRAN, b: DRAN):
+    sa, sb = a.state_dict(), b.state_dict()
+    assert list(sa) == list(sb)
+    for key in sa:
+        assert torch.equal(sa[key], sb[key]), key
+
+
+def test_round_trip_keeps_every_tensor_and_the_config(tmp_path):
+    model = randomized(DRAN(**SMALL, head_init="conv5", pad=3))
+    model.extractor.embedding.set_whitening(torch.randn(12, 64), torch.randn(12))
+    path = save_dran(model, tmp_path / "sub" / "m.ckpt", source="test")
+    raw = torch.load(path, weights_only=True)
+    assert raw["dran_lightning"] == {
+        "format": 1,
+        "kind": "dran",
+        "head_init": "conv5",
+        "source": "test",
+    }
+    assert "model.extractor.encoder.0.0.weight" in raw["state_dict"]
+    loaded = load_dran(path)
+    assert loaded.config == model.config and loaded.config["whitening_dim"] == 12
+    assert not loaded.training
+    assert_same_weights(model, loaded)
+
+
+def test_lightning_load_from_checkpoint_reads_our_file(tmp_path):
+    model = randomized(DRAN(**SMALL))
+    path = save_dran(model, tmp_path / "m.ckpt", lr=0.01)
+    module = LocModule.load_from_checkpoint(path, map_location="cpu")
+    assert module.hparams.lr == 0.01 and module.hparams.width == 0.125
+    assert_same_weights(model, module.model)
+
+
+def test_load_dran_reads_a_lightning_training_checkpoint(tmp_path):
+    module = LocModule(**SMALL, pad=3)
+    randomized(module.model)
+    trainer = pl.Trainer(
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        default_root_dir=tmp_path,
+    )
+    trainer.strategy.connect(module)
+    trainer.save_checkpoint(tmp_path / "train.ckpt")
+    loaded = load_dran(tmp_path / "train.ckpt")
+    assert loaded.config["pad"] == 3
+    assert_same_weights(module.model, loaded)
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        ({"state_dict": {"features.0.weight": torch.zeros(1)}, "meta": {}}, "cirtorch"),
+        ({"model": {}, "conf": {}, "epoch": 3}, "official DRAN"),
+        ({"features.0.weight": torch.zeros(1), "classifier.0.weight": torch.zeros(1)}, "VGG16"),
+        ({"foo": 1, "bar": torch.zeros(2)}, r"top-level keys \[bar, foo\]"),
+        ([torch.zeros(2)], "a list, not a dict"),
+    ],
+)
+def test_foreign_files_are_named(tmp_path, content, message):
+    path = tmp_path / "x.pth"
+    torch.save(content, path)
+    with pytest.raises(ValueError, match=message):
+        load_dran(path)
+
+
+def test_unreadable_and_missing_files(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"nope\.ckpt"):
+        load_dran(tmp_path / "nope.ckpt")
+    (tmp_path / "junk.ckpt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="weights_only"):
+        load_dran(tmp_path / "junk.ckpt")
+
+
+def test_missing_and_misshaped_keys_are_named(tmp_path):
+    path = save_dran(DRAN(**SMALL), tmp_path / "m.ckpt")
+    raw = torch.load(path, weights_only=True)
+    del raw["state_dict"]["model.extractor.head.head.0.3.bias"]
+    raw["state_dict"]["model.extractor.adaptation.1.0.weight"] = torch.zeros(3, 3, 1, 1)
+    raw["state_dict"]["model.extractor.extra.weight"] = torch.zeros(1)
+    torch.save(raw, path)
+    with pytest.raises(ValueError) as info:
+        load_dran(path)
+    text = str(info.value)
+    assert "missing keys: extractor.head.head.0.3.bias" in text
+    assert "extractor.adaptation.1.0.weight: expected (16, 8, 1, 1), got (3, 3, 1, 1)" in text
+    assert "unknown keys: extractor.extra.weight" in text
+
+
+def test_metadata_must_be_primitive(tmp_path):
+    with pytest.raises(ValueError, match="'note'"):
+        save_dran(DRAN(**SMALL), tmp_path / "m.ckpt", note=object())
