@@ -1,0 +1,26 @@
+"""Differentiable feature-metric Levenberg-Marquardt pose optimization."""
+
+from .coarse_to_fine import LMLevel, coarse_to_fine
+from .costs import FixedDamping, LearnedDamping, scaled_cauchy
+from .lm import (
+    FeatureMetricLM,
+    JacobianFn,
+    LMResult,
+    LMStatus,
+    analytic_jacobian,
+    normal_equations,
+)
+
+__all__ = [
+    "FeatureMetricLM",
+    "FixedDamping",
+    "JacobianFn",
+    "LMLevel",
+    "LMResult",
+    "LMStatus",
+    "LearnedDamping",
+    "analytic_jacobian",
+    "coarse_to_fine",
+    "normal_equations",
+    "scaled_cauchy",
+]
