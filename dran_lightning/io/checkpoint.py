@@ -23,6 +23,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -35,6 +36,7 @@ FORMAT_VERSION = 1
 KIND = "dran"
 STATE_PREFIX = "model."
 PRIMITIVES = (str, int, float, bool, type(None))
+NUMPY_DTYPES = ("Bool", "Float16", "Float32", "Float64", "Int8", "Int16", "Int32", "Int64", "UInt8")
 
 
 def _check_primitive(name: str, value) -> None:
@@ -103,13 +105,30 @@ def describe_checkpoint(checkpoint) -> str:
     return f"a dict with top-level keys [{shown}]"
 
 
-def load_checkpoint_file(path: str | os.PathLike, map_location="cpu"):
-    """torch.load with ``weights_only=True`` and clear errors for missing or foreign files."""
+def _numpy_globals() -> list:
+    """numpy array / scalar constructors, under their numpy 2 and numpy 1 pickle names."""
+    from numpy._core import multiarray
+
+    allowed = [np.ndarray, np.dtype]
+    allowed += [getattr(np.dtypes, f"{kind}DType") for kind in NUMPY_DTYPES]
+    for name in ("_reconstruct", "scalar"):
+        obj = getattr(multiarray, name)
+        allowed += [(obj, f"numpy._core.multiarray.{name}"), (obj, f"numpy.core.multiarray.{name}")]
+    return allowed
+
+
+def load_checkpoint_file(path: str | os.PathLike, map_location="cpu", allow_numpy: bool = False):
+    """torch.load with ``weights_only=True`` and clear errors for missing or foreign files.
+
+    ``allow_numpy`` also accepts numpy arrays and scalars (cirtorch ``meta['Lw']``, official DRAN
+    ``eval`` numbers); nothing else outside torch's weights-only allowlist is unpickled.
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        with torch.serialization.safe_globals(_numpy_globals() if allow_numpy else []):
+            return torch.load(path, map_location=map_location, weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError) as error:
         raise ValueError(
             f"{path} cannot be read as a tensor checkpoint with weights_only=True: {error}"

@@ -10,6 +10,8 @@ from collections.abc import Sequence
 
 from torch import nn
 
+from dran_lightning.optim import FeatureMetricLM
+
 from .dran_net import DRANNet, HeadInit
 
 NUM_LEVELS = 3
@@ -35,9 +37,6 @@ class DRAN(nn.Module):
         pad: int = 2,
     ):
         super().__init__()
-        # Imported here so that the network can be built and tested on its own.
-        from dran_lightning.optim import FeatureMetricLM
-
         self.num_iters = int(num_iters)
         self.pad = int(pad)
         self.extractor = DRANNet(width, head_init, output_dims, decoder_dims, whitening_dim)

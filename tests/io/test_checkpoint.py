@@ -8,9 +8,7 @@ import torch
 
 from dran_lightning.io.checkpoint import load_dran, save_dran
 from dran_lightning.models import DRAN
-from tests.models.reference import feature_metric_lm  # noqa: F401
 
-pytestmark = pytest.mark.usefixtures("feature_metric_lm")
 SMALL = {"width": 0.125, "output_dims": (8, 16, 16), "decoder_dims": (8, 8, 8, 4)}
 
 

@@ -1,4 +1,4 @@
-"""Test helpers: the reference DRAN state_dict layout (spec 2.9) and an LM stand-in.
+"""Test helper: the reference DRAN state_dict layout (spec 2.9).
 
 The key list is written out from the spec table, independently of the model code, so that tests
 compare our modules against the reference layout rather than against themselves.
@@ -6,9 +6,7 @@ compare our modules against the reference layout rather than against themselves.
 
 from __future__ import annotations
 
-import pytest
 import torch
-from torch import nn
 
 REFERENCE_NUM_PARAMETERS = 22_791_830
 
@@ -63,22 +61,3 @@ def random_reference_state_dict(seed: int = 0) -> dict[str, torch.Tensor]:
         else:
             state[key] = torch.randn(shape, generator=generator)
     return state
-
-
-class StandInLM(nn.Module):
-    """Stand-in for ``dran_lightning.optim.FeatureMetricLM`` until it lands (same state_dict)."""
-
-    def __init__(self, num_iters: int = 15, pad: int = 2):
-        super().__init__()
-        self.num_iters, self.pad = num_iters, pad
-        self.dampingnet = nn.Module()
-        self.dampingnet.const = nn.Parameter(torch.zeros(6))
-
-
-@pytest.fixture
-def feature_metric_lm(monkeypatch):
-    """Make ``DRAN`` constructible: the real FeatureMetricLM if present, else the stand-in."""
-    import dran_lightning.optim as optim
-
-    if not hasattr(optim, "FeatureMetricLM"):
-        monkeypatch.setattr(optim, "FeatureMetricLM", StandInLM, raising=False)

@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from dran_lightning.models import DRAN, DRANNet, NetOutput, hypercolumn_channels, l2n
 from dran_lightning.models.vgg import tv_to_block
 
-from .reference import REFERENCE_NUM_PARAMETERS, feature_metric_lm, reference_shapes  # noqa: F401
+from .reference import REFERENCE_NUM_PARAMETERS, reference_shapes
 
 WIDTH = 0.125
 
@@ -30,7 +30,6 @@ def image(h: int = 64, w: int = 80, b: int = 1, seed: int = 0) -> torch.Tensor:
     return torch.rand(b, 3, h, w, generator=torch.Generator().manual_seed(seed))
 
 
-@pytest.mark.usefixtures("feature_metric_lm")
 def test_reference_layout_at_full_width():
     model = DRAN()
     got = {k: tuple(v.shape) for k, v in model.state_dict().items()}
