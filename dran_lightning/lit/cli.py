@@ -1,0 +1,38 @@
+"""LightningCLI wiring for ``dran fit|validate|test|predict --config FILE``.
+
+Model and data are chosen in the config by ``class_path``/``init_args`` (subclass mode on the
+LightningModule / LightningDataModule bases), so the training modules of ``dran_lightning.lit``,
+the prediction module and any datamodule are all selectable without registering them here::
+
+    model:
+      class_path: dran_lightning.lit.DRANLocalizationModule
+      init_args: {width: 0.25, num_iters: 5}
+    data:
+      class_path: datamodules.SyntheticPairsDataModule
+"""
+
+from __future__ import annotations
+
+from pytorch_lightning import LightningDataModule, LightningModule
+from pytorch_lightning.cli import LightningCLI
+
+CLI_KWARGS = {
+    "subclass_mode_model": True,
+    "subclass_mode_data": True,
+    "save_config_kwargs": {"overwrite": True},
+}
+
+
+def run_lightning_cli(args: list[str], run: bool = True) -> LightningCLI:
+    """Build (and with ``run`` execute) the LightningCLI.
+
+    Args:
+        args: command-line arguments, e.g. ``["fit", "--config", "configs/x.yaml"]``; with
+            ``run=False`` leave out the sub-command (``["--config", "configs/x.yaml"]``): the
+            model, datamodule and trainer are instantiated and returned without running.
+    Returns:
+        the LightningCLI (``.model``, ``.datamodule``, ``.trainer``).
+    """
+    return LightningCLI(
+        LightningModule, LightningDataModule, args=list(args), run=run, **CLI_KWARGS
+    )

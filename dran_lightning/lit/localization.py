@@ -1,0 +1,199 @@
+"""``DRANLocalizationModule``: the paper's main training (spec 6).
+
+The encoder (all five blocks, including the retrieval conv5) and the GeM ``p`` stay frozen; the
+localization head, decoder, adaptation and uncertainty layers and the three per-level damping
+vectors are trained end to end through the unrolled coarse-to-fine LM with the reprojection loss
+of spec 6.2. Batches follow the pair layout of ``docs/architecture.md``.
+
+Gradient clipping: set ``trainer.gradient_clip_val`` (e.g. 1.0) and
+``gradient_clip_algorithm: value`` in the config; Lightning clips before the optimizer step
+(the reference clipped after it, which had no effect).
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from collections import defaultdict
+from collections.abc import Sequence
+from typing import Literal
+
+import pytorch_lightning as pl
+import torch
+
+from ..geometry import Camera, Pose
+from ..models import DRAN, NetOutput
+from .losses import (
+    PoseErrors,
+    ReprojectionLoss,
+    pose_recall,
+    relative_pose_error,
+    reprojection_loss,
+)
+from .two_view import LEVELS, refine_two_view
+from .weights import load_model_weights
+
+logger = logging.getLogger(__name__)
+
+TRAINABLE = r"(head|decoder|adaptation|optimizer|uncertainty)"
+MEDIAN_KEYS = ("reproj_px", "reproj_px/init", "R_error", "t_error", "reproj_loss")
+
+
+class DRANLocalizationModule(pl.LightningModule):
+    """Train DRAN's localization branch through the unrolled feature-metric LM.
+
+    Args:
+        width, head_init, output_dims, decoder_dims, whitening_dim, num_iters, pad: the
+            network (``DRAN``) kwargs; ``num_iters`` and ``pad`` are the LM's per level.
+        lr: Adam learning rate (5e-6 MegaDepth, 1e-5 CMU).
+        damping_lr_scale: learning-rate factor of the ``dampingnet.const`` parameters.
+        success_thresh: a level succeeds if its error < success_thresh * stride (px).
+        clamp_error: per-level loss clamp (px).
+        init_from: a DRAN checkpoint (``save_dran`` / retrieval stage / ``dran import-weights``)
+            loaded at the start of ``fit``; a resumed fit restores its own weights instead.
+        trainable: regular expression selecting the trained parameters (``re.search``).
+        pose_recall_thresholds: (degrees, relative translation) pairs for validation recall.
+    """
+
+    def __init__(
+        self,
+        width: float = 1.0,
+        head_init: Literal["random", "conv5"] = "random",
+        output_dims: Sequence[int] = (32, 128, 128),
+        decoder_dims: Sequence[int] = (64, 64, 64, 32),
+        whitening_dim: int = 0,
+        num_iters: int = 15,
+        pad: int = 2,
+        lr: float = 5e-6,
+        damping_lr_scale: float = 100.0,
+        success_thresh: float = 3.0,
+        clamp_error: float = 50.0,
+        init_from: str | None = None,
+        trainable: str = TRAINABLE,
+        pose_recall_thresholds: Sequence[tuple[float, float]] = ((1.0, 0.01), (2.0, 0.05)),
+    ):
+        super().__init__()
+        if lr <= 0 or damping_lr_scale <= 0:
+            raise ValueError(f"lr and damping_lr_scale must be > 0; got {lr}, {damping_lr_scale}")
+        self.save_hyperparameters()
+        self.model = DRAN(
+            width=width,
+            head_init=head_init,
+            output_dims=output_dims,
+            decoder_dims=decoder_dims,
+            whitening_dim=whitening_dim,
+            num_iters=num_iters,
+            pad=pad,
+        )
+        pattern = re.compile(trainable)
+        for name, param in self.model.named_parameters():
+            param.requires_grad_(bool(pattern.search(name)))
+        self._val_records: dict[str, list[torch.Tensor]] = defaultdict(list)
+
+    def setup(self, stage: str) -> None:
+        if stage == "fit" and self.hparams.init_from:
+            load_model_weights(self.model, self.hparams.init_from)
+            logger.info("initialised the network from %s", self.hparams.init_from)
+
+    def forward(self, batch: dict) -> tuple[list, ReprojectionLoss, dict]:
+        """Refine a batch of pairs; returns (LM results coarse to fine, loss, frames)."""
+        query, ref = batch["query"], batch["ref"]
+        camera_q, camera_ref = Camera(query["camera"]), Camera(ref["camera"])
+        p3d_ref = ref["points3D"]
+        q_from_ref_gt = Pose.from_matrix(batch["T_r2q_gt"])
+        q_from_ref_init = Pose.from_matrix(batch["T_r2q_init"])
+        out_ref = self.model.extractor(ref["image"], outputs=("features",))
+        out_q = self.model.extractor(query["image"], outputs=("features",))
+        _, results = refine_two_view(
+            self.model.optimizer, out_ref, out_q, camera_ref, camera_q, p3d_ref, q_from_ref_init
+        )
+        loss = reprojection_loss(
+            camera_q,
+            p3d_ref,
+            q_from_ref_gt,
+            q_from_ref_init,
+            [r.pose for r in results],
+            strides=[NetOutput.strides[level] for level in LEVELS],
+            success_thresh=self.hparams.success_thresh,
+            clamp_error=self.hparams.clamp_error,
+        )
+        frames = {"gt": q_from_ref_gt, "init": q_from_ref_init, "ref": out_ref, "query": out_q}
+        return results, loss, frames
+
+    def _metrics(self, results: list, loss: ReprojectionLoss, frames: dict) -> dict:
+        """Per-sample metrics (B,) under stable names (without the stage prefix)."""
+        gt = frames["gt"]
+        metrics = {
+            "loss": loss.total,
+            "reproj_loss": loss.per_level[:, -1],
+            "reproj_loss/init": loss.init,
+            "reproj_px": loss.px[:, -1],
+            "reproj_px/init": loss.px_init,
+        }
+        init = relative_pose_error(frames["init"], gt)
+        metrics["R_error/init"], metrics["t_error/init"] = init.R_deg, init.t_rel
+        for i, (level, result) in enumerate(zip(LEVELS, results)):
+            err = relative_pose_error(result.pose, gt)
+            metrics[f"R_error/level{level}"], metrics[f"t_error/level{level}"] = (
+                err.R_deg,
+                err.t_rel,
+            )
+            metrics[f"reproj_px/level{level}"] = loss.px[:, i]
+        metrics["R_error"], metrics["t_error"] = (
+            metrics["R_error/level0"],
+            metrics["t_error/level0"],
+        )
+        return metrics
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        results, loss, frames = self(batch)
+        if loss.too_few.any():
+            logger.warning("%d sample(s) with fewer than 10 valid points", int(loss.too_few.sum()))
+        with torch.no_grad():
+            metrics = self._metrics(results, loss, frames)
+        size = len(loss.total)
+        for key in ("loss", "reproj_px", "reproj_px/init", "R_error", "t_error"):
+            self.log(f"train/{key}", metrics[key].mean(), batch_size=size, prog_bar=key == "loss")
+        return loss.total.mean()
+
+    def _eval_step(self, batch: dict, stage: str) -> None:
+        results, loss, frames = self(batch)
+        for key, value in self._metrics(results, loss, frames).items():
+            self.log(f"{stage}/{key}", value.mean(), batch_size=len(value))
+            self._val_records[key].append(value.detach())
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, "val")
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, "test")
+
+    def _eval_epoch_end(self, stage: str) -> None:
+        if not self._val_records:
+            return
+        records = {k: torch.cat(v) for k, v in self._val_records.items()}
+        self._val_records.clear()
+        for key in MEDIAN_KEYS:
+            self.log(f"{stage}/median/{key}", records[key].median())
+        recall = pose_recall(
+            PoseErrors(records["R_error"], records["t_error"]), self.hparams.pose_recall_thresholds
+        )
+        for (deg, t), value in recall.items():
+            self.log(f"{stage}/recall/{deg:g}deg_{t:g}", value)
+
+    def on_validation_epoch_end(self) -> None:
+        self._eval_epoch_end("val")
+
+    def on_test_epoch_end(self) -> None:
+        self._eval_epoch_end("test")
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        lr, scale = self.hparams.lr, self.hparams.damping_lr_scale
+        damping, others = [], []
+        for name, param in self.model.named_parameters():
+            if param.requires_grad:
+                (damping if "dampingnet.const" in name else others).append(param)
+        groups = [{"params": others, "lr": lr}]
+        if damping:
+            groups.append({"params": damping, "lr": lr * scale})
+        return torch.optim.Adam(groups, lr=lr)
