@@ -1,0 +1,138 @@
+"""Export a procedural scene as a visual-localization benchmark in the ecosystem's formats.
+
+Layout (names in the files are relative to ``<root>/images``)::
+
+    <root>/images/db/0000.png ...             reference views (day), along the scene's path
+    <root>/images/query/<condition>/0000.png  queries, off the path, one folder per condition
+    <root>/sfm/                               COLMAP binary model of the db views (see `sfm`)
+    <root>/queries_with_intrinsics.txt        name MODEL W H params... (COLMAP convention)
+    <root>/gt_poses.txt                       name qw qx qy qz tx ty tz (world-to-camera)
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from dran_lightning.io.images import write_image
+
+from .appearance import appearance
+from .render import pinhole_K, render
+from .scene import SceneKind, make_scene
+from .sfm import MapOptions, build_reconstruction
+from .trajectory import QueryPerturbation, db_arc_positions, db_pose, path_length, query_pose
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BenchmarkPaths:
+    """Paths of an exported benchmark and its image names (relative to ``images``)."""
+
+    root: Path
+    images: Path
+    sfm: Path
+    queries: Path
+    gt_poses: Path
+    db_names: tuple[str, ...]
+    query_names: tuple[str, ...]
+
+
+def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) with w >= 0 of a rotation matrix (3, 3)."""
+    x, y, z, w = pycolmap.Rotation3d(np.asarray(R, np.float64)).quat
+    q = np.array([w, x, y, z])
+    return q if w >= 0 else -q
+
+
+def export_benchmark(
+    root: str | Path,
+    seed: int = 0,
+    num_db: int = 40,
+    queries_per_condition: int = 10,
+    conditions: Sequence[str] = ("day", "night"),
+    image_size: tuple[int, int] = (640, 480),
+    scene: SceneKind = "street",
+    fov_deg: float = 60.0,
+    db_spacing: float = 1.5,
+    perturbation: QueryPerturbation | None = None,
+    map_options: MapOptions | None = None,
+) -> BenchmarkPaths:
+    """Render a scene's db and query views and write the benchmark layout (module docstring).
+
+    Args:
+        root: output folder (created; existing files are overwritten).
+        seed: seed of the scene, the query poses and the sensor noise.
+        num_db: number of reference views, ``db_spacing`` metres apart along the path.
+        queries_per_condition: queries per appearance condition.
+        conditions: appearance conditions of the queries (see `appearance.CONDITIONS`).
+        image_size: (width, height) of all views.
+        scene: "street", "room" or "courtyard".
+        fov_deg: horizontal field of view of the PINHOLE camera.
+        perturbation: offsets of the queries from the path (default `QueryPerturbation()`).
+        map_options: corner/track options of the COLMAP map; the corner budget defaults to one
+            corner per 200 pixels.
+
+    Returns:
+        The `BenchmarkPaths` of what was written.
+    """
+    if num_db < 2 or queries_per_condition < 0:
+        raise ValueError(
+            f"need num_db >= 2 and queries_per_condition >= 0, got {num_db} and "
+            f"{queries_per_condition}"
+        )
+    for condition in conditions:
+        appearance(condition)  # validates the name before any rendering
+    width, height = image_size
+    if map_options is None:
+        map_options = MapOptions(max_corners=max(200, width * height // 200))
+    perturbation = QueryPerturbation() if perturbation is None else perturbation
+    root = Path(root)
+    images, sfm_dir = root / "images", root / "sfm"
+    world = make_scene(scene, seed)
+    K = pinhole_K(width, height, fov_deg)
+    rng = np.random.default_rng(seed)
+
+    db_names, db_views = [], []
+    arc = db_arc_positions(world, num_db, db_spacing)
+    for i, s in enumerate(arc):
+        name = f"db/{i:04d}.png"
+        view = render(world, db_pose(world, i, s), K, image_size, "day", seed + i)
+        write_image(images / name, view.image)
+        db_names.append(name)
+        db_views.append(view)
+    rec = build_reconstruction(db_views, db_names, map_options, seed)
+    sfm_dir.mkdir(parents=True, exist_ok=True)
+    rec.write(str(sfm_dir))
+    logger.info("exported %d db views and %d points to %s", num_db, rec.num_points3D(), sfm_dir)
+
+    query_names, lines_k, lines_pose = [], [], []
+    span = min(arc[-1], path_length(world))
+    for condition in conditions:
+        for k in range(queries_per_condition):
+            name = f"query/{condition}/{k:04d}.png"
+            T = query_pose(world, rng.uniform(0.0, span), rng, perturbation)
+            view = render(
+                world, T, K, image_size, appearance(condition, rng), int(rng.integers(2**31))
+            )
+            write_image(images / name, view.image)
+            query_names.append(name)
+            params = (K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5)  # COLMAP convention
+            lines_k.append(
+                " ".join(
+                    [name, "PINHOLE", str(width), str(height), *(repr(float(x)) for x in params)]
+                )
+            )
+            q = rotation_to_quaternion(T[:3, :3])
+            lines_pose.append(" ".join([name, *(repr(float(x)) for x in (*q, *T[:3, 3]))]))
+    queries, gt_poses = root / "queries_with_intrinsics.txt", root / "gt_poses.txt"
+    queries.write_text("".join(line + "\n" for line in lines_k))
+    gt_poses.write_text("".join(line + "\n" for line in lines_pose))
+    return BenchmarkPaths(
+        root, images, sfm_dir, queries, gt_poses, tuple(db_names), tuple(query_names)
+    )

@@ -1,0 +1,264 @@
+"""Exact CPU rendering of a `Scene` by vectorised ray casting (numpy).
+
+Cameras follow the library conventions: world-to-camera ``cam_from_world (4, 4)``, camera axes x
+right, y down, z forward; intrinsics ``K (3, 3)`` with (0, 0) the centre of the top-left pixel.
+Each quad is intersected only with the rays of its projected bounding box (after clipping to the
+near plane); the closest hit per pixel wins, so occlusion and depth are exact for the geometry.
+Depth is the z coordinate in the camera frame (metres), 0 where a ray hits nothing (sky).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .appearance import Appearance, appearance
+from .scene import Scene
+from .textures import MATERIALS, fbm
+
+NEAR = 0.05
+
+
+@dataclass(frozen=True)
+class Hits:
+    """Per-pixel ray-cast result: ``depth (H, W)`` z-depth or 0, ``surface (H, W)`` quad index or
+    -1, ``a, b (H, W)`` surface coordinates of the hit (metres, undefined where surface is -1)."""
+
+    depth: np.ndarray
+    surface: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+
+
+@dataclass(frozen=True)
+class RenderedView:
+    """One rendered view: ``image (H, W, 3)`` float32 RGB in [0, 1], ``depth (H, W)`` float32
+    z-depth (0 = sky), ``surface (H, W)`` int32 quad index (-1 = sky), ``K (3, 3)``,
+    ``cam_from_world (4, 4)`` (float64) and the condition name."""
+
+    image: np.ndarray
+    depth: np.ndarray
+    surface: np.ndarray
+    K: np.ndarray
+    cam_from_world: np.ndarray
+    condition: str
+
+
+def pinhole_K(width: int, height: int, fov_deg: float = 60.0) -> np.ndarray:
+    """PINHOLE intrinsics (3, 3) with square pixels, horizontal field of view ``fov_deg`` and the
+    principal point at the image centre ((W - 1) / 2, (H - 1) / 2 in pixel-centre convention)."""
+    f = 0.5 * width / np.tan(np.radians(fov_deg) / 2)
+    return np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]], np.float64)
+
+
+def camera_pose(
+    centre, yaw_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0
+) -> np.ndarray:
+    """World-to-camera (4, 4) of a camera at ``centre (3,)`` (world z up) looking at heading
+    ``yaw_deg`` (from +x towards +y), tilted up by ``pitch_deg`` and rolled by ``roll_deg``."""
+    yaw, pitch, roll = np.radians([yaw_deg, pitch_deg, roll_deg])
+    forward = np.array([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)])
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    c, s = np.cos(roll), np.sin(roll)
+    roll_m = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    R = roll_m @ np.stack([right, down, forward])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ np.asarray(centre, np.float64)
+    return T
+
+
+def _clip_near(poly: np.ndarray) -> np.ndarray:
+    """Clip a convex polygon (P, 3) in the camera frame to z >= NEAR (Sutherland-Hodgman)."""
+    out = []
+    for i in range(len(poly)):
+        p, q = poly[i], poly[(i + 1) % len(poly)]
+        if p[2] >= NEAR:
+            out.append(p)
+        if (p[2] >= NEAR) != (q[2] >= NEAR):
+            s = (NEAR - p[2]) / (q[2] - p[2])
+            out.append(p + s * (q - p))
+    return np.asarray(out)
+
+
+def _validate(cam_from_world: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> None:
+    if np.shape(cam_from_world) != (4, 4) or np.shape(K) != (3, 3):
+        raise ValueError(
+            f"expected cam_from_world (4, 4) and K (3, 3), got {np.shape(cam_from_world)}"
+            f" and {np.shape(K)}"
+        )
+    if len(size) != 2 or min(size) < 1:
+        raise ValueError(f"size must be (width, height) >= 1, got {size}")
+
+
+def raycast(scene: Scene, cam_from_world: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> Hits:
+    """Closest surface per pixel of a ``size = (W, H)`` PINHOLE view; see `Hits`."""
+    _validate(cam_from_world, K, size)
+    width, height = size
+    R, t = cam_from_world[:3, :3].astype(np.float32), cam_from_world[:3, 3].astype(np.float32)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    depth = np.full((height, width), np.inf, np.float32)
+    surface = np.full((height, width), -1, np.int32)
+    a_map = np.zeros((height, width), np.float32)
+    b_map = np.zeros((height, width), np.float32)
+    corners = scene.corners() @ R.T + t  # (M, 4, 3)
+    origins = scene.origins @ R.T + t
+    normals, us, vs = scene.normals @ R.T, scene.u @ R.T, scene.v @ R.T
+    offsets = np.einsum("md,md->m", normals, origins)  # plane: n . p = offset
+    for m in np.flatnonzero(offsets < 0):  # front-facing: the camera is on the normal's side
+        poly = corners[m]
+        if poly[:, 2].max() <= NEAR:
+            continue
+        if poly[:, 2].min() < NEAR:
+            poly = _clip_near(poly)
+        px = fx * poly[:, 0] / poly[:, 2] + cx
+        py = fy * poly[:, 1] / poly[:, 2] + cy
+        x0, x1 = max(int(np.floor(px.min())), 0), min(int(np.ceil(px.max())), width - 1)
+        y0, y1 = max(int(np.floor(py.min())), 0), min(int(np.ceil(py.max())), height - 1)
+        if x0 > x1 or y0 > y1:
+            continue
+        X = ((np.arange(x0, x1 + 1, dtype=np.float32) - cx) / fx)[None, :]
+        Y = ((np.arange(y0, y1 + 1, dtype=np.float32) - cy) / fy)[:, None]
+        n, u, v, o = normals[m], us[m], vs[m], origins[m]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = offsets[m] / (n[0] * X + n[1] * Y + n[2])
+        a = z * (u[0] * X + u[1] * Y + u[2]) - u @ o
+        b = z * (v[0] * X + v[1] * Y + v[2]) - v @ o
+        window = (slice(y0, y1 + 1), slice(x0, x1 + 1))
+        la, lb = scene.sizes[m]
+        hit = (z > NEAR) & (z < depth[window]) & (a >= 0) & (a <= la) & (b >= 0) & (b <= lb)
+        depth[window][hit] = z[hit]
+        surface[window][hit] = m
+        a_map[window][hit] = a[hit]
+        b_map[window][hit] = b[hit]
+    depth[surface < 0] = 0.0
+    return Hits(depth, surface, a_map, b_map)
+
+
+def _pixel_rays(flat_index: np.ndarray, width: int, K: np.ndarray) -> np.ndarray:
+    """Camera-frame rays (N, 3) with z = 1 through the pixels of row-major ``flat_index`` (N,)."""
+    rays = np.ones((flat_index.size, 3), np.float32)
+    rays[:, 0] = ((flat_index % width).astype(np.float32) - K[0, 2]) / K[0, 0]
+    rays[:, 1] = ((flat_index // width).astype(np.float32) - K[1, 2]) / K[1, 1]
+    return rays
+
+
+def _sky(dirs_world: np.ndarray, look: Appearance, footprint: float) -> np.ndarray:
+    """Sky colour (N, 3) for unit ray directions (N, 3): gradient plus clouds on a far plane."""
+    elevation = np.clip(dirs_world[:, 2], 0.0, 1.0)
+    top, horizon = np.asarray(look.sky_top, np.float32), np.asarray(look.sky_horizon, np.float32)
+    sky = horizon + (top - horizon) * np.sqrt(elevation)[:, None]
+    scale = 1.0 / np.maximum(dirs_world[:, 2], 0.05)
+    cx, cy = dirs_world[:, 0] * scale, dirs_world[:, 1] * scale
+    clouds = fbm(cx, cy, np.uint32(7), footprint * scale, 0.8, 5)
+    cover = np.clip(2.5 * (clouds - 0.5), 0.0, 1.0) * min(1.0, look.ambient * 1.5)
+    return sky + (0.95 - sky) * cover[:, None]
+
+
+def shade(
+    scene: Scene,
+    hits: Hits,
+    cam_from_world: np.ndarray,
+    K: np.ndarray,
+    look: Appearance,
+    seed: int = 0,
+) -> np.ndarray:
+    """Shaded RGB image (H, W, 3) in [0, 1] of ray-cast ``hits`` under the condition ``look``."""
+    height, width = hits.depth.shape
+    R, t = cam_from_world[:3, :3].astype(np.float32), cam_from_world[:3, 3].astype(np.float32)
+    f = float(K[0, 0])
+    surface = hits.surface.reshape(-1)
+    radiance = np.empty((height * width, 3), np.float32)
+    sky = np.flatnonzero(surface < 0)
+    if sky.size:
+        d_world = _pixel_rays(sky, width, K) @ R
+        d_world /= np.linalg.norm(d_world, axis=1, keepdims=True)
+        radiance[sky] = _sky(d_world, look, 1.0 / f)
+    idx = np.flatnonzero(surface >= 0)
+    m = surface[idx]
+    z = hits.depth.reshape(-1)[idx]
+    d = _pixel_rays(idx, width, K)
+    n_world = scene.normals[m]
+    d_norm = np.linalg.norm(d, axis=1)
+    cos_view = np.abs(np.einsum("nd,nd->n", n_world @ R.T, d)) / d_norm
+    footprint = z * d_norm / f / np.maximum(cos_view, 0.2)
+    a = hits.a.reshape(-1)[idx] + scene.tex_offsets[m, 0]
+    b = hits.b.reshape(-1)[idx] + scene.tex_offsets[m, 1]
+    albedo = np.empty((len(idx), 3), np.float32)
+    emission = np.empty((len(idx), 3), np.float32)
+    materials = scene.materials[m]
+    for kind, fn in MATERIALS.items():
+        sel = np.flatnonzero(materials == kind)
+        if sel.size:
+            ms = m[sel]
+            albedo[sel], emission[sel] = fn(
+                a[sel], b[sel], scene.seeds[ms], scene.colors[ms], scene.params[ms], footprint[sel]
+            )
+    if look.snow > 0:
+        up = n_world[:, 2] > 0.7
+        patches = fbm(a[up], b[up], scene.seeds[m[up]] + 999, footprint[up], 1.5, 6, gain=0.6)
+        cover = np.clip((look.snow - patches) * 8.0 + 0.5, 0.0, 1.0)
+        albedo[up] += (0.92 - albedo[up]) * cover[:, None]
+    grey = albedo.mean(axis=1, keepdims=True)
+    albedo = (grey + look.saturation * (albedo - grey)) * np.asarray(look.tint, np.float32)
+    irradiance = look.ambient * (0.75 + 0.25 * n_world[:, 2]) + look.sun * np.clip(
+        n_world @ look.sun_direction, 0.0, None
+    )
+    irradiance = np.repeat(irradiance[:, None], 3, axis=1).astype(np.float32)
+    if look.lamps > 0:
+        p_world = (d * z[:, None] - t) @ R
+        for position, color in zip(scene.light_positions, scene.light_colors):
+            to_light = position - p_world
+            r2 = np.einsum("nd,nd->n", to_light, to_light)
+            cos = np.clip(np.einsum("nd,nd->n", n_world, to_light), 0.0, None) / np.sqrt(r2)
+            irradiance += look.lamps * (cos / (r2 + 0.5))[:, None] * color
+    radiance[idx] = albedo * irradiance + look.emission * emission
+    image = radiance.reshape(height, width, 3) * look.exposure
+    image = np.clip(image, 0.0, 1.0)
+    if look.gamma != 1.0:
+        image **= look.gamma
+    if look.blur_sigma > 0:
+        image = cv2.GaussianBlur(image, (0, 0), look.blur_sigma)
+    rng = np.random.default_rng(seed)
+    if look.shot_noise > 0:
+        image = image + np.sqrt(image) * look.shot_noise * rng.standard_normal(
+            image.shape, np.float32
+        )
+    if look.noise_std > 0:
+        image = image + look.noise_std * rng.standard_normal(image.shape, np.float32)
+    return np.clip(image, 0.0, 1.0).astype(np.float32)
+
+
+def render(
+    scene: Scene,
+    cam_from_world: np.ndarray,
+    K: np.ndarray,
+    size: tuple[int, int],
+    condition: str | Appearance = "day",
+    seed: int = 0,
+) -> RenderedView:
+    """Render RGB and depth of ``scene`` for one view.
+
+    Args:
+        scene: the scene.
+        cam_from_world: world-to-camera (4, 4).
+        K: PINHOLE intrinsics (3, 3), pixel-centre convention.
+        size: (width, height) in pixels.
+        condition: an `Appearance` or a preset name (see `appearance.CONDITIONS`).
+        seed: seed of the sensor noise.
+    """
+    look = condition if isinstance(condition, Appearance) else appearance(condition)
+    hits = raycast(scene, cam_from_world, K, size)
+    image = shade(scene, hits, cam_from_world, K, look, seed)
+    return RenderedView(
+        image,
+        hits.depth,
+        hits.surface,
+        np.asarray(K, np.float64),
+        np.asarray(cam_from_world, np.float64),
+        look.name,
+    )

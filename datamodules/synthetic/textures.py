@@ -1,0 +1,270 @@
+"""Procedural surface textures evaluated in each surface's own metric 2D coordinates.
+
+Every function takes flat per-pixel arrays: ``a, b`` (N,) surface coordinates in metres (``a`` along
+the surface's u axis, ``b`` along v), ``seed`` (N,) uint32 per-surface seeds, ``colors`` (N, 3, 3)
+per-surface palettes, ``params`` (N, 4) per-surface scalars and ``footprint`` (N,) the size of a
+pixel on the surface in metres. Frequencies finer than the pixel footprint fade to their mean
+(a cheap band limit), so distant or grazing surfaces do not alias and stay consistent across views.
+Materials return ``albedo`` (N, 3) in [0, 1] and ``emission`` (N, 3) (light sources: lit windows,
+signs; used by the night condition).
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+import numpy as np
+
+_U = np.uint32
+
+
+class Material(IntEnum):
+    """Material kinds of the scene surfaces."""
+
+    FACADE = 0
+    GROUND = 1
+    WALL = 2
+    FLOOR = 3
+    OBJECT = 4
+
+
+def _as_u32(x) -> np.ndarray:
+    """Integer lattice coordinates (float or int arrays) as wrapped uint32 without extra copies."""
+    x = np.asarray(x)
+    if x.dtype != np.int32:
+        x = x.astype(np.int32)
+    return x.view(_U)
+
+
+def hash2(ix: np.ndarray, iy: np.ndarray, seed: np.ndarray) -> np.ndarray:
+    """Deterministic hash of integer lattice coordinates to floats in [0, 1). Shapes broadcast."""
+    h = _as_u32(ix) * _U(0x8DA6B343)
+    h ^= _as_u32(iy) * _U(0xD8163841)
+    h ^= np.asarray(seed, dtype=_U) * _U(0xCB1AB31F)
+    h ^= h >> _U(15)
+    h *= _U(0x2C1B3C6D)
+    h ^= h >> _U(12)
+    h *= _U(0x297A2D39)
+    h ^= h >> _U(15)
+    return (h >> _U(8)).astype(np.float32) * np.float32(1.0 / (1 << 24))
+
+
+def value_noise(x: np.ndarray, y: np.ndarray, seed: np.ndarray) -> np.ndarray:
+    """Smooth value noise in [0, 1] on the unit lattice, (N,) -> (N,)."""
+    x0, y0 = np.floor(x), np.floor(y)
+    fx, fy = x - x0, y - y0
+    fx = fx * fx * (3.0 - 2.0 * fx)
+    fy = fy * fy * (3.0 - 2.0 * fy)
+    ix, iy = x0.astype(np.int32), y0.astype(np.int32)
+    v00, v10 = hash2(ix, iy, seed), hash2(ix + 1, iy, seed)
+    v01, v11 = hash2(ix, iy + 1, seed), hash2(ix + 1, iy + 1, seed)
+    top = v00 + (v10 - v00) * fx
+    bottom = v01 + (v11 - v01) * fx
+    return (top + (bottom - top) * fy).astype(np.float32)
+
+
+def band_limit(frequency: float | np.ndarray, footprint: np.ndarray) -> np.ndarray:
+    """Weight in [0, 1] of a pattern of ``frequency`` cycles/m seen with a ``footprint`` m/pixel."""
+    cycles_per_pixel = frequency * footprint
+    return np.clip(2.0 - 4.0 * cycles_per_pixel, 0.0, 1.0).astype(np.float32)
+
+
+def fbm(a, b, seed, footprint, base_frequency: float, octaves: int = 5, gain: float = 0.5):
+    """Band-limited fractal value noise in [0, 1] (mean 0.5), (N,) -> (N,)."""
+    total = np.zeros_like(a, dtype=np.float32)
+    norm = 0.0
+    amplitude, frequency = 1.0, base_frequency
+    for octave in range(octaves):
+        weight = band_limit(frequency, footprint)
+        if weight.any():
+            noise = value_noise(a * frequency + 17.3 * octave, b * frequency - 9.1 * octave, seed)
+            total += amplitude * (0.5 + weight * (noise - 0.5))
+        else:
+            total += amplitude * 0.5
+        norm += amplitude
+        amplitude *= gain
+        frequency *= 2.0
+    return total / norm
+
+
+def _edge(distance: np.ndarray, width: np.ndarray | float, footprint: np.ndarray) -> np.ndarray:
+    """Anti-aliased step: 1 where ``distance`` < ``width`` (inside a line of that half-width)."""
+    return np.clip(0.5 + (width - distance) / np.maximum(footprint, 1e-6), 0.0, 1.0)
+
+
+def _mix(c0: np.ndarray, c1: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return c0 + (c1 - c0) * t[:, None]
+
+
+def _grid(a, b, size_a, size_b, seed, offset_rows: bool = False):
+    """Cell indices, in-cell coordinates in [0, 1) and a per-cell hash of a (staggered) grid."""
+    row = np.floor(b / size_b)
+    shift = (row % 2) * 0.5 if offset_rows else 0.0
+    col = np.floor(a / size_a + shift)
+    u = a / size_a + shift - col
+    v = b / size_b - row
+    return col, row, u, v, hash2(col, row, seed)
+
+
+def _bricks(a, b, seed, colors, footprint):
+    size_a, size_b = 0.24, 0.075
+    col, row, u, v, h = _grid(a, b, size_a, size_b, seed, offset_rows=True)
+    mortar_dist = np.minimum(np.minimum(u, 1.0 - u) * size_a, np.minimum(v, 1.0 - v) * size_b)
+    mortar = _edge(mortar_dist, 0.006, footprint) * band_limit(1.0 / 0.012, footprint)
+    brick = _mix(colors[:, 0], colors[:, 1], h) * (0.8 + 0.4 * hash2(col, row, seed + 7))[:, None]
+    brick *= (0.85 + 0.3 * fbm(a, b, seed + 3, footprint, 8.0, 3))[:, None]
+    return _mix(brick, np.full_like(brick, 0.75), mortar)
+
+
+def _plaster(a, b, seed, colors, footprint):
+    stain = fbm(a, b, seed + 11, footprint, 0.6, 6, gain=0.6)
+    grain = fbm(a, b, seed + 13, footprint, 6.0, 4, gain=0.7)
+    base = _mix(colors[:, 0], colors[:, 1], np.clip(2.5 * stain - 0.75, 0.0, 1.0))
+    return base * (0.45 + 1.1 * grain)[:, None]
+
+
+def facade(a, b, seed, colors, params, footprint):
+    """Building facade: bricks or plaster, windows on a per-building grid, ground-floor signs.
+
+    params: [window spacing (m), storey height (m), lit-window fraction, brick flag].
+    """
+    spacing, storey, lit_fraction, brick_flag = params.T
+    albedo = np.empty((a.shape[0], 3), np.float32)
+    for mask, fn in ((brick_flag > 0.5, _bricks), (brick_flag <= 0.5, _plaster)):
+        if mask.any():
+            albedo[mask] = fn(a[mask], b[mask], seed[mask], colors[mask], footprint[mask])
+    col, row, u, v, h = _grid(a, b, spacing, storey, seed + 101)
+    present = (h < 0.85) & (row >= 1)
+    half_w = 0.22 + 0.12 * hash2(col, np.zeros_like(col), seed + 5)  # same width per column
+    half_h = 0.25 + 0.08 * hash2(row, np.zeros_like(row), seed + 6)
+    du, dv = np.abs(u - 0.5), np.abs(v - 0.55)
+    inside = present & (du < half_w) & (dv < half_h)
+    frame = present & ~inside & (du < half_w + 0.04) & (dv < half_h + 0.05)
+    glass_noise = fbm(a, b, seed + 17, footprint, 3.0, 3)
+    glass = np.stack(
+        [0.10 + 0.25 * glass_noise, 0.13 + 0.25 * glass_noise, 0.18 + 0.3 * glass_noise], 1
+    )
+    # mullions split each window into panes
+    mullion = inside & (np.minimum(np.abs(u - 0.5), np.abs(v - 0.55)) * spacing < 0.02)
+    albedo[inside] = glass[inside]
+    albedo[frame | mullion] = colors[frame | mullion, 2]
+    emission = np.zeros_like(albedo)
+    lit = inside & ~mullion & (hash2(col, row, seed + 23) < lit_fraction)
+    warmth = hash2(col, row, seed + 29)[lit]
+    emission[lit] = np.stack([1.0 + 0 * warmth, 0.75 + 0.2 * warmth, 0.45 + 0.4 * warmth], 1)
+    emission[lit] *= (0.6 + 0.4 * glass_noise[lit])[:, None]
+    # ground floor: shop windows below a sign band with stripes of "lettering"
+    sign = (b > 2.5) & (b < 3.1)
+    sign_col = np.floor(a / 4.0)
+    sign_hash = hash2(sign_col, np.full_like(sign_col, 3.0), seed + 31)
+    has_sign = sign & (sign_hash < 0.7)
+    letters = hash2(np.floor(a / 0.12), np.floor((b - 2.5) / 0.2), seed + 37) < 0.45
+    letter_band = np.abs(b - 2.8) < 0.12
+    sign_rgb = np.stack([hash2(sign_col, sign_col, seed + k) for k in (41, 43, 47)], 1)
+    sign_rgb = np.where((letters & letter_band)[:, None], 1.0 - sign_rgb, sign_rgb)
+    albedo[has_sign] = sign_rgb[has_sign]
+    emission[has_sign] = 0.5 * sign_rgb[has_sign] * (sign_hash[has_sign] < 0.4)[:, None]
+    street_level = b < 2.4
+    albedo[street_level] = _posters(
+        a[street_level],
+        b[street_level],
+        seed[street_level],
+        albedo[street_level],
+        footprint[street_level],
+        1.3,
+        0.4,
+    )
+    shop = (b > 0.3) & (b < 2.3) & (np.abs((a / 4.0) % 1.0 - 0.5) < 0.35) & (sign_hash < 0.7)
+    albedo[shop] = glass[shop] * 0.8
+    emission[shop] = (0.6 * glass_noise[shop] * (sign_hash[shop] < 0.5))[:, None] * sign_rgb[shop]
+    grime = np.clip(1.0 - 0.25 * np.exp(-b / 0.8) * fbm(a, b, seed + 53, footprint, 2.0, 4), 0, 1)
+    return albedo * grime[:, None], emission
+
+
+def ground(a, b, seed, colors, params, footprint):
+    """Street ground: asphalt road along u with markings, paved sidewalks beyond ``params[0]``."""
+    half_width = params[:, 0]
+    grain = fbm(a, b, seed, footprint, 4.0, 6, gain=0.7)
+    patches = fbm(a, b, seed + 5, footprint, 0.3, 4)
+    asphalt = colors[:, 0] * (0.3 + 1.0 * grain + 0.5 * (patches - 0.5))[:, None]
+    dash = ((a / 3.0) % 1.0) < 0.5
+    centre = _edge(np.abs(b), 0.07, footprint) * dash
+    crossing = (hash2(np.floor(a / 12.0), np.zeros_like(a), seed + 9) < 0.35) & (
+        np.abs(b) < half_width
+    )
+    stripes = crossing & ((a % 12.0) > 8.0) & ((a % 12.0) < 11.0) & ((b % 1.0) < 0.5)
+    paint = np.maximum(centre, stripes.astype(np.float32)) * (0.7 + 0.3 * patches)
+    albedo = _mix(asphalt, np.full_like(asphalt, 0.9), paint)
+    side = np.abs(b) > half_width
+    if side.any():
+        tile = 0.3 + 0.2 * hash2(seed[side], seed[side], seed[side] + 1)  # one size per surface
+        _, _, u, v, h = _grid(a[side], b[side], 0.5, tile, seed[side] + 2, offset_rows=True)
+        joint = np.minimum(np.minimum(u, 1 - u) * 0.5, np.minimum(v, 1 - v) * tile)
+        stone = _mix(colors[side, 1], colors[side, 2], h) * (0.8 + 0.35 * grain[side])[:, None]
+        albedo[side] = stone * (1.0 - 0.6 * _edge(joint, 0.01, footprint[side]))[:, None]
+    curb = _edge(np.abs(np.abs(b) - half_width), 0.1, footprint)
+    albedo = _mix(albedo, np.full_like(albedo, 0.65), curb)
+    return albedo, np.zeros_like(albedo)
+
+
+def wall(a, b, seed, colors, params, footprint):
+    """Interior wall: wallpaper (stripes/diamonds), random posters and frames, stains."""
+    period = 0.15 + 0.3 * params[:, 0]
+    diamond = params[:, 1] > 0.5
+    pattern_stripe = 0.5 + 0.5 * np.cos(2 * np.pi * a / period)
+    pattern_diamond = (np.abs((a / period) % 1 - 0.5) + np.abs((b / period) % 1 - 0.5)) < 0.5
+    pattern = np.where(diamond, pattern_diamond.astype(np.float32), pattern_stripe)
+    pattern = 0.5 + (pattern - 0.5) * band_limit(1.0 / period, footprint)
+    albedo = _mix(colors[:, 0], colors[:, 1], 0.7 * pattern)
+    albedo *= (0.6 + 0.8 * fbm(a, b, seed + 3, footprint, 1.5, 7, gain=0.6))[:, None]
+    return _posters(a, b, seed, albedo, footprint, cell=1.1, probability=0.7), np.zeros_like(albedo)
+
+
+def _posters(a, b, seed, albedo, footprint, cell: float, probability: float):
+    """Paint random rectangles and discs with their own colours and noise onto ``albedo``."""
+    col, row, u, v, h = _grid(a, b, cell, cell, seed + 61)
+    cx = 0.3 + 0.4 * hash2(col, row, seed + 67)
+    cy = 0.3 + 0.4 * hash2(col, row, seed + 71)
+    half_w = 0.1 + 0.2 * hash2(col, row, seed + 73)
+    half_h = 0.1 + 0.2 * hash2(col, row, seed + 79)
+    disc = hash2(col, row, seed + 83) < 0.35
+    inside_rect = (np.abs(u - cx) < half_w) & (np.abs(v - cy) < half_h)
+    inside_disc = (u - cx) ** 2 + (v - cy) ** 2 < half_w**2
+    inside = (h < probability) & np.where(disc, inside_disc, inside_rect)
+    rgb = np.stack([hash2(col, row, seed + k) for k in (89, 97, 101)], 1)
+    detail = fbm(a * 3.0, b * 3.0, seed + 103, footprint * 3.0, 2.0, 4)
+    stripes = hash2(np.floor(a / 0.05), np.floor(b / 0.3), seed + 107) < 0.3
+    rgb = np.where(stripes[:, None], 1.0 - rgb, rgb) * (0.6 + 0.6 * detail)[:, None]
+    out = albedo.copy()
+    out[inside] = rgb[inside]
+    return out
+
+
+def floor(a, b, seed, colors, params, footprint):
+    """Floor: wooden planks (params[0] < 0.5) or square tiles, both with per-element variation."""
+    planks = params[:, 0] < 0.5
+    size_a = np.where(planks, 1.2, 0.4)
+    size_b = np.where(planks, 0.14, 0.4)
+    _, _, u, v, h = _grid(a, b, size_a, size_b, seed + 3, offset_rows=True)
+    grain = fbm(a * np.where(planks, 0.2, 1.0), b, seed + 5, footprint, 20.0, 4)
+    base = _mix(colors[:, 0], colors[:, 1], h) * (0.5 + 0.9 * grain)[:, None]
+    joint = np.minimum(np.minimum(u, 1 - u) * size_a, np.minimum(v, 1 - v) * size_b)
+    albedo = base * (1.0 - 0.7 * _edge(joint, 0.004, footprint))[:, None]
+    return albedo, np.zeros_like(albedo)
+
+
+def object_surface(a, b, seed, colors, params, footprint):
+    """Boxes in the scene (kiosks, crates, vehicles): colour patches, shapes and noise."""
+    base = _mix(colors[:, 0], colors[:, 1], fbm(a, b, seed, footprint, 1.0, 6, gain=0.65))
+    base *= (0.75 + 0.5 * fbm(a, b, seed + 9, footprint, 10.0, 3))[:, None]
+    albedo = _posters(a, b, seed, base, footprint, cell=0.7, probability=0.6)
+    return albedo, np.zeros_like(albedo)
+
+
+MATERIALS = {
+    Material.FACADE: facade,
+    Material.GROUND: ground,
+    Material.WALL: wall,
+    Material.FLOOR: floor,
+    Material.OBJECT: object_surface,
+}

@@ -1,0 +1,98 @@
+import numpy as np
+import pycolmap
+import pytest
+
+from datamodules.synthetic import export_benchmark, make_scene, raycast
+from datamodules.synthetic.benchmark import rotation_to_quaternion
+from dran_lightning.io.images import read_image
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bench")
+    return export_benchmark(
+        root,
+        seed=2,
+        num_db=8,
+        queries_per_condition=2,
+        conditions=("day", "night"),
+        image_size=(160, 120),
+    )
+
+
+def _read_table(path):
+    rows = [line.split() for line in path.read_text().splitlines()]
+    return {r[0]: r[1:] for r in rows}
+
+
+def test_layout_and_lists(bench):
+    assert bench.sfm.is_dir() and (bench.sfm / "points3D.bin").is_file()
+    assert len(bench.db_names) == 8 and len(bench.query_names) == 4
+    for name in bench.db_names + bench.query_names:
+        assert read_image(bench.images / name).shape == (120, 160, 3)
+    assert (
+        bench.query_names[0] == "query/day/0000.png"
+        and bench.query_names[-1] == "query/night/0001.png"
+    )
+    intrinsics, poses = _read_table(bench.queries), _read_table(bench.gt_poses)
+    assert list(intrinsics) == list(bench.query_names) == list(poses)
+    model, w, h, *params = intrinsics["query/night/0000.png"]
+    assert (model, w, h) == ("PINHOLE", "160", "120") and len(params) == 4
+    assert float(params[2]) == 80.0 and float(params[3]) == 60.0  # COLMAP: centre at W/2, H/2
+    q = np.array(poses["query/day/0000.png"][:4], float)
+    assert abs(np.linalg.norm(q) - 1) < 1e-9 and q[0] >= 0
+    night = read_image(bench.images / "query/night/0000.png").mean()
+    assert night < read_image(bench.images / "query/day/0000.png").mean()
+
+
+def test_model_is_an_sfm_map_consistent_with_the_scene(bench):
+    rec = pycolmap.Reconstruction(str(bench.sfm))
+    assert rec.num_reg_images() == 8 and rec.num_points3D() > 150
+    assert sorted(im.name for im in rec.images.values()) == sorted(bench.db_names)
+    world = make_scene("street", 2)
+    depth = {}
+    errors, depth_ratio, lengths = [], [], []
+    for point in rec.points3D.values():
+        lengths.append(point.track.length())
+        for element in point.track.elements:
+            image = rec.images[element.image_id]
+            camera = rec.cameras[image.camera_id]
+            p_cam = image.cam_from_world() * point.xyz
+            uv = camera.img_from_cam(p_cam[None])[0]
+            errors.append(np.linalg.norm(uv - image.points2D[element.point2D_idx].xy))
+            if image.image_id not in depth:
+                T = np.eye(4)
+                T[:3] = image.cam_from_world().matrix()
+                K = camera.calibration_matrix()
+                K[:2, 2] -= 0.5  # COLMAP -> pixel-centre convention
+                depth[image.image_id] = raycast(world, T, K, (160, 120)).depth
+            x, y = np.round(uv - 0.5).astype(int)
+            depth_ratio.append(depth[image.image_id][y, x] / p_cam[2])
+    assert min(lengths) >= 3 and max(lengths) >= 5
+    assert np.mean(errors) < 0.5 and np.max(errors) < 2.0
+    # the points lie on the rendered surfaces (pixel-rounding slack at grazing angles)
+    assert np.median(np.abs(np.array(depth_ratio) - 1)) < 0.01
+
+
+def test_queries_are_off_the_db_trajectory(bench):
+    rec = pycolmap.Reconstruction(str(bench.sfm))
+    db_centres = np.array([im.projection_center() for im in rec.images.values()])
+    for name, row in _read_table(bench.gt_poses).items():
+        qw, qx, qy, qz, *t = map(float, row)
+        R = pycolmap.Rotation3d(np.array([qx, qy, qz, qw])).matrix()
+        centre = -R.T @ np.array(t)
+        assert np.linalg.norm(db_centres - centre, axis=1).min() > 0.3, name
+
+
+def test_quaternion_convention():
+    R = pycolmap.Rotation3d(np.array([0.3, -0.2, 0.1])).matrix()
+    q = rotation_to_quaternion(R)
+    back = pycolmap.Rotation3d(np.array([q[1], q[2], q[3], q[0]])).matrix()
+    np.testing.assert_allclose(back, R, atol=1e-12)
+
+
+def test_bad_arguments(tmp_path):
+    with pytest.raises(ValueError, match="num_db"):
+        export_benchmark(tmp_path, num_db=1)
+    with pytest.raises(ValueError, match="appearance condition"):
+        export_benchmark(tmp_path, num_db=4, conditions=("fog!",))
