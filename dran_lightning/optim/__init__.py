@@ -8,6 +8,7 @@ from .lm import (
     LMResult,
     LMStatus,
     analytic_jacobian,
+    autograd_jacobian,
     normal_equations,
 )
 
@@ -20,6 +21,7 @@ __all__ = [
     "LMStatus",
     "LearnedDamping",
     "analytic_jacobian",
+    "autograd_jacobian",
     "coarse_to_fine",
     "normal_equations",
     "scaled_cauchy",

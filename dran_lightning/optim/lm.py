@@ -37,6 +37,7 @@ __all__ = [
     "LMResult",
     "LMStatus",
     "analytic_jacobian",
+    "autograd_jacobian",
     "normal_equations",
 ]
 
@@ -83,6 +84,23 @@ def analytic_jacobian(
 ) -> torch.Tensor:
     """Closed-form ``J_p2d_pose`` at the current pose, (B, N, 2, 6)."""
     return J_p2d_pose(camera, p3d_cam)
+
+
+def autograd_jacobian(
+    camera: Camera, pose: Pose, p3d: torch.Tensor, p3d_cam: torch.Tensor
+) -> torch.Tensor:
+    """``J_p2d_pose`` by forward-mode autograd of the retraction (a slow reference), (B, N, 2, 6).
+
+    ``vmap`` over the batch of ``jacfwd`` over the 6 DoF of ``camera.project(pose.retract(d) p)``.
+    """
+
+    def project(delta, R, t, camera_data, points):
+        moved = Pose(R, t).retract(delta).transform(points)
+        return Camera(camera_data, camera._model).project(moved)[0]
+
+    zero = torch.zeros(*pose.shape, 6, dtype=pose.dtype, device=pose.device)
+    jac = torch.func.vmap(torch.func.jacfwd(project))
+    return jac(zero, pose.R, pose.t, camera.data, p3d)
 
 
 def normal_equations(

@@ -15,8 +15,9 @@ import torch
 import torch.nn.functional as F
 
 from ..geometry import Camera, Pose, sample_map
+from .coarse_to_fine import LMLevel
 
-__all__ = ["SyntheticProblem", "make_problem", "perturb", "reprojection_error"]
+__all__ = ["SyntheticProblem", "make_problem", "perturb", "pyramid", "reprojection_error"]
 
 
 @dataclass(frozen=True)
@@ -111,3 +112,16 @@ def reprojection_error(problem: SyntheticProblem, pose: Pose) -> torch.Tensor:
     p2d, _ = problem.camera.project(pose.transform(problem.p3d))
     error = torch.where(valid, (p2d - p2d_gt).norm(dim=-1), 0)
     return error.sum(-1) / valid.sum(-1).clamp(min=1)
+
+
+def pyramid(problem: SyntheticProblem, strides: tuple[int, ...] = (1, 4, 16)) -> list[LMLevel]:
+    """Per-level inputs (index = level), maps average-pooled by each stride and re-normalised,
+    cameras ``camera.scale(1 / stride)``, reference features sampled at the true projections."""
+    levels = []
+    for stride in strides:
+        F_q = F.normalize(F.avg_pool2d(problem.F_q, stride), dim=1) if stride > 1 else problem.F_q
+        C_q = F.avg_pool2d(problem.C_q, stride) if stride > 1 else problem.C_q
+        camera = problem.camera.scale(1 / stride)
+        p2d, _ = camera.project(problem.q_from_world.transform(problem.p3d))
+        levels.append(LMLevel(problem.p3d, sample_map(F_q, p2d), problem.W_ref, F_q, C_q, camera))
+    return levels
