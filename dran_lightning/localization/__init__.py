@@ -1,0 +1,32 @@
+"""Localization: map database, retrieval, sparse-to-dense matching, PnP, LM refinement.
+
+Entry point: :class:`Localizer` (``Localizer.from_checkpoint(path=None, device="cpu", **options)``,
+then ``load_map(sfm, images)`` and ``localize`` / ``localize_list``).
+"""
+
+from .database import DatabaseOptions, MapDatabase
+from .evaluation import DEFAULT_THRESHOLDS, Evaluation, evaluate_poses, pose_errors
+from .localizer import MODES, STATUSES, Localizer, LocalizerOptions, QueryDetails, QueryResult
+from .matching import SparseToDenseMatches, match_sparse_to_dense
+from .pnp import PnPResult, estimate_pose_pnp
+from .refine import refine_pose
+
+__all__ = [
+    "DEFAULT_THRESHOLDS",
+    "MODES",
+    "STATUSES",
+    "DatabaseOptions",
+    "Evaluation",
+    "Localizer",
+    "LocalizerOptions",
+    "MapDatabase",
+    "PnPResult",
+    "QueryDetails",
+    "QueryResult",
+    "SparseToDenseMatches",
+    "estimate_pose_pnp",
+    "evaluate_poses",
+    "match_sparse_to_dense",
+    "pose_errors",
+    "refine_pose",
+]

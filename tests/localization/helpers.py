@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
+import torch
 
 
 def look_at_pose(center: np.ndarray, target: np.ndarray) -> pycolmap.Rigid3d:
@@ -59,3 +60,73 @@ def make_reconstruction(
     out.mkdir(parents=True, exist_ok=True)
     rec.write(str(out))
     return out, xyz, poses
+
+
+def smooth_texture(size: tuple[int, int], seed: int) -> np.ndarray:
+    """A smooth random RGB image ``(H, W, 3)`` float32 in [0, 1] (sum of upsampled noise)."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    w, h = size
+    image = np.zeros((h, w, 3), np.float32)
+    for cells, weight in ((4, 1.0), (10, 0.6), (24, 0.35)):
+        noise = rng.random((cells, cells * w // h + 1, 3)).astype(np.float32)
+        image += weight * cv2.resize(noise, (w, h), interpolation=cv2.INTER_CUBIC)
+    image -= image.min()
+    return image / image.max()
+
+
+def write_images(root: Path, names: list[str], size: tuple[int, int], seed: int = 0) -> None:
+    """Write a distinct smooth texture per name under ``root`` (PNG)."""
+    from dran_lightning.io.images import write_image
+
+    for i, name in enumerate(names):
+        (Path(root) / name).parent.mkdir(parents=True, exist_ok=True)
+        write_image(Path(root) / name, smooth_texture(size, seed + i))
+
+
+class TextureNet(torch.nn.Module):
+    """A stand-in for ``DRANNet`` with exact, distinctive features of the image itself.
+
+    Fixed zero-mean random filters on the image: their responses (L2-normalised per pixel) are the
+    hypercolumn at stride 4 and, smoothed, the alignment features at strides 1, 4 and 16, so a
+    query identical to a keyframe matches it exactly. Same ``forward`` signature as ``DRANNet``.
+    """
+
+    def __init__(self, channels: int = 24, seed: int = 0):
+        super().__init__()
+        g = torch.Generator().manual_seed(seed)
+        filters = torch.randn(channels, 3, 7, 7, generator=g)
+        self.register_buffer("filters", filters - filters.mean(dim=(2, 3), keepdim=True))
+        self.config = {"channels": channels, "seed": seed}
+
+    def forward(self, image, outputs=(), hypercolumn="full", compute_dtype=None):
+        import torch.nn.functional as F
+
+        from dran_lightning.models import NetOutput
+
+        response = F.conv2d(image - 0.5, self.filters, padding=3)
+        smooth = F.avg_pool2d(response, 5, stride=1, padding=2, count_include_pad=False)
+        levels = [F.avg_pool2d(smooth, s) if s > 1 else smooth for s in (1, 4, 16)]
+        hc = F.normalize(F.avg_pool2d(response, 4), dim=1)
+        if hypercolumn == "light":
+            hc = hc[:, : hc.shape[1] // 2]
+        pooled = F.adaptive_avg_pool2d(image - image.mean(), (4, 4)).flatten(1)
+        return NetOutput(
+            global_descriptor=F.normalize(pooled, dim=-1),
+            hypercolumn=hc,
+            features=levels,
+            confidences=[torch.full_like(f[:, :1], 0.5) for f in levels],
+        )
+
+
+class StubDRAN(torch.nn.Module):
+    """``DRAN``'s interface (``extractor``, ``optimizer``, ``pad``) around :class:`TextureNet`."""
+
+    def __init__(self, pad: int = 2, seed: int = 0):
+        super().__init__()
+        from dran_lightning.optim import FeatureMetricLM
+
+        self.pad = pad
+        self.extractor = TextureNet(seed=seed)
+        self.optimizer = torch.nn.ModuleList(FeatureMetricLM(pad=pad) for _ in range(3))

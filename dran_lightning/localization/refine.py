@@ -1,0 +1,73 @@
+"""Coarse-to-fine feature-metric refinement of a query pose against cached keyframe features.
+
+The reference (spec 5.8) feeds world coordinates in float32 to the LM. Here the points are
+expressed in the initial camera frame (in float64, then cast) and the LM refines
+``q_from_init`` from the identity; the result is ``q_from_init @ init_from_world``. The left
+retraction ``exp(delta) o T`` and the camera-frame Jacobians make the iterates the same as
+optimizing ``q_from_world`` directly, without float32 cancellation on large world coordinates.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from dran_lightning.geometry import Camera, Pose
+from dran_lightning.optim import LMLevel, LMStatus, coarse_to_fine
+
+from .database import Keyframe
+from .features import STRIDES
+
+
+@torch.no_grad()
+def refine_pose(
+    optimizers: torch.nn.ModuleList,
+    keyframes: Sequence[Keyframe],
+    features: Sequence[torch.Tensor],
+    confidences: Sequence[torch.Tensor],
+    camera: Camera,
+    q_from_world_init: Pose,
+    levels: Sequence[int] = (2, 1, 0),
+    subset: Callable[[int], np.ndarray] | None = None,
+) -> tuple[Pose | None, str]:
+    """Refine one query pose with the observations of ``keyframes`` (concatenated).
+
+    Args:
+        optimizers: one ``FeatureMetricLM`` per level (index = level).
+        keyframes: cached keyframes whose points and features are used.
+        features: query maps per level, fine to coarse, ``(C_l, H_l, W_l)`` (not normalised).
+        confidences: query confidence maps per level, ``(1, H_l, W_l)``.
+        camera: the query camera at the network input resolution, unbatched.
+        q_from_world_init: initial world-to-query pose, unbatched.
+        levels: levels in execution order (coarse to fine).
+        subset: optional ``n -> indices`` selecting points of each keyframe (light mode).
+
+    Returns:
+        ``(pose, "")`` with the refined float64 pose, or ``(None, reason)`` when a level failed.
+    """
+    device, dtype = features[0].device, features[0].dtype
+    picks = [subset(len(kf.p3d)) if subset else slice(None) for kf in keyframes]
+    p3d_world = torch.cat([kf.p3d[s] for kf, s in zip(keyframes, picks)]).to(device)
+    init = q_from_world_init.to(device, torch.float64)
+    p3d = init.transform(p3d_world).to(dtype)[None]
+    inputs: list[LMLevel | None] = [None] * len(STRIDES)
+    for level in levels:
+        inputs[level] = LMLevel(
+            p3d=p3d,
+            F_ref=torch.cat([kf.features[level][s] for kf, s in zip(keyframes, picks)])[None],
+            W_ref=torch.cat([kf.confidences[level][s] for kf, s in zip(keyframes, picks)])[None],
+            F_q=F.normalize(features[level], dim=0)[None],
+            C_q=confidences[level][None],
+            camera=camera.scale(1.0 / STRIDES[level]).to(device, dtype).unsqueeze(0),
+        )
+    identity = Pose.identity(1, device=device, dtype=dtype)
+    results = coarse_to_fine(optimizers, inputs, identity, levels_to_run=tuple(levels))
+    for level, result in zip(levels, results):
+        if bool(result.failed[0]):
+            status = LMStatus(int(result.status[0])).name
+            return None, f"refinement failed at level {level} ({status}, {p3d.shape[1]} points)"
+    q_from_init = results[-1].pose[0].to(torch.float64)
+    return q_from_init @ init, ""

@@ -1,0 +1,131 @@
+import numpy as np
+import pytest
+import torch
+
+from dran_lightning.geometry import Camera, Pose
+from dran_lightning.io.images import read_image
+from dran_lightning.io.lists import QueryEntry
+from dran_lightning.localization import Localizer, LocalizerOptions, refine_pose
+from dran_lightning.localization.features import prepare_image
+
+
+def gt_pose(model, i):
+    return Pose(
+        torch.from_numpy(model.R_cam_from_world[i]), torch.from_numpy(model.t_cam_from_world[i])
+    )
+
+
+def camera(model, i):
+    return Camera(torch.from_numpy(model.cameras[i]), model.camera_models[i])
+
+
+def errors(pose, gt):
+    dR, dt = (pose.inv() @ gt).magnitude()
+    return float(dR), float(dt)
+
+
+@pytest.fixture
+def localizer(tmp_path, small_map, stub_model):
+    sfm, images, _ = small_map
+    loc = Localizer(stub_model, LocalizerOptions(num_candidates=3, lm_iters=20))
+    loc.load_map(sfm, images, tmp_path / "db.h5", progress=False)
+    return loc
+
+
+def test_keyframe_queries_all_modes(localizer, small_map):
+    _, images, model = small_map
+    for mode in ("full", "R+P", "R+A"):
+        loc = localizer.with_options(mode=mode)
+        for i in (0, 3):
+            name = model.image_names[i]
+            res = loc.localize(read_image(images / name), camera(model, i), name)
+            assert res.keyframe == name and res.retrieved[0] == name
+            dR, dt = errors(res.q_from_world, gt_pose(model, i))
+            if mode == "R+P":
+                assert res.status == "pnp_only" and res.num_inliers > 100
+                assert dR < 0.5 and dt < 0.05
+            elif mode == "R+A":  # starts at the exact keyframe pose; must stay there
+                assert res.status == "refined" and res.num_inliers == 0
+                assert dR < 0.2 and dt < 0.02
+            else:
+                assert res.status == "refined" and res.num_inliers > 100
+                assert dR < 0.3 and dt < 0.03
+            assert set(res.timings) == {
+                "image",
+                "network",
+                "retrieval",
+                "matching",
+                "pnp",
+                "refinement",
+                "total",
+            }
+
+
+def test_refinement_reduces_error_from_perturbed_pose(localizer, small_map):
+    _, images, model = small_map
+    db = localizer.database
+    i = 1
+    image, cam = prepare_image(read_image(images / model.image_names[i]), camera(model, i))
+    out = localizer.model.extractor(image[None])
+    gt = gt_pose(model, i)
+    g = torch.Generator().manual_seed(0)
+    before, after = [], []
+    for _ in range(5):
+        delta = torch.cat([0.15 * torch.randn(3, generator=g), 0.03 * torch.randn(3, generator=g)])
+        init = gt.retract(delta.double())
+        pose, message = refine_pose(
+            localizer.optimizers,
+            [db.keyframe(i)],
+            [f[0] for f in out.features],
+            [c[0] for c in out.confidences],
+            cam,
+            init,
+        )
+        assert pose is not None, message
+        before.append(errors(init, gt))
+        after.append(errors(pose, gt))
+    before, after = np.array(before), np.array(after)
+    assert np.all(after[:, 1] < 0.25 * before[:, 1])  # translation error cut by 4x at least
+    assert np.median(after[:, 0]) < 0.25 * np.median(before[:, 0])
+
+
+def test_fallback_without_pnp_and_bad_queries(tmp_path, localizer, small_map):
+    _, images, model = small_map
+    strict = localizer.with_options(pnp_min_inliers=10_000)
+    name = model.image_names[2]
+    res = strict.localize(read_image(images / name), camera(model, 2), name)
+    # no PnP success: refined from the top-1 keyframe's pose with all candidates' observations
+    assert res.status == "refined" and res.num_inliers == 0
+    assert res.message == "no candidate passed PnP"
+    assert errors(res.q_from_world, gt_pose(model, 2))[1] < 0.03
+    rp = strict.with_options(mode="R+P").localize(read_image(images / name), camera(model, 2))
+    assert rp.status == "retrieval_only" and "no candidate passed PnP" in rp.message
+    torch.testing.assert_close(rp.q_from_world.t, gt_pose(model, 2).t)  # the top-1 pose
+
+    (images / "query").mkdir()
+    (images / "query" / "corrupt.png").write_bytes(b"\x89PNG broken")
+    cam = list(model.cameras[0])
+    params = (cam[2], cam[3], cam[4] + 0.5, cam[5] + 0.5)
+    entries = [
+        QueryEntry("query/missing.png", "PINHOLE", 320, 240, params),
+        QueryEntry(name, "PINHOLE", 320, 240, params),
+        QueryEntry("query/corrupt.png", "PINHOLE", 320, 240, params),
+        QueryEntry(model.image_names[0], "PINHOLE", 640, 480, params),  # wrong size
+    ]
+    results = localizer.localize_list(entries, images, batch_size=2)
+    assert [r.name for r in results] == [e.name for e in entries]
+    assert [r.status for r in results] == ["failed", "refined", "failed", "failed"]
+    assert "not found" in results[0].message and results[0].q_from_world is None
+    assert "cannot decode" in results[2].message
+    assert "camera says 640x480" in results[3].message
+
+
+def test_options_validation(localizer, small_map):
+    with pytest.raises(ValueError, match="mode must be one of"):
+        LocalizerOptions(mode="R+X")
+    with pytest.raises(ValueError, match="needs another database"):
+        localizer.with_options(mode="light")
+    with pytest.raises(ValueError, match="num_candidates must be >= 1"):
+        LocalizerOptions(num_candidates=0)
+    with pytest.raises(FileNotFoundError, match="checkpoint not found"):
+        Localizer.from_checkpoint("/nonexistent.ckpt")
