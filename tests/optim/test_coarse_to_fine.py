@@ -2,18 +2,17 @@ import pytest
 import torch
 
 from dran_lightning.optim import FeatureMetricLM, LMStatus, coarse_to_fine
-from dran_lightning.optim.synthetic import make_problem, perturb, pyramid, reprojection_error
+from dran_lightning.optim.synthetic import make_levels, perturb, reprojection_error
 
 
-def make_levels(batch=16, seed=0):
-    problem = make_problem(
-        batch=batch, num_points=128, channels=8, height=96, width=128, min_wavelength=16, seed=seed
+def three_levels(batch=16, seed=0):
+    return make_levels(
+        batch, 128, (8, 8, 8), (1, 2, 4), height=96, width=128, min_wavelength=16, seed=seed
     )
-    return problem, pyramid(problem, strides=(1, 2, 4))
 
 
 def test_coarse_to_fine_widens_the_basin():
-    problem, levels = make_levels(seed=1)
+    problem, levels = three_levels(seed=1)
     T_init = perturb(problem.q_from_world, 6, 0.4, seed=2)
     optimizers = torch.nn.ModuleList(FeatureMetricLM(num_iters=20, pad=1) for _ in range(3)).eval()
     with torch.no_grad():
@@ -35,7 +34,7 @@ def _args(level):
 
 
 def test_detached_between_levels_in_training():
-    problem, levels = make_levels(batch=2, seed=3)
+    problem, levels = three_levels(batch=2, seed=3)
     F_q_coarse = levels[2].F_q.clone().requires_grad_()
     levels[2] = type(levels[2])(*_args(levels[2])[:3], F_q_coarse, *_args(levels[2])[4:])
     T_init = perturb(problem.q_from_world, 3, 0.2, seed=4)
@@ -49,7 +48,7 @@ def test_detached_between_levels_in_training():
 
 
 def test_levels_to_run_and_bad_levels():
-    problem, levels = make_levels(batch=2, seed=5)
+    problem, levels = three_levels(batch=2, seed=5)
     optimizers = torch.nn.ModuleList(FeatureMetricLM(num_iters=2, pad=1) for _ in range(3))
     results = coarse_to_fine(optimizers, [levels[0], levels[1], None], problem.q_from_world, (1, 0))
     assert len(results) == 2
