@@ -74,7 +74,9 @@ def child(width: int, height: int, mode: str, dtype: str, repeats: int, threads:
                 (a - b).abs().max().item() for a, b in zip(outputs, reference)
             )
             result["min_cosine"] = min(
-                torch.nn.functional.cosine_similarity(a.flatten(), b.flatten(), dim=0).item()
+                torch.nn.functional.cosine_similarity(
+                    a.double().flatten(), b.double().flatten(), 0
+                ).item()
                 for a, b in zip(outputs, reference)
             )
     return result

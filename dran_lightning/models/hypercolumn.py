@@ -36,13 +36,25 @@ def hypercolumn_channels(kind: HypercolumnKind, width: float = 1.0) -> int:
 
 
 def build_hypercolumn(taps: list[torch.Tensor]) -> torch.Tensor:
-    """taps: maps (B, C_i, H_i, W_i), the first at stride 4 -> (B, sum C_i, H_0, W_0) float32."""
-    size = taps[0].shape[-2:]
-    maps = [
-        t.float()
-        if t.shape[-2:] == size
-        else F.interpolate(t.float(), size=size, mode="bilinear", align_corners=True)
-        for t in taps
-    ]
-    hypercolumn = torch.cat(maps, dim=1)
-    return hypercolumn / hypercolumn.norm(dim=1, keepdim=True).clamp_min(HYPERCOLUMN_EPS)
+    """taps: maps (B, C_i, H_i, W_i), the first at stride 4 -> (B, sum C_i, H_0, W_0) float32.
+
+    Each tap is resized straight into its slice of one preallocated tensor, which is then
+    normalised in place when no gradient is needed (about a third of the naive peak memory).
+    """
+    batch, _, height, width = taps[0].shape
+    channels = sum(t.shape[1] for t in taps)
+    hypercolumn = taps[0].new_empty((batch, channels, height, width), dtype=torch.float32)
+    start = 0
+    for tap in taps:
+        end = start + tap.shape[1]
+        if tap.shape[-2:] == (height, width):
+            hypercolumn[:, start:end] = tap
+        else:
+            hypercolumn[:, start:end] = F.interpolate(
+                tap.float(), size=(height, width), mode="bilinear", align_corners=True
+            )
+        start = end
+    norm = hypercolumn.norm(dim=1, keepdim=True).clamp_min(HYPERCOLUMN_EPS)
+    if torch.is_grad_enabled() and hypercolumn.requires_grad:
+        return hypercolumn / norm
+    return hypercolumn.div_(norm)

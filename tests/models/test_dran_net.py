@@ -269,3 +269,20 @@ def test_all_zero_pixels_give_zero_hypercolumn_not_nan():
     assert torch.isfinite(hc).all()
     assert hc[..., 0, 0].abs().max() == 0
     torch.testing.assert_close(hc[..., 5, 5].norm(), torch.tensor(1.0))
+
+
+def test_hypercolumn_gradient_path_matches_inference_path():
+    from dran_lightning.models import build_hypercolumn
+
+    generator = torch.Generator().manual_seed(8)
+    taps = [
+        torch.rand(2, 3, 8, 6, generator=generator),
+        torch.rand(2, 5, 4, 3, generator=generator),
+    ]
+    with torch.no_grad():
+        expected = build_hypercolumn(taps)
+    leaves = [t.clone().requires_grad_(True) for t in taps]
+    got = build_hypercolumn(leaves)
+    torch.testing.assert_close(got, expected)
+    (got[:, 0] * torch.arange(48.0).view(1, 8, 6)).sum().backward()
+    assert all(leaf.grad is not None and leaf.grad.abs().sum() > 0 for leaf in leaves)
