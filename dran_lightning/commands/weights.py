@@ -81,6 +81,8 @@ def run_import(args: argparse.Namespace) -> int:
 
     if not (args.dran or args.retrieval or args.vgg):
         raise ValueError("import-weights needs at least one of --dran, --retrieval, --vgg")
+    given = (("--dran", args.dran), ("--retrieval", args.retrieval), ("--vgg", args.vgg))
+    source = ", ".join(f"{flag} {path}" for flag, path in given if path)
     state, sources, report = {}, {}, []
     whitening, pad, num_iters = None, 2, 15
     for name, path, convert in (
@@ -101,15 +103,12 @@ def run_import(args: argparse.Namespace) -> int:
     allowed = [k for k in model.state_dict() if args.dran is None and k.startswith(TRAINED_BY_DRAN)]
     if args.dran is None and args.retrieval is None:
         allowed.append("extractor.embedding.pool.p")
-    missing = check_state_dict(model, state, " + ".join(sorted(set(sources.values()))), allowed)
+    missing = check_state_dict(model, state, source, allowed)
     model.load_state_dict(state, strict=False)
     if args.head_init == "conv5" and any(k.startswith("extractor.head.") for k in missing):
         model.extractor.init_head_from_conv5()
         report.append("extractor.head.*: copied from extractor.encoder.4 (--head-init conv5)")
         missing = [k for k in missing if not k.startswith("extractor.head.")]
-    source = ", ".join(f"{flag} {path}" for flag, path in
-                       (("--dran", args.dran), ("--retrieval", args.retrieval), ("--vgg", args.vgg))
-                       if path)  # fmt: skip
     save_dran(model, args.output, source=source)
     print(f"wrote {args.output}: {len(state)} tensors imported ({source})")
     for line in report:

@@ -216,3 +216,20 @@ def test_extract_without_default_checkpoint(tmp_path, monkeypatch):
     monkeypatch.setattr(weights, "DEFAULT_CHECKPOINT", tmp_path / "absent.ckpt")
     with pytest.raises(FileNotFoundError, match=r"absent\.ckpt"):
         run("extract", "--image", tmp_path / "img.png", "--output", tmp_path / "o.npz")
+
+
+def test_dran_overrides_retrieval_and_keeps_its_whitening(tmp_path, capsys):
+    dran, retrieval = official_checkpoint(seed=6), cirtorch_checkpoint("learned")
+    torch.save(dran, tmp_path / "d.tar")
+    torch.save(retrieval, tmp_path / "r.pth")
+    run("import-weights", "--dran", tmp_path / "d.tar", "--retrieval", tmp_path / "r.pth",
+        "--output", tmp_path / "m.ckpt")  # fmt: skip
+    out = capsys.readouterr().out
+    assert "extractor.encoder.4.5.weight: --dran overrides --retrieval" in out
+    state = load_dran(tmp_path / "m.ckpt").state_dict()
+    assert torch.equal(
+        state["extractor.encoder.4.5.weight"], dran["model"]["extractor.encoder.4.5.weight"]
+    )
+    assert torch.equal(
+        state["extractor.embedding.whiten.bias"], retrieval["state_dict"]["whiten.bias"]
+    )
