@@ -20,6 +20,7 @@ import numpy as np
 import pycolmap
 
 from dran_lightning.io.images import write_image
+from dran_lightning.io.lists import QueryEntry, write_poses, write_query_list
 
 from .appearance import appearance
 from .render import pinhole_K, render
@@ -111,28 +112,22 @@ def export_benchmark(
     rec.write(str(sfm_dir))
     logger.info("exported %d db views and %d points to %s", num_db, rec.num_points3D(), sfm_dir)
 
-    query_names, lines_k, lines_pose = [], [], []
+    query_names, entries, poses = [], [], {}
     span = min(arc[-1], path_length(world))
+    params = (K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5)  # COLMAP pixel convention
     for condition in conditions:
         for k in range(queries_per_condition):
             name = f"query/{condition}/{k:04d}.png"
             T = query_pose(world, rng.uniform(0.0, span), rng, perturbation)
-            view = render(
-                world, T, K, image_size, appearance(condition, rng), int(rng.integers(2**31))
-            )
+            look = appearance(condition, rng)
+            view = render(world, T, K, image_size, look, int(rng.integers(2**31)))
             write_image(images / name, view.image)
             query_names.append(name)
-            params = (K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5)  # COLMAP convention
-            lines_k.append(
-                " ".join(
-                    [name, "PINHOLE", str(width), str(height), *(repr(float(x)) for x in params)]
-                )
-            )
-            q = rotation_to_quaternion(T[:3, :3])
-            lines_pose.append(" ".join([name, *(repr(float(x)) for x in (*q, *T[:3, 3]))]))
+            entries.append(QueryEntry(name, "PINHOLE", width, height, tuple(map(float, params))))
+            poses[name] = (rotation_to_quaternion(T[:3, :3]), T[:3, 3])
     queries, gt_poses = root / "queries_with_intrinsics.txt", root / "gt_poses.txt"
-    queries.write_text("".join(line + "\n" for line in lines_k))
-    gt_poses.write_text("".join(line + "\n" for line in lines_pose))
+    write_query_list(queries, entries)
+    write_poses(gt_poses, poses)
     return BenchmarkPaths(
         root, images, sfm_dir, queries, gt_poses, tuple(db_names), tuple(query_names)
     )

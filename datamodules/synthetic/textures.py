@@ -46,11 +46,13 @@ def hash2(ix: np.ndarray, iy: np.ndarray, seed: np.ndarray) -> np.ndarray:
     h ^= h >> _U(12)
     h *= _U(0x297A2D39)
     h ^= h >> _U(15)
-    return (h >> _U(8)).astype(np.float32) * np.float32(1.0 / (1 << 24))
+    h >>= _U(8)
+    return h.astype(np.float32) * np.float32(1.0 / (1 << 24))
 
 
 def value_noise(x: np.ndarray, y: np.ndarray, seed: np.ndarray) -> np.ndarray:
-    """Smooth value noise in [0, 1] on the unit lattice, (N,) -> (N,)."""
+    """Smooth value noise in [0, 1] on the unit lattice (equal to `hash2` at lattice points),
+    (N,) -> (N,)."""
     x0, y0 = np.floor(x), np.floor(y)
     fx, fy = x - x0, y - y0
     fx = fx * fx * (3.0 - 2.0 * fx)
@@ -60,7 +62,7 @@ def value_noise(x: np.ndarray, y: np.ndarray, seed: np.ndarray) -> np.ndarray:
     v01, v11 = hash2(ix, iy + 1, seed), hash2(ix + 1, iy + 1, seed)
     top = v00 + (v10 - v00) * fx
     bottom = v01 + (v11 - v01) * fx
-    return (top + (bottom - top) * fy).astype(np.float32)
+    return top + (bottom - top) * fy
 
 
 def band_limit(frequency: float | np.ndarray, footprint: np.ndarray) -> np.ndarray:

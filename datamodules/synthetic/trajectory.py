@@ -64,16 +64,18 @@ def query_pose(
     s: float,
     rng: np.random.Generator,
     perturbation: QueryPerturbation = QueryPerturbation(),
+    yaw_offset: float | None = None,
 ) -> np.ndarray:
     """World-to-camera (4, 4) of a query near arc length ``s``, off the path by ``perturbation``;
-    its base heading is one of the db yaw offsets, drawn at random."""
+    its base heading is the tangent plus ``yaw_offset`` (default: one of the db yaw offsets, drawn
+    at random)."""
     point, heading = path_frame(scene, s)
     p = perturbation
+    if yaw_offset is None:
+        yaw_offset = float(rng.choice(scene.yaw_offsets_deg))
     side = np.radians(heading + 90.0)
     lateral = rng.choice([-1.0, 1.0]) * rng.uniform(*p.lateral)
     point = point + lateral * np.array([np.cos(side), np.sin(side), 0.0])
     point[2] += rng.uniform(-p.height, p.height)
-    yaw = (
-        heading + rng.choice(scene.yaw_offsets_deg) + rng.choice([-1.0, 1.0]) * rng.uniform(*p.yaw)
-    )
+    yaw = heading + yaw_offset + rng.choice([-1.0, 1.0]) * rng.uniform(*p.yaw)
     return camera_pose(point, yaw, rng.uniform(-p.pitch, p.pitch), rng.uniform(-p.roll, p.roll))

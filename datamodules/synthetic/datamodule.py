@@ -1,0 +1,151 @@
+"""LightningDataModules of the procedural world: two-view pairs and retrieval tuples."""
+
+from __future__ import annotations
+
+from ..base import EpochDataModule
+from .datasets import SyntheticPairs, SyntheticTuples, WorldConfig
+from .trajectory import QueryPerturbation
+
+
+def _world(
+    scene_kinds,
+    num_scenes,
+    image_size,
+    fov_deg,
+    conditions,
+    max_lateral,
+    reference_conditions=("day",),
+    jitter=True,
+) -> WorldConfig:
+    return WorldConfig(
+        reference_conditions=tuple(reference_conditions),
+        jitter=jitter,
+        scene_kinds=tuple(scene_kinds),
+        num_scenes=num_scenes,
+        image_size=(int(image_size[0]), int(image_size[1])),
+        fov_deg=fov_deg,
+        conditions=tuple(conditions),
+        perturbation=QueryPerturbation(lateral=(0.0, max_lateral)),
+    )
+
+
+class SyntheticPairsDataModule(EpochDataModule):
+    """Two-view pairs rendered on the fly from the procedural world (batch keys: see
+    `datamodules.sampling`). Training and validation scenes are disjoint.
+
+    Args:
+        batch_size, num_workers, augment, augment_strength, seed: see `EpochDataModule`.
+        image_size: (width, height) of the renders (small for CPU training).
+        scene_kinds: scene types ("street", "courtyard", "room") cycled over the items.
+        num_scenes: scene seeds per split and type.
+        conditions: appearance conditions drawn for the queries.
+        reference_conditions: appearance conditions drawn for the references.
+        jitter: random per-view variation of the conditions (sun, exposure, tint).
+        fov_deg: horizontal field of view.
+        max_lateral: largest sideways offset of a query from its reference's path (m).
+        train_pairs, val_pairs: items per epoch.
+        max_num_points3D: reference points per pair.
+        min_overlap, max_overlap: accepted overlap range (fraction of reference pixels seen).
+        init_pose: initial-pose interval of spec 6.6, or None for the identity.
+    """
+
+    def __init__(
+        self,
+        batch_size: int = 4,
+        num_workers: int = 0,
+        image_size: tuple[int, int] = (192, 192),
+        scene_kinds: tuple[str, ...] = ("street", "courtyard", "room"),
+        num_scenes: int = 16,
+        conditions: tuple[str, ...] = ("day", "overcast", "dusk", "night", "winter", "autumn"),
+        reference_conditions: tuple[str, ...] = ("day",),
+        jitter: bool = True,
+        fov_deg: float = 70.0,
+        max_lateral: float = 1.5,
+        train_pairs: int = 512,
+        val_pairs: int = 64,
+        max_num_points3D: int = 256,
+        min_overlap: float = 0.3,
+        max_overlap: float = 1.0,
+        init_pose: tuple[float, float] | None = (0.75, 1.0),
+        augment: bool = False,
+        augment_strength: float = 1.0,
+        seed: int = 0,
+    ):
+        super().__init__(batch_size, num_workers, augment, augment_strength, seed)
+        self.save_hyperparameters()
+
+    def setup(self, stage: str | None = None) -> None:
+        h = self.hparams
+        world = _world(
+            h.scene_kinds,
+            h.num_scenes,
+            h.image_size,
+            h.fov_deg,
+            h.conditions,
+            h.max_lateral,
+            h.reference_conditions,
+            h.jitter,
+        )
+        common = dict(
+            seed=h.seed,
+            max_num_points3D=h.max_num_points3D,
+            min_overlap=h.min_overlap,
+            max_overlap=h.max_overlap,
+            init_pose=h.init_pose,
+        )
+        self.datasets = {
+            "train": SyntheticPairs(world, h.train_pairs, "train", **common),
+            "val": SyntheticPairs(world, h.val_pairs, "val", **common),
+        }
+
+
+class SyntheticRetrievalDataModule(EpochDataModule):
+    """Retrieval tuples ``{"images": (B, 2 + num_negatives, 3, H, W), "place": (B, 2 +
+    num_negatives)}`` (index 0 the query, 1 the positive, the rest negatives) from the procedural
+    world. Arguments as `SyntheticPairsDataModule`, plus ``num_negatives`` and
+    ``min_negative_distance`` (m along the path for negatives from the query's own scene)."""
+
+    augment_key = ("images",)
+
+    def __init__(
+        self,
+        batch_size: int = 4,
+        num_workers: int = 0,
+        image_size: tuple[int, int] = (160, 160),
+        scene_kinds: tuple[str, ...] = ("street", "courtyard", "room"),
+        num_scenes: int = 16,
+        conditions: tuple[str, ...] = ("day", "overcast", "dusk", "night", "winter", "autumn"),
+        jitter: bool = True,
+        fov_deg: float = 70.0,
+        max_lateral: float = 1.5,
+        train_tuples: int = 512,
+        val_tuples: int = 64,
+        num_negatives: int = 3,
+        min_negative_distance: float = 12.0,
+        augment: bool = False,
+        augment_strength: float = 1.0,
+        seed: int = 0,
+    ):
+        super().__init__(batch_size, num_workers, augment, augment_strength, seed)
+        self.save_hyperparameters()
+
+    def setup(self, stage: str | None = None) -> None:
+        h = self.hparams
+        world = _world(
+            h.scene_kinds,
+            h.num_scenes,
+            h.image_size,
+            h.fov_deg,
+            h.conditions,
+            h.max_lateral,
+            jitter=h.jitter,
+        )
+        common = dict(
+            seed=h.seed,
+            num_negatives=h.num_negatives,
+            min_negative_distance=h.min_negative_distance,
+        )
+        self.datasets = {
+            "train": SyntheticTuples(world, h.train_tuples, "train", **common),
+            "val": SyntheticTuples(world, h.val_tuples, "val", **common),
+        }
