@@ -6,10 +6,12 @@ then ``load_map(sfm, images)`` and ``localize`` / ``localize_list``).
 
 from .database import DatabaseOptions, MapDatabase
 from .evaluation import DEFAULT_THRESHOLDS, Evaluation, evaluate_poses, pose_errors
-from .localizer import MODES, STATUSES, Localizer, LocalizerOptions, QueryDetails, QueryResult
+from .localizer import Localizer
 from .matching import SparseToDenseMatches, match_sparse_to_dense
+from .options import MODES, LocalizerOptions
 from .pnp import PnPResult, estimate_pose_pnp
 from .refine import refine_pose
+from .results import STATUSES, QueryDetails, QueryResult
 
 __all__ = [
     "DEFAULT_THRESHOLDS",

@@ -24,139 +24,29 @@ from __future__ import annotations
 import copy
 import logging
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dran_lightning.geometry import Camera, Pose
+from dran_lightning.geometry import Camera
 from dran_lightning.io.images import read_image
 from dran_lightning.io.lists import QueryEntry
 
 from .database import DatabaseOptions, MapDatabase
 from .features import prepare_image
 from .matching import match_sparse_to_dense
+from .options import LocalizerOptions
 from .pnp import PnPResult, estimate_pose_pnp
 from .refine import refine_pose
+from .results import QueryDetails, QueryResult
 
 logger = logging.getLogger(__name__)
 
-Mode = Literal["full", "R+A", "R+P", "light"]
-MODES = ("full", "R+A", "R+P", "light")
-STATUSES = ("refined", "pnp_only", "retrieval_only", "failed")
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "weights" / "dran_synthetic.ckpt"
 PNP_REFERENCE_SIZE = 1024
-
-
-@dataclass(frozen=True)
-class LocalizerOptions:
-    """Knobs of the pipeline (defaults: the reference's Aachen/CMU settings).
-
-    Attributes:
-        mode: "full" (R+P+A), "R+A", "R+P" or "light".
-        retrieval_top_k: keyframes retrieved (reported); the first ``num_candidates`` are matched.
-        num_candidates: keyframes re-ranked by matching + PnP (the reference's ``num_dbs`` = 5).
-        ratio_factor, ratio: the ratio test (``k = int(factor * h * w)``, accept ``ratio**2 *
-            best >= k-th best``).
-        pnp_max_error: RANSAC threshold in pixels at a longer image side of 1024 (scaled).
-        pnp_min_matches, pnp_min_inliers: PnP gates (see ``pnp``).
-        refine_candidates: candidates (best inlier counts first) whose features the LM uses.
-        lm_iters: LM iterations per level (reference: 100 CMU, 150 Aachen).
-        light_points: points per candidate in light mode (sampled with a fixed seed).
-        whitening: PCA-whiten descriptors, fitted on the database.
-        compute_dtype: "float32" or "bfloat16" (network under autocast + channels-last and the
-            correlation; LM and PnP stay float32/float64).
-        match_chunk_bytes: bound on the similarity block held at once.
-    """
-
-    mode: Mode = "full"
-    retrieval_top_k: int = 5
-    num_candidates: int = 5
-    ratio_factor: float = 0.12
-    ratio: float = 0.9
-    pnp_max_error: float = 12.0
-    pnp_min_matches: int = 12
-    pnp_min_inliers: int = 12
-    refine_candidates: int = 1
-    lm_iters: int = 100
-    light_points: int = 512
-    whitening: bool = False
-    compute_dtype: Literal["float32", "bfloat16"] = "float32"
-    match_chunk_bytes: int = 256 * 2**20
-
-    def __post_init__(self):
-        if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.compute_dtype not in ("float32", "bfloat16"):
-            raise ValueError(f"compute_dtype must be float32 or bfloat16, got {self.compute_dtype}")
-        for name in ("retrieval_top_k", "num_candidates", "refine_candidates", "lm_iters"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-
-    @property
-    def hypercolumn(self) -> str:
-        return "light" if self.mode == "light" else "full"
-
-    @property
-    def levels(self) -> tuple[int, ...]:
-        return (1, 0) if self.mode == "light" else (2, 1, 0)
-
-    @property
-    def torch_dtype(self) -> torch.dtype | None:
-        return torch.bfloat16 if self.compute_dtype == "bfloat16" else None
-
-
-@dataclass(frozen=True)
-class QueryDetails:
-    """Intermediate data of one query, for pictures and debugging (``return_details=True``).
-
-    Attributes:
-        image: ``(3, H, W)`` the network input; camera: its :class:`Camera`.
-        features, confidences: the query maps per level (fine to coarse), batch dim dropped.
-        keyframe: index of the winning (or top-1) keyframe; p2d ``(M, 2)`` its matches in the
-            query, p3d ``(M, 3)`` their world points, inliers ``(M,)`` the PnP inlier mask.
-    """
-
-    image: torch.Tensor
-    camera: Camera
-    features: list[torch.Tensor]
-    confidences: list[torch.Tensor]
-    keyframe: int
-    p2d: np.ndarray
-    p3d: np.ndarray
-    inliers: np.ndarray
-
-
-@dataclass(frozen=True)
-class QueryResult:
-    """The outcome of one query.
-
-    Attributes:
-        name: the query name.
-        status: "refined", "pnp_only", "retrieval_only" or "failed" (no pose at all).
-        q_from_world: the world-to-camera pose (float64, CPU), None iff failed.
-        num_inliers: PnP inliers of the winning candidate (0 without a PnP success).
-        num_matches: ratio-test matches of the winning candidate.
-        keyframe: the winning keyframe's name (the top-1 retrieval without PnP).
-        retrieved: the top-K keyframe names.
-        timings: seconds per stage (image, network, retrieval, matching, pnp, refinement, total).
-        message: why a stage failed or fell back ("" when all went well).
-        details: :class:`QueryDetails` when asked for.
-    """
-
-    name: str
-    status: str
-    q_from_world: Pose | None
-    num_inliers: int = 0
-    num_matches: int = 0
-    keyframe: str | None = None
-    retrieved: tuple[str, ...] = ()
-    timings: dict[str, float] = field(default_factory=dict)
-    message: str = ""
-    details: QueryDetails | None = None
 
 
 class Localizer:
@@ -184,6 +74,7 @@ class Localizer:
         for optimizer in self.optimizers:
             optimizer.num_iters = self.options.lm_iters
         self.database: MapDatabase | None = None
+        self.images_root: Path | None = None
         self._whitening: tuple[torch.Tensor, torch.Tensor] | None = None
         self._db_descriptors: torch.Tensor | None = None
 
@@ -247,6 +138,7 @@ class Localizer:
                 f"mode {self.options.mode!r} needs a {self.options.hypercolumn} hypercolumn "
                 f"database, {path} has {self.database.options.hypercolumn}"
             )
+        self.images_root = Path(images)
         descriptors = self.database.global_descriptors
         self._whitening = None
         if self.options.whitening and len(descriptors) > 2:
@@ -462,9 +354,6 @@ class Localizer:
                 "hypercolumns): build a new Localizer and call load_map"
             )
         other = Localizer(self.model, options, self.device)
-        other.database, other._whitening, other._db_descriptors = (
-            self.database,
-            self._whitening,
-            self._db_descriptors,
-        )
+        other.database, other.images_root = self.database, self.images_root
+        other._whitening, other._db_descriptors = self._whitening, self._db_descriptors
         return other

@@ -1,0 +1,69 @@
+"""Options of the localization pipeline (the signature is the config)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+
+Mode = Literal["full", "R+A", "R+P", "light"]
+MODES = ("full", "R+A", "R+P", "light")
+
+
+@dataclass(frozen=True)
+class LocalizerOptions:
+    """Knobs of the pipeline (defaults: the reference's Aachen/CMU settings).
+
+    Attributes:
+        mode: "full" (R+P+A), "R+A", "R+P" or "light".
+        retrieval_top_k: keyframes retrieved (reported); the first ``num_candidates`` are matched.
+        num_candidates: keyframes re-ranked by matching + PnP (the reference's ``num_dbs`` = 5).
+        ratio_factor, ratio: the ratio test (``k = int(factor * h * w)``, accept ``ratio**2 *
+            best >= k-th best``).
+        pnp_max_error: RANSAC threshold in pixels at a longer image side of 1024 (scaled).
+        pnp_min_matches, pnp_min_inliers: PnP gates (see ``pnp``).
+        refine_candidates: candidates (best inlier counts first) whose features the LM uses.
+        lm_iters: LM iterations per level (reference: 100 CMU, 150 Aachen).
+        light_points: points per candidate in light mode (sampled with a fixed seed).
+        whitening: PCA-whiten descriptors, fitted on the database.
+        compute_dtype: "float32" or "bfloat16" (network under autocast + channels-last and the
+            correlation; LM and PnP stay float32/float64).
+        match_chunk_bytes: bound on the similarity block held at once.
+    """
+
+    mode: Mode = "full"
+    retrieval_top_k: int = 5
+    num_candidates: int = 5
+    ratio_factor: float = 0.12
+    ratio: float = 0.9
+    pnp_max_error: float = 12.0
+    pnp_min_matches: int = 12
+    pnp_min_inliers: int = 12
+    refine_candidates: int = 1
+    lm_iters: int = 100
+    light_points: int = 512
+    whitening: bool = False
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"
+    match_chunk_bytes: int = 256 * 2**20
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"compute_dtype must be float32 or bfloat16, got {self.compute_dtype}")
+        for name in ("retrieval_top_k", "num_candidates", "refine_candidates", "lm_iters"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def hypercolumn(self) -> str:
+        return "light" if self.mode == "light" else "full"
+
+    @property
+    def levels(self) -> tuple[int, ...]:
+        return (1, 0) if self.mode == "light" else (2, 1, 0)
+
+    @property
+    def torch_dtype(self) -> torch.dtype | None:
+        return torch.bfloat16 if self.compute_dtype == "bfloat16" else None

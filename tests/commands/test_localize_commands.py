@@ -1,0 +1,99 @@
+import re
+
+import pytest
+import torch
+
+from dran_lightning.cli import main
+from dran_lightning.io.checkpoint import save_dran
+from dran_lightning.io.lists import read_poses
+from dran_lightning.models import DRAN
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    from datamodules.synthetic import export_benchmark
+
+    root = tmp_path_factory.mktemp("bench")
+    paths = export_benchmark(root / "b", seed=1, num_db=4, queries_per_condition=1,
+                             image_size=(160, 120))  # fmt: skip
+    torch.manual_seed(0)
+    save_dran(DRAN(width=0.125), root / "tiny.ckpt")
+    return paths, root / "tiny.ckpt"
+
+
+def localize_args(paths, ckpt, out, *extra):
+    return ["localize", "--sfm", str(paths.sfm), "--images", str(paths.images),
+            "--queries", str(paths.queries), "--output", str(out), "--checkpoint", str(ckpt),
+            "--database", str(out.parent / "db.h5"), "--lm-iters", "2", *extra]  # fmt: skip
+
+
+def test_localize_then_evaluate(bench, tmp_path, capsys):
+    paths, ckpt = bench
+    out = tmp_path / "poses.txt"
+    queries = paths.queries.read_text().splitlines()
+    # one query image is missing: it is reported failed and the run goes on
+    missing = queries[0].split()[0]
+    (paths.images / missing).rename(tmp_path / "moved.png")
+    try:
+        assert main(localize_args(paths, ckpt, out, "--batch-size", "2")) == 0
+    finally:
+        (tmp_path / "moved.png").rename(paths.images / missing)
+    text = capsys.readouterr().out
+    assert re.search(r"localized 1 / 2 queries \(refined \d, pnp_only \d, retrieval_only \d, "
+                     r"failed 1\)", text)  # fmt: skip
+    assert f"failed {missing}: image file not found" in text
+    poses = read_poses(out)
+    assert list(poses) == [q.split()[0] for q in queries[1:]]
+    assert all(q[0] >= 0 for q, _ in poses.values())
+
+    assert main(["evaluate", "--gt", str(paths.gt_poses), "--poses", str(out)]) == 0
+    table = capsys.readouterr().out
+    rows = {line.split()[0]: line.split() for line in table.splitlines()[2:]}
+    assert set(rows) == {"all", "query/day", "query/night"}
+    assert rows["all"][1] == "2"  # the missing query counts as a failure
+    assert rows[missing.rsplit("/", 1)[0]][2] == "0.0%"
+
+
+def test_bad_inputs_give_clear_errors(bench, tmp_path, capsys):
+    paths, ckpt = bench
+    out = tmp_path / "poses.txt"
+    bad_list = tmp_path / "q.txt"
+    bad_list.write_text(paths.queries.read_text().splitlines()[0] + "\nquery/x.png PINHOLE 160\n")
+    args = localize_args(paths, ckpt, out)
+    args[args.index("--queries") + 1] = str(bad_list)
+    assert main(args) == 2
+    assert f"{bad_list}:2: expected 'name MODEL W H params" in capsys.readouterr().err
+
+    wrong = tmp_path / "wrong.ckpt"
+    torch.save({"epoch": 3, "weights": torch.zeros(2)}, wrong)
+    assert main(localize_args(paths, wrong, out)) == 2
+    assert "is not a dran_lightning checkpoint" in capsys.readouterr().err
+
+    assert main(localize_args(paths, ckpt, out)) == 0  # builds tmp_path/db.h5
+    capsys.readouterr()
+    torch.manual_seed(1)
+    other = tmp_path / "other.ckpt"
+    save_dran(DRAN(width=0.125), other)
+    assert main(localize_args(paths, other, out)) == 2
+    assert "built with other network weights" in capsys.readouterr().err
+    assert main(localize_args(paths, other, out, "--rebuild-database")) == 0
+
+    assert main(["evaluate", "--gt", str(tmp_path / "none.txt"), "--poses", str(out)]) == 2
+    assert "list file not found" in capsys.readouterr().err
+
+
+def test_demo_runs_end_to_end(tmp_path, capsys):
+    torch.manual_seed(0)
+    save_dran(DRAN(width=0.125), tmp_path / "tiny.ckpt")
+    args = ["demo", "--output", str(tmp_path / "demo"), "--checkpoint", str(tmp_path / "tiny.ckpt"),
+            "--num-db", "4", "--queries-per-condition", "1", "--image-size", "160", "120",
+            "--lm-iters", "2", "--num-candidates", "2"]  # fmt: skip
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    for title in ("R+P+A", "R+A", "R+P"):
+        assert f"== {title}: localized 2 / 2" in text
+        assert (tmp_path / "demo" / f"poses_{title}.txt").is_file()
+    pictures = sorted(p.name for p in (tmp_path / "demo" / "pictures").iterdir())
+    assert any(p.endswith("_matches.png") for p in pictures)
+    assert any(p.endswith("_features_l0.png") for p in pictures)
+    assert any(p.endswith("_confidence.png") for p in pictures)
