@@ -110,6 +110,8 @@ def fit_pca_whitening(
     ``eig`` (complex output possible) and keeps all dimensions, which is singular when there are
     fewer images than dimensions (spec 10.5): here ``dim`` defaults to ``min(D, N - 1)`` (the rank
     of the centred data) and ``shrinkage`` adds ``shrinkage * mean(lambda)`` to every eigenvalue.
+    Fit on unwhitened descriptors (remove an installed whitening first), then install the result
+    with ``net.embedding.set_whitening(weight, bias)``.
 
     Args:
         descriptors: (N, D) database descriptors, N >= 2.
