@@ -29,6 +29,13 @@ class LMLevel:
     camera: Camera
     mask: torch.Tensor | None = None
 
+    def to(self, *args, **kwargs) -> LMLevel:
+        """All tensors and the camera moved/cast like ``Tensor.to`` (the mask only moved)."""
+        tensors = (self.p3d, self.F_ref, self.W_ref, self.F_q, self.C_q)
+        p3d, F_ref, W_ref, F_q, C_q = (x.to(*args, **kwargs) for x in tensors)
+        mask = None if self.mask is None else self.mask.to(p3d.device)
+        return LMLevel(p3d, F_ref, W_ref, F_q, C_q, self.camera.to(*args, **kwargs), mask)
+
 
 def coarse_to_fine(
     optimizers: nn.ModuleList | Sequence[nn.Module],

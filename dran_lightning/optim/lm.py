@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 
 import torch
+from kornia.geometry.conversions import vector_to_skew_symmetric_matrix
 from torch import nn
 
 from ..geometry import Camera, J_p2d_pose, Pose, interpolate, sample_map
@@ -89,18 +90,20 @@ def analytic_jacobian(
 def autograd_jacobian(
     camera: Camera, pose: Pose, p3d: torch.Tensor, p3d_cam: torch.Tensor
 ) -> torch.Tensor:
-    """``J_p2d_pose`` by forward-mode autograd of the retraction (a slow reference), (B, N, 2, 6).
+    """``J_p2d_pose`` by forward-mode autograd (a slow reference), (B, N, 2, 6).
 
-    ``vmap`` over the batch of ``jacfwd`` over the 6 DoF of ``camera.project(pose.retract(d) p)``.
+    ``vmap`` over the batch of ``jacfwd`` over ``delta = (dt, dw)`` of
+    ``camera.project(exp(dw) p3d_cam + dt)``, the retraction of :meth:`Pose.retract` applied to the
+    camera-frame points, with ``exp`` as ``matrix_exp`` of the skew matrix (torch 2.13's forward
+    mode turns float32 tangents of Kornia's Rodrigues formula into float64).
     """
 
-    def project(delta, R, t, camera_data, points):
-        moved = Pose(R, t).retract(delta).transform(points)
-        return Camera(camera_data, camera._model).project(moved)[0]
+    def project(delta, camera_data, points):
+        dR = torch.linalg.matrix_exp(vector_to_skew_symmetric_matrix(delta[3:]))
+        return Camera(camera_data, camera._model).project(points @ dR.T + delta[:3])[0]
 
     zero = torch.zeros(*pose.shape, 6, dtype=pose.dtype, device=pose.device)
-    jac = torch.func.vmap(torch.func.jacfwd(project))
-    return jac(zero, pose.R, pose.t, camera.data, p3d)
+    return torch.func.vmap(torch.func.jacfwd(project))(zero, camera.data, p3d_cam)
 
 
 def normal_equations(
