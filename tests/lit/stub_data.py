@@ -1,4 +1,6 @@
-"""Tiny stand-in datamodules for the Lightning tests: textured planes rendered in torch.
+"""Tiny stand-in datamodules and a quiet Trainer for the Lightning tests.
+
+The data are textured planes rendered in torch.
 
 Pairs follow the batch layout of docs/architecture.md; retrieval tuples are views of textured
 planes, one texture per place.
@@ -168,3 +170,17 @@ class StubRetrievalDataModule(pl.LightningDataModule):
     def val_dataloader(self) -> DataLoader:
         data = TuplesDataset(self.val_length, self.size, self.num_places, self.num_neg, seed=1)
         return DataLoader(data, batch_size=self.batch_size)
+
+
+def quiet_trainer(root, **kwargs) -> pl.Trainer:
+    """A CPU Trainer without logger, checkpoints, progress bar or sanity check (overridable)."""
+    defaults = {
+        "accelerator": "cpu",
+        "logger": False,
+        "enable_checkpointing": False,
+        "enable_progress_bar": False,
+        "enable_model_summary": False,
+        "num_sanity_val_steps": 0,
+        "default_root_dir": root,
+    }
+    return pl.Trainer(**{**defaults, **kwargs})

@@ -1,27 +1,13 @@
 import pytest
-import pytorch_lightning as pl
 import torch
 from pytorch_lightning.callbacks import Callback, ModelCheckpoint
 
 from dran_lightning.io.checkpoint import save_dran
 from dran_lightning.lit import DRANLocalizationModule
 
-from .stub_data import StubPairsDataModule
+from .stub_data import StubPairsDataModule, quiet_trainer
 
 SMALL = {"width": 0.125, "num_iters": 3, "lr": 1e-3}
-
-
-def _trainer(tmp_path, **kwargs) -> pl.Trainer:
-    defaults = {
-        "accelerator": "cpu",
-        "logger": False,
-        "enable_checkpointing": False,
-        "enable_progress_bar": False,
-        "enable_model_summary": False,
-        "num_sanity_val_steps": 0,
-        "default_root_dir": tmp_path,
-    }
-    return pl.Trainer(**{**defaults, **kwargs})
 
 
 def test_freezing_and_damping_learning_rate():
@@ -42,7 +28,7 @@ def test_fast_dev_run_trains_only_the_localization_branch(tmp_path):
     torch.manual_seed(0)
     module = DRANLocalizationModule(**SMALL)
     before = {k: v.clone() for k, v in module.model.state_dict().items()}
-    _trainer(tmp_path, fast_dev_run=True).fit(module, StubPairsDataModule())
+    quiet_trainer(tmp_path, fast_dev_run=True).fit(module, StubPairsDataModule())
     after = module.model.state_dict()
     changed = {k for k in before if not torch.equal(before[k], after[k])}
     assert not any(k.startswith("extractor.encoder.") for k in changed)
@@ -65,7 +51,7 @@ class _GradientRecorder(Callback):
 def test_gradient_clipping_happens_before_the_step(tmp_path, clip):
     torch.manual_seed(0)
     recorder = _GradientRecorder()
-    trainer = _trainer(
+    trainer = quiet_trainer(
         tmp_path,
         max_steps=1,
         gradient_clip_val=clip,
@@ -98,7 +84,7 @@ def test_training_lowers_the_loss_on_a_fixed_batch():
 def test_validation_logs_stable_names_medians_and_recall(tmp_path):
     torch.manual_seed(0)
     module = DRANLocalizationModule(**SMALL)
-    metrics = _trainer(tmp_path).validate(module, StubPairsDataModule(), verbose=False)[0]
+    metrics = quiet_trainer(tmp_path).validate(module, StubPairsDataModule(), verbose=False)[0]
     for key in (
         "val/loss",
         "val/reproj_px",
@@ -152,7 +138,7 @@ def test_interrupted_fit_resumes_where_it_stopped(tmp_path):
         torch.manual_seed(0)
         module = DRANLocalizationModule(**SMALL)
         checkpoint = ModelCheckpoint(dirpath=root, save_last=True, every_n_train_steps=1)
-        trainer = _trainer(
+        trainer = quiet_trainer(
             root,
             max_steps=max_steps,
             callbacks=[*callbacks, checkpoint],

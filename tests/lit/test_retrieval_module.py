@@ -1,24 +1,10 @@
 import pytest
-import pytorch_lightning as pl
 import torch
 
 from dran_lightning.io.checkpoint import load_dran, save_dran
 from dran_lightning.lit import DRANLocalizationModule, DRANRetrievalModule
 
-from .stub_data import StubRetrievalDataModule
-
-
-def _trainer(tmp_path, **kwargs) -> pl.Trainer:
-    return pl.Trainer(
-        accelerator="cpu",
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        num_sanity_val_steps=0,
-        default_root_dir=tmp_path,
-        **kwargs,
-    )
+from .stub_data import StubRetrievalDataModule, quiet_trainer
 
 
 def test_only_encoder_and_gem_train_and_pool_gets_its_own_lr():
@@ -36,7 +22,7 @@ def test_fast_dev_run_changes_the_encoder_not_the_decoder(tmp_path):
     torch.manual_seed(0)
     module = DRANRetrievalModule(width=0.125, lr=1e-3, head_init="conv5", num_negatives=2)
     before = {k: v.clone() for k, v in module.model.state_dict().items()}
-    _trainer(tmp_path, fast_dev_run=True).fit(module, StubRetrievalDataModule())
+    quiet_trainer(tmp_path, fast_dev_run=True).fit(module, StubRetrievalDataModule())
     after = module.model.state_dict()
     changed = {k for k in before if not torch.equal(before[k], after[k])}
     assert "extractor.encoder.0.0.weight" in changed
@@ -66,7 +52,7 @@ def test_contrastive_training_separates_places_on_a_fixed_batch():
 def test_validation_reports_recall_of_held_out_places(tmp_path):
     torch.manual_seed(0)
     module = DRANRetrievalModule(width=0.125)
-    metrics = _trainer(tmp_path).validate(module, StubRetrievalDataModule(), verbose=False)[0]
+    metrics = quiet_trainer(tmp_path).validate(module, StubRetrievalDataModule(), verbose=False)[0]
     assert set(metrics) == {"val/recall@1", "val/recall@5"}
     assert 0.0 <= metrics["val/recall@1"] <= metrics["val/recall@5"] <= 1.0
 
@@ -79,3 +65,23 @@ def test_retrieval_checkpoint_initialises_the_localization_stage(tmp_path):
     localization.setup("fit")
     for key, value in retrieval.model.state_dict().items():
         torch.testing.assert_close(localization.model.state_dict()[key], value)
+
+
+def test_export_half_precision_loads_back_as_float32(tmp_path):
+    from dran_lightning.lit.export import export_checkpoint
+
+    torch.manual_seed(0)
+    module = DRANRetrievalModule(width=0.125, head_init="conv5")
+    trainer = quiet_trainer(tmp_path, max_steps=1, enable_checkpointing=True, limit_val_batches=0)
+    trainer.fit(module, StubRetrievalDataModule())
+    lightning_ckpt = tmp_path / "stage1.ckpt"
+    trainer.save_checkpoint(lightning_ckpt)
+    full = export_checkpoint(lightning_ckpt, tmp_path / "full.ckpt")
+    half = export_checkpoint(lightning_ckpt, tmp_path / "half.ckpt", half=True)
+    assert half.stat().st_size < 0.6 * full.stat().st_size
+    loaded = DRANLocalizationModule.load_from_checkpoint(half, map_location="cpu")
+    weight = loaded.model.extractor.encoder[1][1].weight
+    assert weight.dtype == torch.float32
+    torch.testing.assert_close(
+        weight, module.model.extractor.encoder[1][1].weight, atol=1e-3, rtol=1e-3
+    )
