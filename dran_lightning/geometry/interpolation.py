@@ -50,7 +50,8 @@ def interpolate(
         return_gradients: also return the spatial gradients (see the module docstring).
 
     Returns:
-        values (B, N, C), valid (B, N), and gradients (B, N, C, 2) as (d/dx, d/dy) or None.
+        values (B, N, C), valid (B, N), and gradients (B, N, C, 2) as (d/dx, d/dy) or None
+        (a view of a (B, 2, N, C) tensor).
     """
     if fmap.ndim != 4 or p2d.ndim != 3 or p2d.shape[-1] != 2 or p2d.shape[0] != fmap.shape[0]:
         raise ValueError(
@@ -67,7 +68,10 @@ def interpolate(
     offsets = torch.tensor(
         [[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], dtype=p2d.dtype, device=p2d.device
     )
-    sampled = sample_map(fmap, (p2d.unsqueeze(-2) + offsets).flatten(-3, -2))
-    values, x_plus, x_minus, y_plus, y_minus = sampled.unflatten(1, (-1, 5)).unbind(2)
-    grads = torch.stack([x_plus - x_minus, y_plus - y_minus], -1) / 2
-    return values, valid, grads
+    N = p2d.shape[1]
+    # (B, 5, N, C): the point, then x+1, x-1, y+1, y-1; blocks contiguous for the differences
+    sampled = sample_map(fmap, (p2d.unsqueeze(1) + offsets[:, None]).flatten(1, 2)).unflatten(
+        1, (5, N)
+    )
+    grads = (sampled[:, 1::2] - sampled[:, 2::2]).mul_(0.5)  # (B, 2, N, C)
+    return sampled[:, 0], valid, grads.permute(0, 2, 3, 1)

@@ -121,11 +121,12 @@ def normal_equations(
         g (B, 6) and H (B, 6, 6), equal to ``sum w J^T r`` and ``sum w J^T J`` for
         ``J = dF @ J_p2d``.
     """
-    dF_r = torch.einsum("bnci,bnc->bni", dF, r)
-    dF_dF = torch.einsum("bnci,bncj->bnij", dF, dF)
+    dF = dF.movedim(-1, 1)  # (B, 2, N, C), contiguous for interpolate's gradients
+    dF_r = (dF * r.unsqueeze(1)).sum(-1)  # (B, 2, N)
+    dF_dF = (dF.unsqueeze(2) * dF.unsqueeze(1)).sum(-1)  # (B, 2, 2, N)
     wJ = w[..., None, None] * J_p2d
-    g = torch.einsum("bnid,bni->bd", wJ, dF_r)
-    H = torch.einsum("bnid,bnij,bnje->bde", wJ, dF_dF, J_p2d)
+    g = torch.einsum("bnid,bin->bd", wJ, dF_r)
+    H = torch.einsum("bnid,bijn,bnje->bde", wJ, dF_dF, J_p2d)
     return g, H
 
 
