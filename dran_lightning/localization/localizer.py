@@ -49,6 +49,19 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "weights" / "dran_
 PNP_REFERENCE_SIZE = 1024
 
 
+def load_model(path: str | Path | None = None):
+    """The :class:`~dran_lightning.models.DRAN` of a checkpoint; None = the embedded default."""
+    from dran_lightning.io.checkpoint import load_dran
+
+    path = Path(path) if path is not None else DEFAULT_CHECKPOINT
+    if not path.is_file():
+        embedded = (
+            " (the embedded default weights are missing)" if path == DEFAULT_CHECKPOINT else ""
+        )
+        raise FileNotFoundError(f"checkpoint not found: {path}{embedded}")
+    return load_dran(path, map_location="cpu")
+
+
 class Localizer:
     """Localize query images in a map with a DRAN model.
 
@@ -84,19 +97,7 @@ class Localizer:
 
         ``options`` are :class:`LocalizerOptions` fields.
         """
-        from dran_lightning.io.checkpoint import load_dran
-
-        path = Path(path) if path is not None else DEFAULT_CHECKPOINT
-        if not path.is_file():
-            raise FileNotFoundError(
-                f"checkpoint not found: {path}"
-                + (
-                    " (the embedded default weights are missing from the package)"
-                    if path == DEFAULT_CHECKPOINT
-                    else ""
-                )
-            )
-        return cls(load_dran(path, map_location="cpu"), LocalizerOptions(**options), device)
+        return cls(load_model(path), LocalizerOptions(**options), device)
 
     def database_options(self, **overrides) -> DatabaseOptions:
         """The :class:`DatabaseOptions` matching this localizer (hypercolumn kind, LM pad)."""

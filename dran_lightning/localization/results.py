@@ -60,3 +60,23 @@ class QueryResult:
     timings: dict[str, float] = field(default_factory=dict)
     message: str = ""
     details: QueryDetails | None = None
+
+    def to_record(self) -> dict:
+        """Plain-data view (JSON-serialisable): name, status, qvec/tvec (wxyz, or None), counts,
+        keyframe, retrieved, timings, message."""
+        qvec = tvec = None
+        if self.q_from_world is not None:
+            q, t = self.q_from_world.to_colmap()
+            qvec, tvec = q.tolist(), t.tolist()
+        return {
+            "name": self.name,
+            "status": self.status,
+            "qvec": qvec,
+            "tvec": tvec,
+            "num_inliers": self.num_inliers,
+            "num_matches": self.num_matches,
+            "keyframe": self.keyframe,
+            "retrieved": list(self.retrieved),
+            "timings": dict(self.timings),
+            "message": self.message,
+        }

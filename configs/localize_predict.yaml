@@ -1,0 +1,27 @@
+# dran predict --config configs/localize_predict.yaml
+# Localize the queries of a list in a COLMAP map with Lightning (several GPUs / nodes: set
+# trainer.devices / trainer.num_nodes / trainer.strategy). The paths below are those `dran demo`
+# writes; override them on the command line, e.g. --model.init_args.sfm MY/sfm.
+trainer:
+  accelerator: auto
+  devices: 1
+  logger: false
+  callbacks:
+    - class_path: callbacks.pose_writer.PoseWriter
+      init_args:
+        output: outputs/predict/poses.txt
+model:
+  class_path: dran_lightning.lit.predict.LocalizationPredictModule
+  init_args:
+    sfm: outputs/demo/benchmark/sfm
+    images: outputs/demo/benchmark/images
+    checkpoint: null  # the embedded default weights
+    database: outputs/demo/database.h5
+    mode: full
+    num_candidates: 5
+data:
+  class_path: datamodules.queries.QueryListDataModule
+  init_args:
+    queries: outputs/demo/benchmark/queries_with_intrinsics.txt
+    images: outputs/demo/benchmark/images
+    batch_size: 4
