@@ -4,8 +4,8 @@ Each item is one query, read from ``<images>/<name>``:
 ``{"index": int, "name": str, "image": (H, W, 3) float32 numpy RGB in [0, 1] or None,
 "camera": {"model", "width", "height", "params"} (the list's COLMAP camera), "error": str}``
 (plain data: Lightning moves batches with ``apply_to_collection``). An unreadable image gives
-``image=None`` and the reason in ``error`` (the query is then reported failed, the run goes on). Batches are lists of items (query
-sizes differ; the localizer resizes and batches the network pass itself).
+``image=None`` and the reason in ``error`` (the query is then reported failed, the run goes
+on). Batches are lists of items (query sizes differ; the localizer resizes them itself).
 """
 
 from __future__ import annotations
