@@ -2,6 +2,12 @@
 two-view / retrieval sampling they share. Batch layouts are documented in `datamodules.sampling`
 (pairs) and `SyntheticRetrievalDataModule` (tuples)."""
 
+from .megadepth import MegaDepthDataModule, preprocess_megadepth
 from .synthetic.datamodule import SyntheticPairsDataModule, SyntheticRetrievalDataModule
 
-__all__ = ["SyntheticPairsDataModule", "SyntheticRetrievalDataModule"]
+__all__ = [
+    "MegaDepthDataModule",
+    "SyntheticPairsDataModule",
+    "SyntheticRetrievalDataModule",
+    "preprocess_megadepth",
+]

@@ -1,0 +1,127 @@
+"""Scene-info files of the real datasets (spec 7.2, 7.3): arrays precomputed from COLMAP models.
+
+Our format is a pickle-free ``.npz``: every entry of the reference's dict is stored as an array;
+lists of per-image arrays (``p3D_observed``) are stored concatenated with ``<key>__offsets``, and
+lists of poses ``(R, t)`` as ``<key>_R (N, 3, 3)`` and ``<key>_t (N, 3)``. `load_scene_info` reads
+this format and the reference's ``.pkl`` alike and returns the reference's dict layout with numpy
+arrays (poses as ``(N, 3, 3)``/``(N, 3)`` pairs, observations as a list of int arrays).
+"""
+
+from __future__ import annotations
+
+import pickle
+from itertools import pairwise
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+POSE_KEYS = ("poses", "ref_poses", "query_poses")
+LIST_KEYS = ("p3D_observed",)
+
+
+def save_scene_info(path: str | Path, info: dict) -> Path:
+    """Write ``info`` (the reference's dict layout) as ``.npz`` (see the module docstring)."""
+    arrays: dict[str, np.ndarray] = {}
+    for key, value in info.items():
+        if key in POSE_KEYS:
+            R, t = _poses(value)
+            arrays[key + "_R"], arrays[key + "_t"] = R, t
+        elif key in LIST_KEYS:
+            lengths = [len(v) for v in value]
+            arrays[key] = (
+                np.concatenate([np.asarray(v, np.int64) for v in value])
+                if value
+                else (np.zeros(0, np.int64))
+            )
+            arrays[key + "__offsets"] = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        else:
+            arrays[key] = np.asarray(value)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(path)
+    return path
+
+
+def _poses(value) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(value, tuple) and len(value) == 2 and np.ndim(value[0]) == 3:
+        return np.asarray(value[0], np.float64), np.asarray(value[1], np.float64)
+    if len(value) == 0:
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    return (
+        np.stack([np.asarray(R, np.float64) for R, _ in value]),
+        np.stack([np.asarray(t, np.float64).reshape(3) for _, t in value]),
+    )
+
+
+def load_scene_info(path: str | Path) -> dict:
+    """Read a scene-info ``.npz`` (ours) or ``.pkl`` (the reference's); see the module docstring.
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: unknown suffix.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"scene info file not found: {path}")
+    if path.suffix == ".pkl":
+        with open(path, "rb") as f:
+            raw = pickle.load(f)  # the reference's own files; never from untrusted sources
+        info = {}
+        for key, value in raw.items():
+            if key in POSE_KEYS:
+                info[key] = _poses(value)
+            elif key in LIST_KEYS:
+                info[key] = [np.asarray(v, np.int64) for v in value]
+            else:
+                info[key] = np.asarray(value)
+        return info
+    if path.suffix != ".npz":
+        raise ValueError(f"scene info must be .npz or .pkl, got {path}")
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {key: data[key] for key in data.files}
+    info = {}
+    for key in POSE_KEYS:
+        if key + "_R" in arrays:
+            info[key] = (arrays.pop(key + "_R"), arrays.pop(key + "_t"))
+    for key in LIST_KEYS:
+        if key + "__offsets" in arrays:
+            flat, offsets = arrays.pop(key), arrays.pop(key + "__offsets")
+            info[key] = [flat[a:b] for a, b in pairwise(offsets)]
+    info.update(arrays)
+    return info
+
+
+def common_counts(observed: list[np.ndarray], num_points: int) -> np.ndarray:
+    """Number of shared points between every pair of images, (N, N) int64 (sparse product)."""
+    n = len(observed)
+    rows = np.concatenate([np.full(len(o), i) for i, o in enumerate(observed)]) if n else []
+    cols = np.concatenate(observed) if n else []
+    index = torch.tensor(np.stack([rows, cols]), dtype=torch.int64).reshape(2, -1)
+    A = torch.sparse_coo_tensor(
+        index, torch.ones(index.shape[1]), (n, num_points), check_invariants=True
+    ).coalesce()
+    with warnings.catch_warnings():  # torch routes COO x COO through its (beta) CSR kernels
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        common = torch.sparse.mm(A, A.t().coalesce()).to_dense()
+    return common.round().long().numpy()
+
+
+def overlap_matrix(observed: list[np.ndarray], num_points: int, min_common: int = 50) -> np.ndarray:
+    """``overlap[i, j] = |common(i, j)| / |obs_i|``, -1 where fewer than ``min_common`` points are
+    shared and on the diagonal; (N, N) float64."""
+    common = common_counts([np.unique(o) for o in observed], num_points)
+    sizes = np.diag(common).astype(np.float64)
+    overlap = common / np.maximum(sizes, 1)[:, None]
+    overlap[common < min_common] = -1.0
+    np.fill_diagonal(overlap, -1.0)
+    return overlap
+
+
+def viewing_angles(R_cam_from_world: np.ndarray) -> np.ndarray:
+    """Angles (N, N) in degrees between the optical axes of cameras with rotations (N, 3, 3)."""
+    axes = R_cam_from_world[:, 2, :]  # the camera z axis in world coordinates
+    return np.degrees(np.arccos(np.clip(axes @ axes.T, -1.0, 1.0)))
