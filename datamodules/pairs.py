@@ -1,4 +1,4 @@
-"""Two-view datasets of real data: pairs listed per epoch, images read from disk (MegaDepth, CMU)."""
+"""Two-view datasets of real data (MegaDepth, CMU): pairs drawn per epoch, images from disk."""
 
 from __future__ import annotations
 

@@ -10,8 +10,8 @@ arrays (poses as ``(N, 3, 3)``/``(N, 3)`` pairs, observations as a list of int a
 from __future__ import annotations
 
 import pickle
-from itertools import pairwise
 import warnings
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from datamodules.synthetic import build_reconstruction, camera_pose, make_scene, pinhole_K, render
 from datamodules.synthetic.sfm import MapOptions
 from dran_lightning.io.images import write_image

@@ -46,6 +46,7 @@ def test_preprocessing_writes_the_scene_info(megadepth):
     # the upright pose of the rolled view has the same camera centre and a level x axis
     R, t = info["poses"][0][2], info["poses"][1][2]
     assert abs(R[0, 2]) < 1e-6  # camera x axis horizontal (world z up)
+    np.testing.assert_allclose(-R.T @ t, [5.2, 0.0, 1.6], atol=1e-6)
 
 
 def test_pairs_through_the_datamodule_are_consistent(megadepth):
@@ -101,6 +102,7 @@ def test_rotation_helpers():
     K = np.array([[100.0, 0, 30], [0, 90.0, 20], [0, 0, 1]])
     R, t = np.eye(3), np.array([1.0, 2.0, 3.0])
     K1, R1, t1 = rotate_camera(K, R, t, 64, 48, 1)
+    np.testing.assert_allclose(-R1.T @ t1, -R.T @ t)  # same camera centre
     # a point at pixel (x, y) of the original is at (y, W - 1 - x) after np.rot90(image, 1)
     p = np.array([0.2, -0.1, 2.0])
     uv = (K @ p)[:2] / p[2]
