@@ -13,11 +13,9 @@ beyond the inflection point of the radial model; ``p = f x_d + c``; inside ``[0,
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import torch
 
-from .pose import _check_finite
+from .tensor_value import TensorValue, check_finite
 
 __all__ = ["CAMERA_MODELS", "Camera"]
 
@@ -74,7 +72,7 @@ def J_distort(xy: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
     return torch.stack([J_xx, xy_term, xy_term, J_yy], -1).unflatten(-1, (2, 2))
 
 
-class Camera:
+class Camera(TensorValue):
     """Batched camera ``data (..., 10) = [w, h, fx, fy, cx, cy, k1, k2, p1, p2]``.
 
     Args:
@@ -84,6 +82,7 @@ class Camera:
     """
 
     __slots__ = ("_model", "data")
+    _event_dims = (1,)
     eps = 1e-2
 
     def __init__(self, data: torch.Tensor, model: str | None = None):
@@ -106,11 +105,11 @@ class Camera:
                 f"camera model {model} expects {CAMERA_MODELS[model]} parameters; "
                 f"got shape {tuple(params.shape)}"
             )
-        _check_finite("camera params", params)
+        check_finite("camera params", params)
         batch = params.shape[:-1]
         w = torch.as_tensor(width, dtype=dtype).expand(batch)
         h = torch.as_tensor(height, dtype=dtype).expand(batch)
-        _check_finite("camera size", torch.stack([w, h]))
+        check_finite("camera size", torch.stack([w, h]))
         if (w <= 0).any() or (h <= 0).any():
             raise ValueError(f"camera size must be positive; got width {width}, height {height}")
         zero = torch.zeros_like(w)
@@ -131,12 +130,6 @@ class Camera:
     def from_colmap(cls, camera, dtype=torch.float64) -> Camera:
         """From a ``pycolmap.Camera``."""
         return cls.from_model(camera.model.name, camera.width, camera.height, camera.params, dtype)
-
-    @classmethod
-    def stack(cls, cameras: Sequence[Camera], dim: int = 0) -> Camera:
-        """Stack cameras of equal batch shape (the first camera's model names the batch)."""
-        dim = dim if dim >= 0 else dim - 1
-        return cls(torch.stack([c.data for c in cameras], dim), cameras[0]._model)
 
     # ----------------------------------------------------------------- COLMAP
     @property
@@ -201,9 +194,10 @@ class Camera:
 
     def scale(self, s: float | torch.Tensor) -> Camera:
         """Resize by ``s`` (float or (..., 2)): size*s, f*s, c' = (c + 0.5) s - 0.5."""
-        s = torch.as_tensor(s, dtype=self.dtype, device=self.device)
-        if s.ndim > 0 and s.shape[-1] != 2:
-            raise ValueError(f"Camera.scale expects a float or (..., 2); got {tuple(s.shape)}")
+        if isinstance(s, torch.Tensor):
+            s = s.to(self.device, self.dtype)
+            if s.ndim > 0 and s.shape[-1] != 2:
+                raise ValueError(f"Camera.scale expects a float or (..., 2); got {tuple(s.shape)}")
         return self._with(self.size * s, self.f * s, (self.c + 0.5) * s - 0.5)
 
     def crop(self, left_top: torch.Tensor, size: torch.Tensor) -> Camera:
@@ -266,46 +260,12 @@ class Camera:
                 xy = xy - step.squeeze(-1)
         return torch.cat([xy * depth.unsqueeze(-1), depth.unsqueeze(-1)], -1)
 
-    # ----------------------------------------------------------------- tensor plumbing
-    @property
-    def shape(self) -> torch.Size:
-        return self.data.shape[:-1]
+    # ----------------------------------------------------------------- TensorValue
+    def _tensors(self) -> tuple[torch.Tensor]:
+        return (self.data,)
 
-    @property
-    def device(self) -> torch.device:
-        return self.data.device
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.data.dtype
-
-    def __len__(self) -> int:
-        if not self.shape:
-            raise TypeError("len() of an unbatched Camera")
-        return self.shape[0]
-
-    def __getitem__(self, index) -> Camera:
-        if not isinstance(index, tuple):
-            index = (index,)
-        return Camera(self.data[(*index, Ellipsis, slice(None))], self._model)
-
-    def to(self, *args, **kwargs) -> Camera:
-        return Camera(self.data.to(*args, **kwargs), self._model)
-
-    def float(self) -> Camera:
-        return self.to(torch.float32)
-
-    def double(self) -> Camera:
-        return self.to(torch.float64)
-
-    def detach(self) -> Camera:
-        return Camera(self.data.detach(), self._model)
-
-    def unsqueeze(self, dim: int) -> Camera:
-        return Camera(self.data.unsqueeze(dim if dim >= 0 else dim - 1), self._model)
-
-    def expand(self, *batch_shape: int) -> Camera:
-        return Camera(self.data.expand(*batch_shape, 10), self._model)
+    def _rebuild(self, tensors) -> Camera:
+        return Camera(tensors[0], self._model)
 
     def __repr__(self) -> str:
         return f"Camera(model={self._model}, shape={tuple(self.shape)}, dtype={self.dtype})"

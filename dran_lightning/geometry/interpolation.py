@@ -65,9 +65,8 @@ def interpolate(
     valid = valid_points(p2d, H, W, pad)
     if not return_gradients:
         return sample_map(fmap, p2d), valid, None
-    offsets = torch.tensor(
-        [[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], dtype=p2d.dtype, device=p2d.device
-    )
+    unit = torch.eye(2, dtype=p2d.dtype, device=p2d.device)  # no host-to-device copy
+    offsets = torch.cat([torch.zeros_like(unit[:1]), torch.stack([unit, -unit], 1).flatten(0, 1)])
     N = p2d.shape[1]
     # (B, 5, N, C): the point, then x+1, x-1, y+1, y-1; blocks contiguous for the differences
     sampled = sample_map(fmap, (p2d.unsqueeze(1) + offsets[:, None]).flatten(1, 2)).unflatten(

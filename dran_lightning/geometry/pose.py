@@ -12,8 +12,6 @@ library is :meth:`Pose.retract`, the reference's decoupled left update
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import numpy as np
 import torch
 from kornia.geometry.conversions import (
@@ -21,6 +19,8 @@ from kornia.geometry.conversions import (
     quaternion_to_rotation_matrix,
     rotation_matrix_to_quaternion,
 )
+
+from .tensor_value import TensorValue, check_finite
 
 __all__ = ["Pose", "so3_exp"]
 
@@ -37,17 +37,7 @@ def so3_exp(omega: torch.Tensor) -> torch.Tensor:
     return axis_angle_to_rotation_matrix(omega)
 
 
-def _batch_dims(dim: int) -> tuple[int, int]:
-    """Tensor dims of ``R`` and ``t`` for the batch dimension ``dim``."""
-    return (dim, dim) if dim >= 0 else (dim - 2, dim - 1)
-
-
-def _check_finite(name: str, x: torch.Tensor) -> None:
-    if not torch.isfinite(x).all():
-        raise ValueError(f"{name} contains NaN or infinite values: {x}")
-
-
-class Pose:
+class Pose(TensorValue):
     """Batched rigid transform ``x -> R x + t``.
 
     Args:
@@ -56,6 +46,7 @@ class Pose:
     """
 
     __slots__ = ("R", "t")
+    _event_dims = (2, 1)
 
     def __init__(self, R: torch.Tensor, t: torch.Tensor):
         if R.shape[-2:] != (3, 3) or t.shape[-1:] != (3,) or R.shape[:-2] != t.shape[:-1]:
@@ -100,8 +91,8 @@ class Pose:
                 f"Pose.from_colmap expects qvec (..., 4) wxyz and tvec (..., 3); got "
                 f"{tuple(qvec_wxyz.shape)} and {tuple(tvec.shape)}"
             )
-        _check_finite("qvec", qvec_wxyz)
-        _check_finite("tvec", tvec)
+        check_finite("qvec", qvec_wxyz)
+        check_finite("tvec", tvec)
         norm = qvec_wxyz.norm(dim=-1, keepdim=True)
         if (norm < 1e-8).any():
             raise ValueError(f"Pose.from_colmap got a zero quaternion: {qvec_wxyz}")
@@ -123,20 +114,6 @@ class Pose:
         """The identity transform with the given batch shape."""
         R = torch.eye(3, device=device, dtype=dtype).expand(*batch_shape, 3, 3).clone()
         return cls(R, torch.zeros(*batch_shape, 3, device=device, dtype=dtype))
-
-    @classmethod
-    def stack(cls, poses: Sequence[Pose], dim: int = 0) -> Pose:
-        """Stack poses of equal batch shape along a new batch dimension ``dim``."""
-        dim_R, dim_t = _batch_dims(dim)
-        return cls(
-            torch.stack([p.R for p in poses], dim_R), torch.stack([p.t for p in poses], dim_t)
-        )
-
-    @classmethod
-    def cat(cls, poses: Sequence[Pose], dim: int = 0) -> Pose:
-        """Concatenate poses along the existing batch dimension ``dim``."""
-        dim_R, dim_t = _batch_dims(dim)
-        return cls(torch.cat([p.R for p in poses], dim_R), torch.cat([p.t for p in poses], dim_t))
 
     # ----------------------------------------------------------------- conversions
     def matrix(self) -> torch.Tensor:
@@ -197,47 +174,9 @@ class Pose:
         cos = torch.clamp((trace - 1) / 2, -1, 1)
         return torch.rad2deg(torch.acos(cos)), self.t.norm(dim=-1)
 
-    # ----------------------------------------------------------------- tensor plumbing
-    @property
-    def shape(self) -> torch.Size:
-        return self.t.shape[:-1]
+    # ----------------------------------------------------------------- TensorValue
+    def _tensors(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.R, self.t
 
-    @property
-    def device(self) -> torch.device:
-        return self.t.device
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.t.dtype
-
-    def __len__(self) -> int:
-        if not self.shape:
-            raise TypeError("len() of an unbatched Pose")
-        return self.shape[0]
-
-    def __getitem__(self, index) -> Pose:
-        if not isinstance(index, tuple):
-            index = (index,)
-        return Pose(self.R[(*index, Ellipsis, slice(None), slice(None))], self.t[(*index, ...)])
-
-    def to(self, *args, **kwargs) -> Pose:
-        return Pose(self.R.to(*args, **kwargs), self.t.to(*args, **kwargs))
-
-    def float(self) -> Pose:
-        return self.to(torch.float32)
-
-    def double(self) -> Pose:
-        return self.to(torch.float64)
-
-    def detach(self) -> Pose:
-        return Pose(self.R.detach(), self.t.detach())
-
-    def unsqueeze(self, dim: int) -> Pose:
-        dim_R, dim_t = _batch_dims(dim)
-        return Pose(self.R.unsqueeze(dim_R), self.t.unsqueeze(dim_t))
-
-    def expand(self, *batch_shape: int) -> Pose:
-        return Pose(self.R.expand(*batch_shape, 3, 3), self.t.expand(*batch_shape, 3))
-
-    def __repr__(self) -> str:
-        return f"Pose(shape={tuple(self.shape)}, dtype={self.dtype}, device={self.device})"
+    def _rebuild(self, tensors) -> Pose:
+        return Pose(*tensors)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -23,20 +23,13 @@ __all__ = ["SyntheticProblem", "make_levels", "make_problem", "perturb", "reproj
 
 
 @dataclass(frozen=True)
-class SyntheticProblem:
-    """Inputs of :class:`FeatureMetricLM` plus the ground truth (B is the batch size).
+class SyntheticProblem(LMLevel):
+    """A full-resolution :class:`LMLevel` (B is the batch size) plus the ground truth.
 
-    ``p3d`` (B, N, 3) world points, ``F_ref`` (B, N, C), ``W_ref`` (B, N), ``F_q`` (B, C, H, W),
-    ``C_q`` (B, 1, H, W), ``camera`` (B,), ``q_from_world`` (B,) the ground truth.
+    ``p3d`` (B, N, 3) are world points and ``q_from_world`` (B,) the true query pose.
     """
 
-    p3d: torch.Tensor
-    F_ref: torch.Tensor
-    W_ref: torch.Tensor
-    F_q: torch.Tensor
-    C_q: torch.Tensor
-    camera: Camera
-    q_from_world: Pose
+    q_from_world: Pose = field(kw_only=True)
 
 
 def _level_field(wave: torch.Tensor, camera: Camera, stride: int, channels: int) -> torch.Tensor:
@@ -104,26 +97,17 @@ def make_levels(
         p2d_level, _ = level_camera.project(q_from_world.transform(p3d))
         levels.append(LMLevel(p3d, sample_map(F_q, p2d_level), W_ref, F_q, C_q, level_camera))
     first = levels[0]
-    problem = SyntheticProblem(p3d, first.F_ref, W_ref, first.F_q, first.C_q, camera, q_from_world)
+    problem = SyntheticProblem(
+        p3d, first.F_ref, W_ref, first.F_q, first.C_q, camera, q_from_world=q_from_world
+    )
     return problem, levels
 
 
 def make_problem(
-    batch: int = 8,
-    num_points: int = 256,
-    channels: int = 16,
-    height: int = 60,
-    width: int = 80,
-    depth: float = 5.0,
-    min_wavelength: float | None = None,
-    seed: int = 0,
-    dtype: torch.dtype = torch.float32,
+    batch: int = 8, num_points: int = 256, channels: int = 16, **kwargs
 ) -> SyntheticProblem:
-    """A single full-resolution level (see :func:`make_levels`)."""
-    problem, _ = make_levels(
-        batch, num_points, (channels,), (1,), height, width, depth, min_wavelength, seed, dtype
-    )
-    return problem
+    """A single full-resolution level; ``kwargs`` as in :func:`make_levels`."""
+    return make_levels(batch, num_points, (channels,), (1,), **kwargs)[0]
 
 
 def perturb(pose: Pose, max_deg: float, max_dist: float, seed: int = 0) -> Pose:
