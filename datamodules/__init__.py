@@ -2,12 +2,15 @@
 two-view / retrieval sampling they share. Batch layouts are documented in `datamodules.sampling`
 (pairs) and `SyntheticRetrievalDataModule` (tuples)."""
 
+from .cmu import CMUDataModule, preprocess_cmu
 from .megadepth import MegaDepthDataModule, preprocess_megadepth
 from .synthetic.datamodule import SyntheticPairsDataModule, SyntheticRetrievalDataModule
 
 __all__ = [
+    "CMUDataModule",
     "MegaDepthDataModule",
     "SyntheticPairsDataModule",
     "SyntheticRetrievalDataModule",
+    "preprocess_cmu",
     "preprocess_megadepth",
 ]

@@ -262,3 +262,66 @@ def render(
         np.asarray(cam_from_world, np.float64),
         look.name,
     )
+
+
+def distort_normalized(xy: np.ndarray, dist) -> np.ndarray:
+    """OPENCV radial-tangential distortion (k1, k2, p1, p2) of normalized points (N, 2)."""
+    k1, k2, p1, p2 = dist
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    radial = 1 + k1 * r2 + k2 * r2 * r2
+    return np.stack(
+        [
+            x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+            y * radial + 2 * p2 * x * y + p1 * (r2 + 2 * y * y),
+        ],
+        1,
+    )
+
+
+def undistort_normalized(xy_distorted: np.ndarray, dist, iterations: int = 30) -> np.ndarray:
+    """Inverse of `distort_normalized` by fixed-point iterations, (N, 2) -> (N, 2)."""
+    xy = xy_distorted.copy()
+    for _ in range(iterations):
+        xy = xy + (xy_distorted - distort_normalized(xy, dist))
+    return xy
+
+
+def render_distorted(
+    scene: Scene,
+    cam_from_world: np.ndarray,
+    K: np.ndarray,
+    dist,
+    size: tuple[int, int],
+    condition: str | Appearance = "day",
+    seed: int = 0,
+) -> RenderedView:
+    """Render through an OPENCV camera: intrinsics ``K (3, 3)`` (pixel-centre convention) and
+    distortion ``dist = (k1, k2, p1, p2)``; SIMPLE_RADIAL is ``(k, 0, 0, 0)``.
+
+    A pinhole view with the same focal lengths, large enough to cover the distorted field of view,
+    is rendered and resampled at the undistorted position of every output pixel (bilinear for the
+    image, nearest for depth and surface). Depth stays the camera-frame z of the hit.
+    """
+    width, height = size
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
+    xy_d = np.stack([(xs.ravel() - K[0, 2]) / K[0, 0], (ys.ravel() - K[1, 2]) / K[1, 1]], 1)
+    xy = undistort_normalized(xy_d, tuple(float(d) for d in dist))
+    fx, fy = K[0, 0], K[1, 1]
+    lo, hi = xy.min(0), xy.max(0)
+    K_pinhole = np.array([[fx, 0, 1 - fx * lo[0]], [0, fy, 1 - fy * lo[1]], [0, 0, 1]])
+    pinhole_size = (int(np.ceil(fx * (hi[0] - lo[0]))) + 3, int(np.ceil(fy * (hi[1] - lo[1]))) + 3)
+    view = render(scene, cam_from_world, K_pinhole, pinhole_size, condition, seed)
+    map_x = (fx * xy[:, 0] + K_pinhole[0, 2]).reshape(height, width).astype(np.float32)
+    map_y = (fy * xy[:, 1] + K_pinhole[1, 2]).reshape(height, width).astype(np.float32)
+    image = cv2.remap(view.image, map_x, map_y, cv2.INTER_LINEAR)
+    depth = cv2.remap(view.depth, map_x, map_y, cv2.INTER_NEAREST)
+    surface = cv2.remap(view.surface.astype(np.float32), map_x, map_y, cv2.INTER_NEAREST)
+    return RenderedView(
+        image,
+        depth,
+        surface.astype(np.int32),
+        np.asarray(K, np.float64),
+        view.cam_from_world,
+        view.condition,
+    )

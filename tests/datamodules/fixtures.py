@@ -5,7 +5,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
+import numpy as np
+import pycolmap
+
 from datamodules.synthetic import build_reconstruction, camera_pose, make_scene, pinhole_K, render
+from datamodules.synthetic.render import render_distorted
 from datamodules.synthetic.sfm import MapOptions
 from dran_lightning.io.images import write_image
 
@@ -35,3 +40,45 @@ def write_megadepth_scene(root: Path, scene: str, size=(96, 72), num_views=5, ro
     rec = build_reconstruction(views, names, MapOptions(max_corners=400, min_track_length=2))
     (base / "sparse").mkdir(parents=True, exist_ok=True)
     rec.write(str(base / "sparse"))
+
+
+def _cmu_render(scene, T, sensor, seed):
+    """A 1024x768 image of the sensor's OPENCV camera: rendered at 1/8 size, upsampled."""
+    from datamodules.cmu import CAMERAS
+
+    fx, fy, cx, cy, *dist = CAMERAS[sensor]
+    s = 0.125
+    K = np.array([[fx * s, 0, cx * s - 0.5], [0, fy * s, cy * s - 0.5], [0, 0, 1]])
+    view = render_distorted(scene, T, K, dist, (128, 96), "overcast", seed)
+    return cv2.resize(view.image, (1024, 768), interpolation=cv2.INTER_LINEAR), K
+
+
+def write_cmu_slice(root: Path, n: int, num_db: int = 5, num_queries: int = 3) -> None:
+    """``<root>/slice<n>/{database,query,camera-poses}`` and its COLMAP model."""
+    scene = make_scene("street", SCENE_SEED + n)
+    base = root / f"slice{n}"
+    db_poses = [camera_pose([3.0 + 0.8 * i, 0.0, 1.6], 20.0 + 2 * i) for i in range(num_db)]
+    q_poses = [
+        camera_pose([3.3 + 1.1 * i, 0.4, 1.7], 24.0 - 3 * i, 2.0) for i in range(num_queries)
+    ]
+    db_names = [f"img_{i:05d}_c{i % 2}_{1000 + i}us.jpg" for i in range(num_db)]
+    q_names = [f"img_{100 + i:05d}_c{(i + 1) % 2}_{2000 + i}us.jpg" for i in range(num_queries)]
+    pinhole_views = []
+    for i, (name, T) in enumerate(zip(db_names, db_poses)):
+        image, K = _cmu_render(scene, T, name.split("_")[2], i)
+        write_image(base / "database" / name, image)
+        pinhole_views.append(render(scene, T, K, (128, 96), "overcast", seed=i))
+    lines = []
+    for i, (name, T) in enumerate(zip(q_names, q_poses)):
+        write_image(base / "query" / name, _cmu_render(scene, T, name.split("_")[2], 50 + i)[0])
+        x, y, z, w = pycolmap.Rotation3d(T[:3, :3]).quat
+        centre = -T[:3, :3].T @ T[:3, 3]
+        lines.append(" ".join(map(str, [name, w, x, y, z, *centre])))
+    (base / "camera-poses").mkdir(parents=True, exist_ok=True)
+    (base / "camera-poses" / f"slice{n}.txt").write_text("\n".join(lines) + "\n")
+    rec = build_reconstruction(
+        pinhole_views, db_names, MapOptions(max_corners=400, min_track_length=2)
+    )
+    model = base / "sfm_superpoint+superglue" / "model"
+    model.mkdir(parents=True)
+    rec.write(str(model))
