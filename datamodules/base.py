@@ -61,7 +61,7 @@ class EpochDataModule(pl.LightningDataModule):
         return self._loader("test" if "test" in self.datasets else "val", shuffle=False)
 
     def on_after_batch_transfer(self, batch, dataloader_idx: int):
-        trainer = self._trainer
+        trainer = self.trainer
         if self.augmentation is not None and trainer is not None and trainer.training:
             *path, key = self.augment_key
             container = batch

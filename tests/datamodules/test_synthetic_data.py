@@ -105,3 +105,21 @@ def test_bad_arguments():
         SyntheticPairsDataModule(conditions=("nope",)).setup("fit")
     with pytest.raises(RuntimeError, match="setup"):
         SyntheticPairsDataModule().train_dataloader()
+
+
+def test_augmentation_hook_changes_training_queries_only():
+    from types import SimpleNamespace
+
+    dm = SyntheticPairsDataModule(batch_size=2, augment=True, **SMALL)
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    query, ref = batch["query"]["image"].clone(), batch["ref"]["image"].clone()
+    dm.trainer = SimpleNamespace(training=False)
+    out = dm.on_after_batch_transfer(batch, 0)
+    torch.testing.assert_close(out["query"]["image"], query)
+    dm.trainer = SimpleNamespace(training=True)
+    torch.manual_seed(0)
+    out = dm.on_after_batch_transfer(batch, 0)
+    assert (out["query"]["image"] - query).abs().mean() > 1e-3
+    torch.testing.assert_close(out["ref"]["image"], ref)
+    assert 0 <= out["query"]["image"].min() and out["query"]["image"].max() <= 1
