@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-
 import cv2
 import numpy as np
 import pytest
@@ -18,13 +16,6 @@ from tests.models.reference import random_reference_state_dict, reference_shapes
 # spec 2.11: cirtorch / torchvision features.N -> extractor.encoder.<block>.<local>
 TV_TO_DRAN = {0: "0.0", 2: "0.2", 5: "1.1", 7: "1.3", 10: "2.1", 12: "2.3", 14: "2.5",
               17: "3.1", 19: "3.3", 21: "3.5", 24: "4.1", 26: "4.3", 28: "4.5"}  # fmt: skip
-
-
-@pytest.fixture(autouse=True)
-def only_available_commands(monkeypatch):
-    """Until every module of cli.COMMAND_MODULES exists, build the parser from those present."""
-    present = tuple(m for m in cli.COMMAND_MODULES if importlib.util.find_spec(m) is not None)
-    monkeypatch.setattr(cli, "COMMAND_MODULES", present)
 
 
 def official_checkpoint(seed=0) -> dict:
