@@ -25,7 +25,7 @@ from dran_lightning.io.colmap import read_model
 from .base import EpochDataModule
 from .pairs import PairOptions, RealPairs, ViewRecord, require
 from .sampling import ResizeBy
-from .scene_info import load_scene_info, overlap_matrix, save_scene_info
+from .scene_info import find_scene_info, load_scene_info, overlap_matrix, save_scene_info
 
 logger = logging.getLogger(__name__)
 
@@ -265,12 +265,11 @@ class CMUDataModule(EpochDataModule):
             infos = {}
             for n in slices:
                 require(root / f"slice{n}", f"CMU slice {n} directory")
-                candidates = [info_dir / f"slice{n}.npz", info_dir / f"slice{n}.pkl"]
-                found = next((p for p in candidates if p.is_file()), None)
+                found = find_scene_info(info_dir, f"slice{n}")
                 if found is None:
                     raise FileNotFoundError(
-                        f"no scene info for CMU slice {n}: expected {candidates[0]}"
-                        f" (preprocess_cmu) or {candidates[1]}"
+                        f"no scene info for CMU slice {n}: expected {info_dir}/slice{n}.npz"
+                        f" (preprocess_cmu) or slice{n}.pkl"
                     )
                 infos[f"slice{n}"] = load_scene_info(found)
             options = PairOptions(

@@ -24,7 +24,13 @@ from dran_lightning.io.colmap import read_model
 from .base import EpochDataModule
 from .pairs import PairOptions, RealPairs, ViewRecord, require
 from .sampling import ResizeBy
-from .scene_info import load_scene_info, overlap_matrix, save_scene_info, viewing_angles
+from .scene_info import (
+    find_scene_info,
+    load_scene_info,
+    overlap_matrix,
+    save_scene_info,
+    viewing_angles,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -258,8 +264,7 @@ class MegaDepthDataModule(EpochDataModule):
     def _infos(self, info_dir: Path, scenes: Sequence[str]) -> dict[str, dict]:
         infos, missing = {}, []
         for scene in scenes:
-            candidates = [info_dir / f"{scene}.npz", info_dir / f"{scene}.pkl"]
-            found = next((p for p in candidates if p.is_file()), None)
+            found = find_scene_info(info_dir, scene)
             if found is None:
                 missing.append(scene)
                 continue

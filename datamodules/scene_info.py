@@ -95,6 +95,13 @@ def load_scene_info(path: str | Path) -> dict:
     return info
 
 
+def find_scene_info(info_dir: Path, name: str) -> Path | None:
+    """``<info_dir>/<name>.npz`` (ours), else ``<name>.pkl`` (the reference's), else None."""
+    return next(
+        (p for p in (info_dir / f"{name}.npz", info_dir / f"{name}.pkl") if p.is_file()), None
+    )
+
+
 def common_counts(observed: list[np.ndarray], num_points: int) -> np.ndarray:
     """Number of shared points between every pair of images, (N, N) int64 (sparse product)."""
     n = len(observed)
