@@ -15,6 +15,7 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pycolmap
@@ -23,12 +24,19 @@ from dran_lightning.io.images import write_image
 from dran_lightning.io.lists import QueryEntry, write_poses, write_query_list
 
 from .appearance import appearance
-from .render import pinhole_K, render
+from .render import pinhole_K, render, render_distorted
 from .scene import SceneKind, make_scene
 from .sfm import MapOptions, build_reconstruction
 from .trajectory import QueryPerturbation, db_arc_positions, db_pose, path_length, query_pose
 
 logger = logging.getLogger(__name__)
+
+QueryModel = Literal["PINHOLE", "SIMPLE_RADIAL", "OPENCV"]
+QUERY_DISTORTION = {  # (k1, k2, p1, p2)
+    "PINHOLE": (0.0, 0.0, 0.0, 0.0),
+    "SIMPLE_RADIAL": (-0.08, 0.0, 0.0, 0.0),
+    "OPENCV": (-0.12, 0.03, 4e-4, -3e-4),
+}
 
 
 @dataclass(frozen=True)
@@ -63,6 +71,7 @@ def export_benchmark(
     db_spacing: float = 1.5,
     perturbation: QueryPerturbation | None = None,
     map_options: MapOptions | None = None,
+    query_model: QueryModel = "PINHOLE",
 ) -> BenchmarkPaths:
     """Render a scene's db and query views and write the benchmark layout (module docstring).
 
@@ -78,10 +87,17 @@ def export_benchmark(
         perturbation: offsets of the queries from the path (default `QueryPerturbation()`).
         map_options: corner/track options of the COLMAP map; the corner budget defaults to one
             corner per 200 pixels.
+        query_model: camera model of the queries: "PINHOLE" (the db camera), "SIMPLE_RADIAL"
+            (k = -0.08) or "OPENCV" (k1, k2, p1, p2 = -0.12, 0.03, 4e-4, -3e-4); distorted
+            queries are rendered through that distortion (`render_distorted`).
 
     Returns:
         The `BenchmarkPaths` of what was written.
     """
+    if query_model not in QUERY_DISTORTION:
+        raise ValueError(
+            f"query_model must be one of {sorted(QUERY_DISTORTION)}, got {query_model!r}"
+        )
     if num_db < 2 or queries_per_condition < 0:
         raise ValueError(
             f"need num_db >= 2 and queries_per_condition >= 0, got {num_db} and "
@@ -114,16 +130,25 @@ def export_benchmark(
 
     query_names, entries, poses = [], [], {}
     span = min(arc[-1], path_length(world))
-    params = (K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5)  # COLMAP pixel convention
+    dist = QUERY_DISTORTION[query_model]
+    params = {  # COLMAP pixel convention
+        "PINHOLE": (K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5),
+        "SIMPLE_RADIAL": (K[0, 0], K[0, 2] + 0.5, K[1, 2] + 0.5, dist[0]),
+        "OPENCV": (K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, *dist),
+    }[query_model]
     for condition in conditions:
         for k in range(queries_per_condition):
             name = f"query/{condition}/{k:04d}.png"
             T = query_pose(world, rng.uniform(0.0, span), rng, perturbation)
             look = appearance(condition, rng)
-            view = render(world, T, K, image_size, look, int(rng.integers(2**31)))
+            noise_seed = int(rng.integers(2**31))
+            if query_model == "PINHOLE":
+                view = render(world, T, K, image_size, look, noise_seed)
+            else:
+                view = render_distorted(world, T, K, dist, image_size, look, noise_seed)
             write_image(images / name, view.image)
             query_names.append(name)
-            entries.append(QueryEntry(name, "PINHOLE", width, height, tuple(map(float, params))))
+            entries.append(QueryEntry(name, query_model, width, height, tuple(map(float, params))))
             poses[name] = (rotation_to_quaternion(T[:3, :3]), T[:3, 3])
     queries, gt_poses = root / "queries_with_intrinsics.txt", root / "gt_poses.txt"
     write_query_list(queries, entries)

@@ -301,7 +301,7 @@ def render_distorted(
 
     A pinhole view with the same focal lengths, large enough to cover the distorted field of view,
     is rendered and resampled at the undistorted position of every output pixel (bilinear for the
-    image, nearest for depth and surface). Depth stays the camera-frame z of the hit.
+    image, nearest for the surface); depth is then intersected exactly along each pixel's ray.
     """
     width, height = size
     ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
@@ -315,12 +315,21 @@ def render_distorted(
     map_x = (fx * xy[:, 0] + K_pinhole[0, 2]).reshape(height, width).astype(np.float32)
     map_y = (fy * xy[:, 1] + K_pinhole[1, 2]).reshape(height, width).astype(np.float32)
     image = cv2.remap(view.image, map_x, map_y, cv2.INTER_LINEAR)
-    depth = cv2.remap(view.depth, map_x, map_y, cv2.INTER_NEAREST)
     surface = cv2.remap(view.surface.astype(np.float32), map_x, map_y, cv2.INTER_NEAREST)
+    surface = surface.astype(np.int32).ravel()
+    # exact depth along each pixel's own ray, on the surface found there
+    hit = surface >= 0
+    m = surface[hit]
+    R, t = view.cam_from_world[:3, :3], view.cam_from_world[:3, 3]
+    n_cam = scene.normals[m] @ R.T
+    offset = np.einsum("nd,nd->n", n_cam, scene.origins[m] @ R.T + t)
+    rays = np.concatenate([xy[hit], np.ones((len(m), 1))], 1)
+    depth = np.zeros(width * height, np.float32)
+    depth[hit] = offset / np.einsum("nd,nd->n", n_cam, rays)
     return RenderedView(
         image,
-        depth,
-        surface.astype(np.int32),
+        depth.reshape(height, width),
+        surface.reshape(height, width),
         np.asarray(K, np.float64),
         view.cam_from_world,
         view.condition,

@@ -96,3 +96,42 @@ def test_bad_arguments(tmp_path):
         export_benchmark(tmp_path, num_db=1)
     with pytest.raises(ValueError, match="appearance condition"):
         export_benchmark(tmp_path, num_db=4, conditions=("fog!",))
+
+
+@pytest.mark.parametrize("model", ["SIMPLE_RADIAL", "OPENCV"])
+def test_distorted_queries_match_their_camera(tmp_path, model):
+    """Pixels of a distorted query lifted with the listed camera and the GT pose lie on the
+    surface rendered there; ignoring the distortion puts them far off it."""
+    import torch
+
+    from datamodules.synthetic.render import render_distorted
+    from dran_lightning.geometry import Camera, Pose
+    from dran_lightning.io.lists import read_poses, read_query_list
+
+    bench = export_benchmark(
+        tmp_path,
+        seed=4,
+        num_db=4,
+        queries_per_condition=1,
+        conditions=("day",),
+        image_size=(160, 120),
+        query_model=model,
+    )
+    world = make_scene("street", 4)
+    entry = read_query_list(bench.queries)[0]
+    assert entry.model == model
+    camera = entry.camera()
+    pose = Pose.from_colmap(*map(torch.tensor, read_poses(bench.gt_poses)[entry.name]))
+    fx, fy, cx, cy = camera.data[2:6].tolist()
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
+    view = render_distorted(world, pose.matrix().numpy(), K, camera.dist.tolist(), (160, 120))
+    ys, xs = np.nonzero(view.surface >= 0)
+    p2d = torch.tensor(np.stack([xs, ys], 1), dtype=torch.float64)
+    z = torch.tensor(view.depth[ys, xs], dtype=torch.float64)
+    quads = view.surface[ys, xs]
+    off_plane = []
+    for cam in (camera, Camera(torch.cat([camera.data[:6], torch.zeros(4)]), "PINHOLE")):
+        xyz = pose.inv().transform(cam.unproject(p2d, z)).numpy()
+        d = np.einsum("nd,nd->n", world.normals[quads], xyz - world.origins[quads])
+        off_plane.append(np.median(np.abs(d)))
+    assert off_plane[0] < 1e-3 and off_plane[1] > 20 * off_plane[0], off_plane
