@@ -126,61 +126,69 @@ def _plaster(a, b, seed, colors, footprint):
 
 
 def facade(a, b, seed, colors, params, footprint):
-    """Building facade: bricks or plaster, windows on a per-building grid, ground-floor signs.
+    """Building facade: bricks or plaster, windows on a per-building grid, ground-floor shops with
+    sign bands of "lettering" and posters. Costly patterns are evaluated only where they appear.
 
     params: [window spacing (m), storey height (m), lit-window fraction, brick flag].
     """
     spacing, storey, lit_fraction, brick_flag = params.T
     albedo = np.empty((a.shape[0], 3), np.float32)
+    emission = np.zeros_like(albedo)
     for mask, fn in ((brick_flag > 0.5, _bricks), (brick_flag <= 0.5, _plaster)):
         if mask.any():
             albedo[mask] = fn(a[mask], b[mask], seed[mask], colors[mask], footprint[mask])
+    # windows of the upper storeys
     col, row, u, v, h = _grid(a, b, spacing, storey, seed + 101)
-    present = (h < 0.85) & (row >= 1)
     half_w = 0.22 + 0.12 * hash2(col, np.zeros_like(col), seed + 5)  # same width per column
     half_h = 0.25 + 0.08 * hash2(row, np.zeros_like(row), seed + 6)
     du, dv = np.abs(u - 0.5), np.abs(v - 0.55)
+    present = (h < 0.85) & (row >= 1) & (du < half_w + 0.04) & (dv < half_h + 0.05)
     inside = present & (du < half_w) & (dv < half_h)
-    frame = present & ~inside & (du < half_w + 0.04) & (dv < half_h + 0.05)
-    glass_noise = fbm(a, b, seed + 17, footprint, 3.0, 3)
-    glass = np.stack(
-        [0.10 + 0.25 * glass_noise, 0.13 + 0.25 * glass_noise, 0.18 + 0.3 * glass_noise], 1
-    )
-    # mullions split each window into panes
-    mullion = inside & (np.minimum(np.abs(u - 0.5), np.abs(v - 0.55)) * spacing < 0.02)
-    albedo[inside] = glass[inside]
-    albedo[frame | mullion] = colors[frame | mullion, 2]
-    emission = np.zeros_like(albedo)
-    lit = inside & ~mullion & (hash2(col, row, seed + 23) < lit_fraction)
-    warmth = hash2(col, row, seed + 29)[lit]
-    emission[lit] = np.stack([1.0 + 0 * warmth, 0.75 + 0.2 * warmth, 0.45 + 0.4 * warmth], 1)
-    emission[lit] *= (0.6 + 0.4 * glass_noise[lit])[:, None]
-    # ground floor: shop windows below a sign band with stripes of "lettering"
-    sign = (b > 2.5) & (b < 3.1)
-    sign_col = np.floor(a / 4.0)
-    sign_hash = hash2(sign_col, np.full_like(sign_col, 3.0), seed + 31)
-    has_sign = sign & (sign_hash < 0.7)
-    letters = hash2(np.floor(a / 0.12), np.floor((b - 2.5) / 0.2), seed + 37) < 0.45
-    letter_band = np.abs(b - 2.8) < 0.12
-    sign_rgb = np.stack([hash2(sign_col, sign_col, seed + k) for k in (41, 43, 47)], 1)
-    sign_rgb = np.where((letters & letter_band)[:, None], 1.0 - sign_rgb, sign_rgb)
-    albedo[has_sign] = sign_rgb[has_sign]
-    emission[has_sign] = 0.5 * sign_rgb[has_sign] * (sign_hash[has_sign] < 0.4)[:, None]
-    street_level = b < 2.4
-    albedo[street_level] = _posters(
-        a[street_level],
-        b[street_level],
-        seed[street_level],
-        albedo[street_level],
-        footprint[street_level],
+    mullion = inside & (np.minimum(du, dv) * spacing < 0.02)  # splits a window into panes
+    albedo[present & ~inside | mullion] = colors[present & ~inside | mullion, 2]
+    glass = np.flatnonzero(inside & ~mullion)
+    noise = fbm(a[glass], b[glass], seed[glass] + 17, footprint[glass], 3.0, 3)
+    albedo[glass] = _glass(noise)
+    lit = hash2(col[glass], row[glass], seed[glass] + 23) < lit_fraction[glass]
+    warmth = hash2(col[glass], row[glass], seed[glass] + 29)[lit]
+    warm = np.stack([np.ones_like(warmth), 0.75 + 0.2 * warmth, 0.45 + 0.4 * warmth], 1)
+    emission[glass[lit]] = warm * (0.6 + 0.4 * noise[lit])[:, None]
+    # ground floor: posters, shop windows under sign bands (lit at night for some shops)
+    low = np.flatnonzero(b < 3.1)
+    a_l, b_l, seed_l = a[low], b[low], seed[low]
+    street = b_l < 2.4
+    albedo[low[street]] = _posters(
+        a_l[street],
+        b_l[street],
+        seed_l[street],
+        albedo[low[street]],
+        footprint[low[street]],
         1.3,
         0.4,
     )
-    shop = (b > 0.3) & (b < 2.3) & (np.abs((a / 4.0) % 1.0 - 0.5) < 0.35) & (sign_hash < 0.7)
-    albedo[shop] = glass[shop] * 0.8
-    emission[shop] = (0.6 * glass_noise[shop] * (sign_hash[shop] < 0.5))[:, None] * sign_rgb[shop]
-    grime = np.clip(1.0 - 0.25 * np.exp(-b / 0.8) * fbm(a, b, seed + 53, footprint, 2.0, 4), 0, 1)
-    return albedo * grime[:, None], emission
+    shop_col = np.floor(a_l / 4.0)
+    shop_hash = hash2(shop_col, np.full_like(shop_col, 3.0), seed_l + 31)
+    rgb = np.stack([hash2(shop_col, shop_col, seed_l + k) for k in (41, 43, 47)], 1)
+    sign = (b_l > 2.5) & (shop_hash < 0.7)
+    letters = hash2(np.floor(a_l / 0.12), np.floor((b_l - 2.5) / 0.2), seed_l + 37) < 0.45
+    rgb = np.where((letters & (np.abs(b_l - 2.8) < 0.12))[:, None], 1.0 - rgb, rgb)
+    albedo[low[sign]] = rgb[sign]
+    emission[low[sign]] = 0.5 * rgb[sign] * (shop_hash[sign] < 0.4)[:, None]
+    shop = (b_l > 0.3) & (b_l < 2.3) & (np.abs((a_l / 4.0) % 1.0 - 0.5) < 0.35) & (shop_hash < 0.7)
+    k = low[shop]
+    noise = fbm(a[k], b[k], seed[k] + 17, footprint[k], 3.0, 3)
+    albedo[k] = 0.8 * _glass(noise)
+    emission[k] = (0.6 * noise * (shop_hash[shop] < 0.5))[:, None] * rgb[shop]
+    # grime near the ground
+    near = np.flatnonzero(b < 4.0)
+    dirt = fbm(a[near], b[near], seed[near] + 53, footprint[near], 2.0, 4)
+    albedo[near] *= np.clip(1.0 - 0.25 * np.exp(-b[near] / 0.8) * dirt, 0, 1)[:, None]
+    return albedo, emission
+
+
+def _glass(noise: np.ndarray) -> np.ndarray:
+    """Dark bluish glass with reflections, (N,) noise in [0, 1] -> (N, 3)."""
+    return np.stack([0.10 + 0.25 * noise, 0.13 + 0.25 * noise, 0.18 + 0.3 * noise], 1)
 
 
 def ground(a, b, seed, colors, params, footprint):
