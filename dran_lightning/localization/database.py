@@ -78,9 +78,12 @@ class Keyframe:
     confidences: tuple[torch.Tensor, ...]  # per level (N,)
 
 
-def fingerprint(sfm: Path, images: Path, names, net: torch.nn.Module, options) -> dict:
+def fingerprint(
+    sfm: Path, images: Path, names, net: torch.nn.Module, options, compute_dtype
+) -> dict:
     """The inputs a database depends on (see the module docstring)."""
     return {
+        "compute_dtype": str(compute_dtype or torch.float32),
         "format": FORMAT_VERSION,
         "model": file_signatures(sfm, [p.name for p in model_files(sfm)]),
         "images": file_signatures(images, list(names)),
@@ -175,7 +178,7 @@ class MapDatabase:
         options = options or DatabaseOptions()
         path, sfm, images = Path(path), Path(sfm), Path(images)
         model = read_model(sfm, images)
-        wanted = fingerprint(sfm, images, model.image_names, net, options)
+        wanted = fingerprint(sfm, images, model.image_names, net, options, compute_dtype)
         existing = read_fingerprint(path)
         if existing == wanted:
             return cls(path, device)

@@ -68,7 +68,8 @@ class ConditionStats:
 
 @dataclass(frozen=True)
 class Evaluation:
-    """Per-query errors and per-condition statistics (``stats[ALL]`` covers every query)."""
+    """Per-query errors and statistics: ``stats[ALL]`` covers every query, and with several
+    conditions each has its own entry."""
 
     thresholds: tuple[tuple[float, float], ...]
     errors: dict[str, tuple[float, float]]
@@ -76,7 +77,7 @@ class Evaluation:
 
     def format(self, title: str = "") -> str:
         """A fixed-width text table, one row per condition."""
-        heads = [f"{t:g}m,{r:g}deg" for t, r in self.thresholds]
+        heads = [f"{t:.3g}m,{r:.3g}deg" for t, r in self.thresholds]
         width = max([len(c) for c in self.stats] + [9])
         lines = [title] if title else []
         lines.append(
@@ -124,7 +125,7 @@ def evaluate_poses(
         dt[idx], dR[idx] = pose_errors(rotation_matrices(q_gt), t_gt, rotation_matrices(q), t)
     missing = np.array([n not in estimates for n in names])
     conditions = np.array([condition_of(n) for n in names])
-    groups = [ALL, *sorted(set(conditions.tolist()))]
+    groups = [ALL, *sorted(set(conditions.tolist()))] if len(set(conditions)) > 1 else [ALL]
     stats = {}
     for cond in groups:
         sel = np.ones(len(names), bool) if cond == ALL else conditions == cond

@@ -1,0 +1,324 @@
+"""Per-query seconds by stage of the localization pipeline against the reference design.
+
+Both designs localize the same queries of a procedural benchmark with the same network, the same
+retrieved candidates, the same PnP and the same LM, so they must give the same poses (checked):
+
+- ours: the map database cache (built once, not timed per query), one forward pass per query,
+  all candidates matched in one batched product with the counting ratio test;
+- reference design (spec 9): no cache: the query and each of the N candidates go through the
+  network for every query, hypercolumns and features are sampled at the points on the fly, one
+  correlation per candidate, and the ratio test of every point in a Python loop (topk + item).
+
+Each (design, setting, size) runs in its own process so that the peak memory (ru_maxrss) is its
+own. Usage::
+
+    python benchmarks/bench_localize.py            # 1024x768 and 640x480, full and light
+    python benchmarks/bench_localize.py --quick    # 640x480, full only, 1 query
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+STAGES = ("network", "matching", "pnp", "refinement", "total")
+
+
+def make_model(checkpoint: str | None, width: float):
+    from dran_lightning.localization.localizer import load_model
+    from dran_lightning.models import DRAN
+
+    if checkpoint:
+        return load_model(None if checkpoint == "embedded" else checkpoint)
+    torch.manual_seed(0)
+    return DRAN(width=width)
+
+
+def reference_query(loc, model, image_root, entry, candidates):
+    """One query the reference way; returns (pose, timings)."""
+    from dran_lightning.geometry import Camera, Pose
+    from dran_lightning.io.images import read_image
+    from dran_lightning.localization.database import Keyframe
+    from dran_lightning.localization.features import prepare_image, sample_at_points
+    from dran_lightning.localization.matching import ratio_test_k
+    from dran_lightning.localization.pnp import estimate_pose_pnp
+    from dran_lightning.localization.refine import refine_pose
+
+    opts, net, t = loc.options, loc.model.extractor, dict.fromkeys(STAGES, 0.0)
+    tic = time.perf_counter()
+    image, camera = prepare_image(read_image(image_root / entry.name), entry.camera(), 1024)
+    out = net(image[None], hypercolumn=opts.hypercolumn)
+    t["network"] += time.perf_counter() - tic
+    q_hc = out.hypercolumn[0]
+    h, w = q_hc.shape[-2:]
+    k = ratio_test_k(h, w, opts.ratio_factor)
+    results = {}
+    for index in candidates:
+        tic = time.perf_counter()
+        ref_cam = Camera(torch.from_numpy(model.cameras[index]), model.camera_models[index])
+        ref_image, ref_cam = prepare_image(
+            read_image(image_root / model.image_names[index]), ref_cam, 1024
+        )
+        ref = net(
+            ref_image[None], outputs=("hypercolumn", "features"), hypercolumn=opts.hypercolumn
+        )
+        t["network"] += time.perf_counter() - tic
+        tic = time.perf_counter()
+        pose = Pose(
+            torch.from_numpy(model.R_cam_from_world[index]),
+            torch.from_numpy(model.t_cam_from_world[index]),
+        )
+        pts = model.observed_points(index, 3)
+        s = sample_at_points(
+            ref.hypercolumn[0],
+            [f[0] for f in ref.features],
+            [c[0] for c in ref.confidences],
+            ref_cam,
+            pose,
+            torch.from_numpy(model.points3D[pts]),
+            loc.model.pad,
+        )
+        keep = s.valid.numpy()
+        kf = Keyframe(
+            torch.from_numpy(model.points3D[pts[keep]]),
+            s.hypercolumn[keep],
+            tuple(f[keep] for f in s.features),
+            tuple(c[keep] for c in s.confidences),
+        )
+        if opts.mode == "light":
+            sub = loc.light_subset(len(kf.p3d))
+            kf = Keyframe(
+                kf.p3d[sub],
+                kf.hypercolumn[sub],
+                tuple(f[sub] for f in kf.features),
+                tuple(c[sub] for c in kf.confidences),
+            )
+        corr = kf.hypercolumn @ q_hc.reshape(q_hc.shape[0], -1)
+        p2d, p3d = [], []
+        for n in range(len(corr)):  # the reference's per-point loop
+            top = torch.topk(corr[n], k)
+            if opts.ratio**2 * top.values[0].item() >= top.values[-1].item():
+                a = top.indices[0].item()
+                p2d.append((4 * (a % w) + 1.5, 4 * (a // w) + 1.5))
+                p3d.append(kf.p3d[n].tolist())
+        t["matching"] += time.perf_counter() - tic
+        tic = time.perf_counter()
+        max_error = opts.pnp_max_error * float(camera.size.max()) / 1024
+        results[index] = (
+            estimate_pose_pnp(
+                np.array(p2d).reshape(-1, 2),
+                np.array(p3d).reshape(-1, 3),
+                camera,
+                max_error=max_error,
+                min_matches=opts.pnp_min_matches,
+                min_inliers=opts.pnp_min_inliers,
+            ),
+            kf,
+        )
+        t["pnp"] += time.perf_counter() - tic
+    tic = time.perf_counter()
+    ok = sorted(
+        (c for c in candidates if results[c][0].success), key=lambda c: -results[c][0].num_inliers
+    )
+    if ok:
+        init, kfs = results[ok[0]][0].q_from_world, [results[ok[0]][1]]
+    else:
+        top1 = candidates[0]
+        init = Pose(
+            torch.from_numpy(model.R_cam_from_world[top1]),
+            torch.from_numpy(model.t_cam_from_world[top1]),
+        )
+        kfs = [results[c][1] for c in candidates]
+    refined, _ = refine_pose(
+        loc.optimizers,
+        kfs,
+        [f[0] for f in out.features],
+        [c[0] for c in out.confidences],
+        camera,
+        init,
+        opts.levels,
+    )
+    t["refinement"] = time.perf_counter() - tic
+    t["total"] = sum(t[s] for s in STAGES[:-1])
+    return (refined if refined is not None else init), t
+
+
+def worker(args) -> dict:
+    """Run one design on one benchmark in this process and report timings and peak memory."""
+    from dran_lightning.io.colmap import read_model
+    from dran_lightning.io.lists import read_query_list
+    from dran_lightning.localization import Localizer, LocalizerOptions
+
+    torch.set_num_threads(args.threads)
+    bench = Path(args.bench)
+    mode = "light" if args.setting == "light" else "full"
+    options = LocalizerOptions(mode=mode, lm_iters=args.lm_iters, compute_dtype=args.dtype)
+    loc = Localizer(make_model(args.checkpoint, args.width), options)
+    build = 0.0
+    if args.design == "ours":
+        tic = time.perf_counter()
+        loc.load_map(bench / "sfm", bench / "images", bench / f"db-{mode}.h5", progress=False)
+        build = time.perf_counter() - tic
+        retrieved = {}
+    else:  # the same candidates as ours (retrieval is a separate stage in the reference)
+        retrieved = json.loads(Path(args.candidates).read_text())
+    entries = read_query_list(bench / "queries_with_intrinsics.txt")[: args.num_queries]
+    model = read_model(bench / "sfm")
+    timings, poses = [], {}
+    with torch.no_grad():
+        for entry in entries:
+            if args.design == "ours":
+                res = loc.localize_list([entry], bench / "images")[0]
+                pose, t = res.q_from_world, res.timings
+                retrieved[entry.name] = [
+                    model.index(n) for n in res.retrieved[: options.num_candidates]
+                ]
+            else:
+                pose, t = reference_query(
+                    loc, model, bench / "images", entry, retrieved[entry.name]
+                )
+            timings.append({s: t[s] for s in STAGES})
+            poses[entry.name] = pose.matrix().tolist()
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {
+        "timings": timings,
+        "poses": poses,
+        "peak_mb": peak_mb,
+        "build_s": build,
+        "retrieved": retrieved,
+    }
+
+
+def run_worker(bench, design, setting, dtype, args, candidates: dict | None = None) -> dict:
+    extra = []
+    if candidates is not None:
+        path = Path(bench) / "candidates.json"
+        path.write_text(json.dumps(candidates))
+        extra = ["--candidates", str(path)]
+    cmd = [
+        sys.executable,
+        __file__,
+        *extra,
+        "--worker",
+        "--bench",
+        str(bench),
+        "--design",
+        design,
+        "--setting",
+        setting,
+        "--dtype",
+        dtype,
+        "--num-queries",
+        str(args.num_queries),
+        "--lm-iters",
+        str(args.lm_iters),
+        "--threads",
+        str(args.threads),
+        "--width",
+        str(args.width),
+    ] + (["--checkpoint", args.checkpoint] if args.checkpoint else [])
+    out = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if out.returncode:
+        raise RuntimeError(f"worker {design}/{setting}/{dtype} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def pose_difference(a: dict, b: dict) -> tuple[float, float]:
+    from dran_lightning.geometry import Pose
+
+    worst_R = worst_t = 0.0
+    for name in a:
+        pa, pb = (Pose.from_matrix(torch.tensor(x[name], dtype=torch.float64)) for x in (a, b))
+        dR, dt = (pa.inv() @ pb).magnitude()
+        worst_R, worst_t = max(worst_R, float(dR)), max(worst_t, float(dt))
+    return worst_R, worst_t
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--quick", action="store_true", help="640x480, full setting, 1 query")
+    p.add_argument("--checkpoint", default=None, help="'embedded', a path, or none: random DRAN")
+    p.add_argument("--width", type=float, default=1.0, help="random DRAN width (no checkpoint)")
+    p.add_argument("--num-queries", type=int, default=2)
+    p.add_argument("--lm-iters", type=int, default=100)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--no-bf16", action="store_true")
+    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--bench", help=argparse.SUPPRESS)
+    p.add_argument("--candidates", help=argparse.SUPPRESS)
+    p.add_argument("--design", choices=("ours", "reference"), help=argparse.SUPPRESS)
+    p.add_argument("--setting", choices=("full", "light"), default="full", help=argparse.SUPPRESS)
+    p.add_argument(
+        "--dtype", choices=("float32", "bfloat16"), default="float32", help=argparse.SUPPRESS
+    )
+    args = p.parse_args()
+    if args.worker:
+        print(json.dumps(worker(args)))
+        return
+    from datamodules.synthetic import export_benchmark
+
+    if args.quick:
+        args.num_queries = 1
+    sizes = [(640, 480)] if args.quick else [(1024, 768), (640, 480)]
+    settings = ["full"] if args.quick else ["full", "light"]
+    dtypes = ["float32"] + ([] if args.no_bf16 else ["bfloat16"])
+    net = f"checkpoint {args.checkpoint}" if args.checkpoint else f"random DRAN width {args.width}"
+    print(
+        f"bench_localize: {net}, {args.threads} threads, {args.num_queries} queries, N=5, "
+        f"LM {args.lm_iters} iters/level; seconds per query (mean)"
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        for size in sizes:
+            bench = export_benchmark(
+                Path(tmp) / f"b{size[0]}",
+                seed=0,
+                num_db=8,
+                queries_per_condition=args.num_queries,
+                conditions=("day",),
+                image_size=size,
+            )
+            for setting in settings:
+                ours = [
+                    (f"ours {d}", run_worker(bench.root, "ours", setting, d, args)) for d in dtypes
+                ]
+                candidates = ours[0][1]["retrieved"]
+                ref = run_worker(bench.root, "reference", setting, "float32", args, candidates)
+                rows = [("reference", ref), *ours]
+                print(f"\n{size[0]}x{size[1]} {setting}:")
+                print(
+                    f"  {'design':<16}"
+                    + "".join(f"{s:>11}" for s in STAGES)
+                    + f"{'speed-up':>10}{'peak MB':>9}"
+                )
+                base = np.mean([t["total"] for t in ref["timings"]])
+                for label, r in rows:
+                    mean = {s: np.mean([t[s] for t in r["timings"]]) for s in STAGES}
+                    print(
+                        f"  {label:<16}"
+                        + "".join(f"{mean[s]:>11.3f}" for s in STAGES)
+                        + f"{base / mean['total']:>9.2f}x{r['peak_mb']:>9.0f}"
+                    )
+                for label, r in rows[1:]:
+                    dR, dt = pose_difference(ref["poses"], r["poses"])
+                    print(
+                        f"  {label}: database build {r['build_s']:.1f} s for 8 keyframes (once); "
+                        f"max pose difference to the reference design {dR:.3g} deg, {dt:.3g} m"
+                    )
+
+
+if __name__ == "__main__":
+    main()
