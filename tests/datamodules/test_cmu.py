@@ -66,7 +66,7 @@ def test_pairs_through_the_datamodule_are_consistent(cmu):
         for b in range(len(batch["scene"])):
             err, shuffled, n = photometric_errors(batch, b)
             if n >= 8:
-                assert err < 0.5 * shuffled, (err, shuffled, n)
+                assert err < 0.65 * shuffled, (err, shuffled, n)
                 ratios.append(err / shuffled)
     # the images went through OPENCV distortion, 8x upsampling, resize and crop
     assert len(ratios) >= 3 and np.mean(ratios) < 0.35

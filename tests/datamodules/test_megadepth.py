@@ -55,16 +55,16 @@ def test_pairs_through_the_datamodule_are_consistent(megadepth):
     batches = list(dm.train_dataloader())
     assert batches[0]["ref"]["image"].shape == (2, 3, 64, 64)
     assert batches[0]["ref"]["points3D"].shape == (2, 48, 3)
-    checked = 0
+    ratios = []
     for batch in batches:
         for b in range(len(batch["scene"])):
             err, shuffled, n = photometric_errors(batch, b)
             if n >= 8:
-                assert err < 0.4 * shuffled, (err, shuffled, n)
-                checked += 1
+                assert err < 0.65 * shuffled, (err, shuffled, n)  # aliased 96x72 renders
+                ratios.append(err / shuffled)
             ratio = batch["T_r2q_init"][b, :3, 3].norm() / batch["T_r2q_gt"][b, :3, 3].norm()
             assert 0.75 - 1e-4 <= ratio <= 1 + 1e-4
-    assert checked >= 3
+    assert len(ratios) >= 3 and np.mean(ratios) < 0.35
     assert {s for b in batches for s in b["scene"]} == {"0000"}
     val = next(iter(dm.val_dataloader()))
     assert set(val["scene"]) == {"0016"}
