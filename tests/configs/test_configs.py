@@ -1,0 +1,105 @@
+"""Every config in configs/ parses; ours instantiate; the synthetic ones fit through the CLI."""
+
+from pathlib import Path
+
+import pytest
+import torch
+from pytorch_lightning.cli import LightningCLI
+
+from dran_lightning.cli import main as dran_main
+from dran_lightning.lit import DRANLocalizationModule, DRANRetrievalModule
+from dran_lightning.lit.cli import CLI_KWARGS, run_lightning_cli
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+OURS = {
+    "dran_megadepth.yaml": DRANLocalizationModule,
+    "dran_cmu.yaml": DRANLocalizationModule,
+    "synthetic_localization.yaml": DRANLocalizationModule,
+    "synthetic_retrieval.yaml": DRANRetrievalModule,
+}
+TINY = {
+    "synthetic_retrieval.yaml": [
+        "--data.init_args.image_size=[64, 48]",
+        "--data.init_args.num_negatives=2",
+        "--model.init_args.num_negatives=2",
+        "--data.init_args.batch_size=2",
+    ],
+    "synthetic_localization.yaml": [
+        "--model.init_args.init_from=null",
+        "--model.init_args.num_iters=2",
+        "--data.init_args.image_size=[96, 64]",
+        "--data.init_args.max_num_points3D=64",
+        "--data.init_args.batch_size=1",
+    ],
+}
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+class _ParseOnly(LightningCLI):
+    """Resolves every class_path and checks init_args against the signatures, builds nothing."""
+
+    def instantiate_classes(self) -> None:
+        pass
+
+
+def test_every_config_file_parses():
+    files = sorted(CONFIGS.glob("*.yaml"))
+    assert {f.name for f in files} >= set(OURS)
+    for path in files:
+        from pytorch_lightning import LightningDataModule, LightningModule
+
+        cli = _ParseOnly(LightningModule, LightningDataModule, args=["--config", str(path)],
+                         run=False, **CLI_KWARGS)  # fmt: skip
+        assert cli.config["model"]["class_path"], path.name
+
+
+@pytest.mark.parametrize("name", sorted(OURS))
+def test_our_configs_instantiate(name, tmp_path):
+    cli = run_lightning_cli(
+        ["--config", str(CONFIGS / name), f"--trainer.default_root_dir={tmp_path}",
+         f"--trainer.logger.init_args.save_dir={tmp_path}"],
+        run=False,
+    )  # fmt: skip
+    assert type(cli.model) is OURS[name]
+    assert cli.trainer.gradient_clip_val == 1.0
+    assert cli.trainer.gradient_clip_algorithm == "value"
+
+
+def test_paper_configs_hold_the_paper_set_up():
+    megadepth = run_lightning_cli(["--config", str(CONFIGS / "dran_megadepth.yaml")], run=False)
+    cmu = run_lightning_cli(["--config", str(CONFIGS / "dran_cmu.yaml")], run=False)
+    assert (megadepth.model.hparams.lr, cmu.model.hparams.lr) == (5e-6, 1e-5)
+    assert (megadepth.model.model.pad, cmu.model.model.pad) == (2, 3)
+    assert megadepth.model.model.num_iters == cmu.model.model.num_iters == 15
+    assert (megadepth.trainer.max_steps, cmu.trainer.max_steps) == (20000, 40000)
+    assert (megadepth.datamodule.hparams.batch_size, cmu.datamodule.hparams.batch_size) == (6, 3)
+    assert megadepth.model.hparams.width == cmu.model.hparams.width == 1.0
+
+
+def test_print_config_through_the_dran_command(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        dran_main(["fit", "--config", str(CONFIGS / "synthetic_retrieval.yaml"), "--print_config"])
+    assert exit_info.value.code in (0, None)
+    printed = capsys.readouterr().out
+    assert "class_path: dran_lightning.lit.DRANRetrievalModule" in printed
+    assert "class_path: datamodules.SyntheticRetrievalDataModule" in printed
+
+
+@pytest.mark.parametrize("name", sorted(TINY))
+def test_synthetic_config_fast_dev_run_through_the_cli(name, tmp_path):
+    torch.manual_seed(0)
+    cli = run_lightning_cli(
+        ["fit", "--config", str(CONFIGS / name), "--trainer.fast_dev_run=true",
+         "--model.init_args.width=0.125", f"--trainer.default_root_dir={tmp_path}",
+         f"--trainer.logger.init_args.save_dir={tmp_path}", *TINY[name]],
+    )  # fmt: skip
+    assert cli.trainer.state.finished
+    assert cli.trainer.global_step == 1
+    assert torch.isfinite(cli.trainer.callback_metrics["train/loss"])
