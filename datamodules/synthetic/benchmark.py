@@ -72,6 +72,7 @@ def export_benchmark(
     perturbation: QueryPerturbation | None = None,
     map_options: MapOptions | None = None,
     query_model: QueryModel = "PINHOLE",
+    supersample: int = 1,
 ) -> BenchmarkPaths:
     """Render a scene's db and query views and write the benchmark layout (module docstring).
 
@@ -90,6 +91,7 @@ def export_benchmark(
         query_model: camera model of the queries: "PINHOLE" (the db camera), "SIMPLE_RADIAL"
             (k = -0.08) or "OPENCV" (k1, k2, p1, p2 = -0.12, 0.03, 4e-4, -3e-4); distorted
             queries are rendered through that distortion (`render_distorted`).
+        supersample: shading samples per pixel and axis of every view (anti-aliasing).
 
     Returns:
         The `BenchmarkPaths` of what was written.
@@ -119,7 +121,7 @@ def export_benchmark(
     arc = db_arc_positions(world, num_db, db_spacing)
     for i, s in enumerate(arc):
         name = f"db/{i:04d}.png"
-        view = render(world, db_pose(world, i, s), K, image_size, "day", seed + i)
+        view = render(world, db_pose(world, i, s), K, image_size, "day", seed + i, supersample)
         write_image(images / name, view.image)
         db_names.append(name)
         db_views.append(view)
@@ -143,9 +145,11 @@ def export_benchmark(
             look = appearance(condition, rng)
             noise_seed = int(rng.integers(2**31))
             if query_model == "PINHOLE":
-                view = render(world, T, K, image_size, look, noise_seed)
+                view = render(world, T, K, image_size, look, noise_seed, supersample)
             else:
-                view = render_distorted(world, T, K, dist, image_size, look, noise_seed)
+                view = render_distorted(
+                    world, T, K, dist, image_size, look, noise_seed, supersample
+                )
             write_image(images / name, view.image)
             query_names.append(name)
             entries.append(QueryEntry(name, query_model, width, height, tuple(map(float, params))))

@@ -7,25 +7,18 @@ from .datasets import SyntheticPairs, SyntheticTuples, WorldConfig
 from .trajectory import QueryPerturbation
 
 
-def _world(
-    scene_kinds,
-    num_scenes,
-    image_size,
-    fov_deg,
-    conditions,
-    max_lateral,
-    reference_conditions=("day",),
-    jitter=True,
-) -> WorldConfig:
+def _world(h) -> WorldConfig:
+    """The `WorldConfig` of a datamodule's hyperparameters."""
     return WorldConfig(
-        reference_conditions=tuple(reference_conditions),
-        jitter=jitter,
-        scene_kinds=tuple(scene_kinds),
-        num_scenes=num_scenes,
-        image_size=(int(image_size[0]), int(image_size[1])),
-        fov_deg=fov_deg,
-        conditions=tuple(conditions),
-        perturbation=QueryPerturbation(lateral=(0.0, max_lateral)),
+        scene_kinds=tuple(h.scene_kinds),
+        num_scenes=h.num_scenes,
+        image_size=(int(h.image_size[0]), int(h.image_size[1])),
+        fov_deg=h.fov_deg,
+        conditions=tuple(h.conditions),
+        reference_conditions=tuple(h.get("reference_conditions", ("day",))),
+        jitter=h.jitter,
+        supersample=h.supersample,
+        perturbation=QueryPerturbation(lateral=(0.0, h.max_lateral)),
     )
 
 
@@ -41,6 +34,7 @@ class SyntheticPairsDataModule(EpochDataModule):
         conditions: appearance conditions drawn for the queries.
         reference_conditions: appearance conditions drawn for the references.
         jitter: random per-view variation of the conditions (sun, exposure, tint).
+        supersample: shading samples per pixel and axis (anti-aliasing at supersample**2 cost).
         fov_deg: horizontal field of view.
         max_lateral: largest sideways offset of a query from its reference's path (m).
         train_pairs, val_pairs: items per epoch.
@@ -59,6 +53,7 @@ class SyntheticPairsDataModule(EpochDataModule):
         conditions: tuple[str, ...] = ("day", "overcast", "dusk", "night", "winter", "autumn"),
         reference_conditions: tuple[str, ...] = ("day",),
         jitter: bool = True,
+        supersample: int = 1,
         fov_deg: float = 70.0,
         max_lateral: float = 1.5,
         train_pairs: int = 512,
@@ -76,16 +71,7 @@ class SyntheticPairsDataModule(EpochDataModule):
 
     def setup(self, stage: str | None = None) -> None:
         h = self.hparams
-        world = _world(
-            h.scene_kinds,
-            h.num_scenes,
-            h.image_size,
-            h.fov_deg,
-            h.conditions,
-            h.max_lateral,
-            h.reference_conditions,
-            h.jitter,
-        )
+        world = _world(h)
         common = dict(
             seed=h.seed,
             max_num_points3D=h.max_num_points3D,
@@ -116,6 +102,7 @@ class SyntheticRetrievalDataModule(EpochDataModule):
         num_scenes: int = 16,
         conditions: tuple[str, ...] = ("day", "overcast", "dusk", "night", "winter", "autumn"),
         jitter: bool = True,
+        supersample: int = 1,
         fov_deg: float = 70.0,
         max_lateral: float = 1.5,
         train_tuples: int = 512,
@@ -131,15 +118,7 @@ class SyntheticRetrievalDataModule(EpochDataModule):
 
     def setup(self, stage: str | None = None) -> None:
         h = self.hparams
-        world = _world(
-            h.scene_kinds,
-            h.num_scenes,
-            h.image_size,
-            h.fov_deg,
-            h.conditions,
-            h.max_lateral,
-            jitter=h.jitter,
-        )
+        world = _world(h)
         common = dict(
             seed=h.seed,
             num_negatives=h.num_negatives,

@@ -34,6 +34,7 @@ class WorldConfig:
     kind; image_size: (width, height) of the renders; fov_deg: horizontal field of view;
     conditions: appearance conditions of the queries; reference_conditions: of the references;
     jitter: random per-view variation of the conditions (sun direction, exposure, tint);
+    supersample: shading samples per pixel and axis (anti-aliasing, see `render`);
     perturbation: offsets of a query from its reference's path position.
     """
 
@@ -44,6 +45,7 @@ class WorldConfig:
     conditions: tuple[str, ...] = ("day", "overcast", "dusk", "night", "winter", "autumn")
     reference_conditions: tuple[str, ...] = ("day",)
     jitter: bool = True
+    supersample: int = 1
     perturbation: QueryPerturbation = field(default_factory=lambda: QueryPerturbation((0.0, 1.5)))
 
 
@@ -80,7 +82,9 @@ class _WorldDataset(Dataset):
 
     def _render(self, scene: Scene, T: np.ndarray, condition: str, rng) -> RenderedView:
         look = appearance(condition, rng if self.config.jitter else None)
-        return render(scene, T, self.K, self.config.image_size, look, int(rng.integers(2**31)))
+        noise_seed = int(rng.integers(2**31))
+        size, supersample = self.config.image_size, self.config.supersample
+        return render(scene, T, self.K, size, look, noise_seed, supersample)
 
     def _view(self, view: RenderedView) -> PreparedView:
         return PreparedView(view.image, self.camera, view.cam_from_world)

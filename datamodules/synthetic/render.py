@@ -165,9 +165,9 @@ def shade(
     cam_from_world: np.ndarray,
     K: np.ndarray,
     look: Appearance,
-    seed: int = 0,
 ) -> np.ndarray:
-    """Shaded RGB image (H, W, 3) in [0, 1] of ray-cast ``hits`` under the condition ``look``."""
+    """Scene radiance (H, W, 3) of ray-cast ``hits`` under the condition ``look``, exposed and
+    clipped to [0, 1], before the sensor effects (`sensor`)."""
     height, width = hits.depth.shape
     R, t = cam_from_world[:3, :3].astype(np.float32), cam_from_world[:3, 3].astype(np.float32)
     f = float(K[0, 0])
@@ -217,8 +217,12 @@ def shade(
             cos = np.clip(np.einsum("nd,nd->n", n_world, to_light), 0.0, None) / np.sqrt(r2)
             irradiance += look.lamps * (cos / (r2 + 0.5))[:, None] * color
     radiance[idx] = albedo * irradiance + look.emission * emission
-    image = radiance.reshape(height, width, 3) * look.exposure
-    image = np.clip(image, 0.0, 1.0)
+    return np.clip(radiance.reshape(height, width, 3) * look.exposure, 0.0, 1.0)
+
+
+def sensor(image: np.ndarray, look: Appearance, seed: int = 0) -> np.ndarray:
+    """Gamma, blur and noise of the condition ``look`` applied to an image (H, W, 3) in [0, 1];
+    ``seed`` seeds the noise."""
     if look.gamma != 1.0:
         image **= look.gamma
     if look.blur_sigma > 0:
@@ -240,6 +244,7 @@ def render(
     size: tuple[int, int],
     condition: str | Appearance = "day",
     seed: int = 0,
+    supersample: int = 1,
 ) -> RenderedView:
     """Render RGB and depth of ``scene`` for one view.
 
@@ -250,10 +255,25 @@ def render(
         size: (width, height) in pixels.
         condition: an `Appearance` or a preset name (see `appearance.CONDITIONS`).
         seed: seed of the sensor noise.
+        supersample: shade ``supersample**2`` samples per pixel (anti-aliasing; cost grows as
+            its square). Depth and surface stay those of the pixel centres.
     """
+    if supersample < 1:
+        raise ValueError(f"supersample must be >= 1, got {supersample}")
     look = condition if isinstance(condition, Appearance) else appearance(condition)
     hits = raycast(scene, cam_from_world, K, size)
-    image = shade(scene, hits, cam_from_world, K, look, seed)
+    if supersample == 1:
+        radiance = shade(scene, hits, cam_from_world, K, look)
+    else:  # shade s x s samples per pixel, then average them (cv2 area resampling)
+        s = supersample
+        K_fine = np.array(K, np.float64)
+        K_fine[:2] *= s
+        K_fine[:2, 2] += (s - 1) / 2  # pixel-centre convention: c' = (c + 0.5) s - 0.5
+        fine_size = (size[0] * s, size[1] * s)
+        fine = raycast(scene, cam_from_world, K_fine, fine_size)
+        radiance = shade(scene, fine, cam_from_world, K_fine, look)
+        radiance = cv2.resize(radiance, size, interpolation=cv2.INTER_AREA)
+    image = sensor(radiance, look, seed)
     return RenderedView(
         image,
         hits.depth,
@@ -295,6 +315,7 @@ def render_distorted(
     size: tuple[int, int],
     condition: str | Appearance = "day",
     seed: int = 0,
+    supersample: int = 1,
 ) -> RenderedView:
     """Render through an OPENCV camera: intrinsics ``K (3, 3)`` (pixel-centre convention) and
     distortion ``dist = (k1, k2, p1, p2)``; SIMPLE_RADIAL is ``(k, 0, 0, 0)``.
@@ -311,7 +332,7 @@ def render_distorted(
     lo, hi = xy.min(0), xy.max(0)
     K_pinhole = np.array([[fx, 0, 1 - fx * lo[0]], [0, fy, 1 - fy * lo[1]], [0, 0, 1]])
     pinhole_size = (int(np.ceil(fx * (hi[0] - lo[0]))) + 3, int(np.ceil(fy * (hi[1] - lo[1]))) + 3)
-    view = render(scene, cam_from_world, K_pinhole, pinhole_size, condition, seed)
+    view = render(scene, cam_from_world, K_pinhole, pinhole_size, condition, seed, supersample)
     map_x = (fx * xy[:, 0] + K_pinhole[0, 2]).reshape(height, width).astype(np.float32)
     map_y = (fy * xy[:, 1] + K_pinhole[1, 2]).reshape(height, width).astype(np.float32)
     image = cv2.remap(view.image, map_x, map_y, cv2.INTER_LINEAR)

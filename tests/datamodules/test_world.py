@@ -1,3 +1,4 @@
+import cv2
 import numpy as np
 import pytest
 
@@ -113,3 +114,30 @@ def test_conditions_change_appearance(street):
         render(street, T, K, SIZE, "rainbow")
     with pytest.raises(ValueError, match="scene kind"):
         make_scene("castle", 0)
+
+
+def test_supersampling_antialiases(street):
+    """Supersampled views keep the exact depth and agree better across viewpoints."""
+    from dataclasses import replace
+
+    K = pinhole_K(*SIZE)
+    point, heading = path_frame(street, 8.0)
+    T_a = camera_pose(point, heading + 40.0)
+    T_b = camera_pose(point + np.array([0.4, 0.2, 0.0]), heading + 44.0)
+    look = replace(appearance("overcast"), noise_std=0.0)
+    errors = []
+    for s in (1, 3):
+        view_a, view_b = (render(street, T, K, SIZE, look, supersample=s) for T in (T_a, T_b))
+        xyz, px_a = _lift(view_a, step=1)
+        uv, z = _project(view_b, xyz)
+        r = np.round(uv).astype(int)
+        ok = (r >= 0).all(1) & (r[:, 0] < SIZE[0]) & (r[:, 1] < SIZE[1])
+        ok[ok] &= np.abs(view_b.depth[r[ok, 1], r[ok, 0]] - z[ok]) < 0.01 * z[ok]
+        maps = uv[ok].astype(np.float32)[:, None]
+        seen_b = cv2.remap(view_b.image, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR)[:, 0]
+        diff = view_a.image[px_a[ok, 1], px_a[ok, 0]] - seen_b
+        errors.append(np.abs(diff).mean())
+        np.testing.assert_array_equal(view_a.depth, raycast(street, T_a, K, SIZE).depth)
+    assert errors[1] < 0.85 * errors[0], errors
+    with pytest.raises(ValueError, match="supersample"):
+        render(street, T_a, K, SIZE, supersample=0)
