@@ -1,6 +1,7 @@
-"""Speed of the procedural world: frames per second of `render` at 640x480 per condition and scene,
-the ray-casting stage against a brute-force baseline (every quad against every pixel, measured in
-the same run, checked to give the same depth), and the time of a small `export_benchmark`.
+"""Speed of the procedural world: frames per second of `render` at 640x480 per condition and scene
+(and with 2x2 supersampling), the ray-casting stage against a brute-force baseline (every quad
+against every pixel, measured in the same run, checked to give the same depth), and the time of a
+small `export_benchmark`.
 
     .venv/bin/python benchmarks/bench_world.py [--quick] [--size 640 480] [--repeats 3]
 """
@@ -87,6 +88,11 @@ def main() -> None:
                 f"  {kind:9s} {condition:12s} {num_views / total:5.2f} frames/s"
                 f" ({1e3 * total / num_views:6.1f} ms/frame)"
             )
+    scene = make_scene("street", seed=0)
+    T = db_pose(scene, 0, 3.0)
+    for s in (1, 2):
+        dt = best_of(repeats, lambda s=s: render(scene, T, K, size, "day", supersample=s))[0]
+        print(f"  street day supersample={s}: {1 / dt:5.2f} frames/s ({1e3 * dt:6.1f} ms/frame)")
     with tempfile.TemporaryDirectory() as root:
         start = time.perf_counter()
         paths = export_benchmark(root, num_db=12, queries_per_condition=3, image_size=(320, 240))
