@@ -1,14 +1,15 @@
 """An SfM-like COLMAP map of rendered reference views, built from exact geometry.
 
-Corners are detected in every view (``cv2.goodFeaturesToTrack`` + sub-pixel refinement), lifted to
-3D with the rendered depth (inverse depth interpolated bilinearly, exact on planes; only where the
-four neighbouring pixels see the same surface), and merged into tracks: a corner of view i is
-matched to the detected corner of view j nearest to its reprojection (within ``match_radius``
-pixels) when the reprojection is visible in j (same surface, consistent depth) and both lifts agree
-in 3D. Tracks are the connected components of these matches; a point is kept when it is seen in at
-least ``min_track_length`` views with one observation per view. The 3D point is the mean of the
-lifts; 2D observations are the detected corners (plus optional Gaussian noise).
-"""
+Corners are detected in every view (``cv2.goodFeaturesToTrack`` + sub-pixel refinement) and lifted
+to 3D with the rendered depth (inverse depth interpolated bilinearly, exact on planes; only where
+the four neighbouring pixels see the same surface). Each lifted corner of view i is reprojected
+into the views j within ``max_view_gap``; where it is visible there (same surface, consistent
+depth) it is merged with the detected corner of j nearest to the reprojection (within
+``match_radius`` pixels, lifts agreeing in 3D), or else observed at the reprojection itself.
+Tracks are the connected components of the merges; the 3D point is the mean of their lifts,
+observations farther than ``max_reprojection_error`` from it are dropped, and a point is kept when
+at least ``min_track_length`` views observe it (one observation per view). Observations are the
+detected corners or reprojections, plus optional Gaussian noise."""
 
 from __future__ import annotations
 
