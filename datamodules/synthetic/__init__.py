@@ -3,7 +3,7 @@ export of a scene as a COLMAP localization benchmark."""
 
 from .appearance import CONDITIONS, Appearance, appearance
 from .benchmark import BenchmarkPaths, export_benchmark
-from .render import RenderedView, camera_pose, pinhole_K, raycast, render
+from .render import RenderedView, camera_pose, pinhole_K, raycast, render, render_distorted
 from .scene import Scene, make_scene
 from .sfm import MapOptions, build_reconstruction
 from .trajectory import QueryPerturbation, db_pose, query_pose
@@ -26,4 +26,5 @@ __all__ = [
     "query_pose",
     "raycast",
     "render",
+    "render_distorted",
 ]

@@ -160,6 +160,8 @@ class SyntheticPairs(_WorldDataset):
         max_tries: int = 8,
     ):
         super().__init__(config, length, split, seed)
+        if max_tries < 1:
+            raise ValueError(f"max_tries must be >= 1, got {max_tries}")
         if not 0 <= min_overlap < max_overlap <= 1:
             raise ValueError(
                 f"need 0 <= min_overlap < max_overlap <= 1, got {min_overlap}, {max_overlap}"
