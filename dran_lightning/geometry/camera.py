@@ -97,7 +97,13 @@ class Camera(TensorValue):
     # ----------------------------------------------------------------- constructors
     @classmethod
     def from_model(cls, model: str, width, height, params, dtype=torch.float64) -> Camera:
-        """From a COLMAP model name, size and COLMAP-convention parameters (..., P)."""
+        """From a COLMAP model name and COLMAP-convention values.
+
+        Args:
+            model: one of :data:`CAMERA_MODELS`.
+            width, height: image size, scalars or (...) tensors.
+            params: the model's COLMAP parameters, (..., P), principal point with COLMAP's +0.5.
+        """
         _check_model(model)
         params = torch.as_tensor(params, dtype=dtype)
         if params.shape[-1:] != (CAMERA_MODELS[model],):

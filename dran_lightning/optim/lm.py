@@ -221,7 +221,6 @@ class FeatureMetricLM(nn.Module):
         inputs = (p3d, F_ref, W_ref, F_q, C_q, camera, mask)
         lambda_ = self.dampingnet().to(device, dtype)
         B = p3d.shape[0]
-        eye = torch.eye(6, device=device, dtype=dtype).expand(B, 6, 6)
         failed = torch.zeros(B, dtype=torch.bool, device=device)
         status = torch.full((B,), int(LMStatus.MAX_ITERS), dtype=torch.long, device=device)
         costs = []
@@ -230,30 +229,12 @@ class FeatureMetricLM(nn.Module):
             costs.append(self._mean_cost(rho, valid))
             J_p2d = self.jacobian_fn(camera, pose, p3d, p3d_cam)
             g, H = normal_equations(r, dF, J_p2d, drho * w_unc)
-            diag = H.diagonal(dim1=-2, dim2=-1)
-            H_damped = H + torch.diag_embed((lambda_ * diag).clamp(min=1e-6))
-
-            not_finite = ~(torch.isfinite(g).all(-1) & torch.isfinite(H).flatten(1).all(-1))
-            too_few = valid.sum(-1) < self.min_valid
-            probe = torch.where(not_finite[:, None, None], eye, H_damped.detach())
-            singular = (torch.linalg.cholesky_ex(probe).info != 0) | (
-                diag.detach().amin(-1) <= torch.finfo(dtype).tiny
-            )
-            code = torch.where(not_finite, int(LMStatus.NAN), int(LMStatus.TOO_FEW_POINTS))
-            code = torch.where(not_finite | too_few, code, int(LMStatus.SINGULAR))
-            new_fail = ~failed & (not_finite | too_few | singular)
-            status = torch.where(new_fail, code, status)
-            failed = failed | new_fail
-
-            L = torch.linalg.cholesky_ex(torch.where(failed[:, None, None], eye, H_damped)).L
-            g_safe = torch.where(failed[:, None], 0, g)
-            delta = -torch.cholesky_solve(g_safe.unsqueeze(-1), L).squeeze(-1)
+            delta, g, failed, status = self._damped_step(g, H, lambda_, valid, failed, status)
             pose = pose.retract(delta)
 
+            # |dw| is the angle of exp(dw): the reference's T_delta.magnitude() without arccos
             dt, dR = delta[:, :3].norm(dim=-1), torch.rad2deg(delta[:, 3:].norm(dim=-1))
-            stop = (g_safe.norm(dim=-1) < self.grad_stop) | (
-                (dt < self.dt_stop) & (dR < self.dR_stop)
-            )
+            stop = (g.norm(dim=-1) < self.grad_stop) | ((dt < self.dt_stop) & (dR < self.dR_stop))
             if not self.training and i % 10 == 0 and bool(stop.all()):
                 break
         _, _, rho, _, _, valid, _ = self._residuals(pose, *inputs, False)
@@ -262,6 +243,28 @@ class FeatureMetricLM(nn.Module):
         status = torch.where(failed | ~stop, status, int(LMStatus.CONVERGED))
         status = torch.where(finite_pose, status, int(LMStatus.NAN))
         return LMResult(pose, status, torch.stack(costs, -1), valid.sum(-1))
+
+    def _damped_step(self, g, H, lambda_, valid, failed, status):
+        """The LM step (B, 6) from g (B, 6) and H (B, 6, 6), with the failure bookkeeping.
+
+        Returns the step, g with failed elements zeroed, and the updated failed mask and status.
+        """
+        eye = torch.eye(6, device=H.device, dtype=H.dtype).expand_as(H)
+        diag = H.diagonal(dim1=-2, dim2=-1)
+        H_damped = H + torch.diag_embed((lambda_ * diag).clamp(min=1e-6))
+        not_finite = ~(torch.isfinite(g).all(-1) & torch.isfinite(H).flatten(1).all(-1))
+        too_few = valid.sum(-1) < self.min_valid
+        probe = torch.where(not_finite[:, None, None], eye, H_damped.detach())
+        no_information = diag.detach().amin(-1) <= torch.finfo(H.dtype).tiny
+        singular = (torch.linalg.cholesky_ex(probe).info != 0) | no_information
+        code = torch.where(not_finite, int(LMStatus.NAN), int(LMStatus.TOO_FEW_POINTS))
+        code = torch.where(not_finite | too_few, code, int(LMStatus.SINGULAR))
+        new_fail = ~failed & (not_finite | too_few | singular)
+        status = torch.where(new_fail, code, status)
+        failed = failed | new_fail
+        L = torch.linalg.cholesky_ex(torch.where(failed[:, None, None], eye, H_damped)).L
+        g = torch.where(failed[:, None], 0, g)
+        return -torch.cholesky_solve(g.unsqueeze(-1), L).squeeze(-1), g, failed, status
 
     @staticmethod
     def _check_inputs(p3d, F_ref, W_ref, F_q, C_q, camera, T_init, mask) -> None:

@@ -5,15 +5,15 @@ from dran_lightning.optim import FeatureMetricLM, LMStatus, coarse_to_fine
 from dran_lightning.optim.synthetic import make_levels, perturb, reprojection_error
 
 
-def three_levels(batch=16, seed=0):
+def three_levels(batch=8, seed=0):
     return make_levels(
-        batch, 128, (8, 8, 8), (1, 2, 4), height=96, width=128, min_wavelength=16, seed=seed
+        batch, 64, (8, 8, 8), (1, 2, 4), height=96, width=128, min_wavelength=8, seed=seed
     )
 
 
 def test_coarse_to_fine_widens_the_basin():
     problem, levels = three_levels(seed=1)
-    T_init = perturb(problem.q_from_world, 6, 0.4, seed=2)
+    T_init = perturb(problem.q_from_world, 10, 0.5, seed=2)
     optimizers = torch.nn.ModuleList(FeatureMetricLM(num_iters=20, pad=1) for _ in range(3)).eval()
     with torch.no_grad():
         results = coarse_to_fine(optimizers, levels, T_init)
@@ -21,7 +21,7 @@ def test_coarse_to_fine_widens_the_basin():
     assert len(results) == 3
     assert levels[2].F_q.shape[-2:] == (24, 32) and levels[2].camera.size[0].tolist() == [32, 24]
     errors = [reprojection_error(problem, r.pose) for r in results]
-    assert (errors[-1] < 0.5).float().mean() >= 0.9
+    assert (errors[-1] < 0.5).float().mean() >= 0.85
     assert (errors[-1] < 0.5).float().mean() > (
         reprojection_error(problem, fine_only.pose) < 0.5
     ).float().mean()

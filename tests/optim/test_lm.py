@@ -21,7 +21,7 @@ def solve(optimizer, problem, T_init, **kwargs):
 
 
 def test_converges_on_200_synthetic_cases():
-    problem = make_problem(batch=200, num_points=128, channels=8, seed=1)
+    problem = make_problem(batch=200, num_points=64, channels=8, seed=1)
     depth = 5.0  # make_problem's scene depth
     T_init = perturb(problem.q_from_world, max_deg=10, max_dist=0.1 * depth, seed=2)
     deg, dist = (T_init @ problem.q_from_world.inv()).magnitude()
