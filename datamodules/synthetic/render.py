@@ -139,11 +139,13 @@ def raycast(scene: Scene, cam_from_world: np.ndarray, K: np.ndarray, size: tuple
     return Hits(depth, surface, a_map, b_map)
 
 
-def _pixel_rays(flat_index: np.ndarray, width: int, K: np.ndarray) -> np.ndarray:
+def _pixel_rays(flat_index: np.ndarray, width: int, height: int, K: np.ndarray) -> np.ndarray:
     """Camera-frame rays (N, 3) with z = 1 through the pixels of row-major ``flat_index`` (N,)."""
+    x = ((np.arange(width, dtype=np.float32) - K[0, 2]) / K[0, 0]).astype(np.float32)
+    y = ((np.arange(height, dtype=np.float32) - K[1, 2]) / K[1, 1]).astype(np.float32)
     rays = np.ones((flat_index.size, 3), np.float32)
-    rays[:, 0] = ((flat_index % width).astype(np.float32) - K[0, 2]) / K[0, 0]
-    rays[:, 1] = ((flat_index // width).astype(np.float32) - K[1, 2]) / K[1, 1]
+    rays[:, 0] = np.broadcast_to(x[None, :], (height, width)).reshape(-1)[flat_index]
+    rays[:, 1] = np.broadcast_to(y[:, None], (height, width)).reshape(-1)[flat_index]
     return rays
 
 
@@ -175,15 +177,15 @@ def shade(
     radiance = np.empty((height * width, 3), np.float32)
     sky = np.flatnonzero(surface < 0)
     if sky.size:
-        d_world = _pixel_rays(sky, width, K) @ R
-        d_world /= np.linalg.norm(d_world, axis=1, keepdims=True)
+        d_world = _pixel_rays(sky, width, height, K) @ R
+        d_world /= np.sqrt(np.einsum("nd,nd->n", d_world, d_world))[:, None]
         radiance[sky] = _sky(d_world, look, 1.0 / f)
     idx = np.flatnonzero(surface >= 0)
     m = surface[idx]
     z = hits.depth.reshape(-1)[idx]
-    d = _pixel_rays(idx, width, K)
+    d = _pixel_rays(idx, width, height, K)
     n_world = scene.normals[m]
-    d_norm = np.linalg.norm(d, axis=1)
+    d_norm = np.sqrt(np.einsum("nd,nd->n", d, d))
     cos_view = np.abs(np.einsum("nd,nd->n", n_world @ R.T, d)) / d_norm
     footprint = z * d_norm / f / np.maximum(cos_view, 0.2)
     a = hits.a.reshape(-1)[idx] + scene.tex_offsets[m, 0]

@@ -231,8 +231,11 @@ def wall(a, b, seed, colors, params, footprint):
 
 
 def _posters(a, b, seed, albedo, footprint, cell: float, probability: float):
-    """Paint random rectangles and discs with their own colours and noise onto ``albedo``."""
+    """Paint random rectangles and discs with their own colours, stripes and noise onto
+    ``albedo``: one shape in a ``probability`` fraction of the cells of a ``cell``-metre grid."""
     col, row, u, v, h = _grid(a, b, cell, cell, seed + 61)
+    k = np.flatnonzero(h < probability)  # cells with a shape; then the pixels inside it
+    col, row, u, v, a, b, seed = col[k], row[k], u[k], v[k], a[k], b[k], seed[k]
     cx = 0.3 + 0.4 * hash2(col, row, seed + 67)
     cy = 0.3 + 0.4 * hash2(col, row, seed + 71)
     half_w = 0.1 + 0.2 * hash2(col, row, seed + 73)
@@ -240,13 +243,13 @@ def _posters(a, b, seed, albedo, footprint, cell: float, probability: float):
     disc = hash2(col, row, seed + 83) < 0.35
     inside_rect = (np.abs(u - cx) < half_w) & (np.abs(v - cy) < half_h)
     inside_disc = (u - cx) ** 2 + (v - cy) ** 2 < half_w**2
-    inside = (h < probability) & np.where(disc, inside_disc, inside_rect)
-    rgb = np.stack([hash2(col, row, seed + k) for k in (89, 97, 101)], 1)
-    detail = fbm(a * 3.0, b * 3.0, seed + 103, footprint * 3.0, 2.0, 4)
+    inside = np.flatnonzero(np.where(disc, inside_disc, inside_rect))
+    col, row, a, b, seed = col[inside], row[inside], a[inside], b[inside], seed[inside]
+    rgb = np.stack([hash2(col, row, seed + n) for n in (89, 97, 101)], 1)
+    detail = fbm(a * 3.0, b * 3.0, seed + 103, footprint[k[inside]] * 3.0, 2.0, 4)
     stripes = hash2(np.floor(a / 0.05), np.floor(b / 0.3), seed + 107) < 0.3
-    rgb = np.where(stripes[:, None], 1.0 - rgb, rgb) * (0.6 + 0.6 * detail)[:, None]
     out = albedo.copy()
-    out[inside] = rgb[inside]
+    out[k[inside]] = np.where(stripes[:, None], 1.0 - rgb, rgb) * (0.6 + 0.6 * detail)[:, None]
     return out
 
 
