@@ -6,6 +6,7 @@ closed form. Measured in the same run, on the same synthetic problem (``make_lev
 random feature maps at strides 1, 4, 16 of the image, exact correspondences):
 
 * time per LM iteration at each level: ``(t(11 iterations) - t(1 iteration)) / 10``;
+* time of the Jacobian ``J_p2d_pose`` alone for the batch's points (the part that differs);
 * time per full 3-level solve (levels 2 -> 1 -> 0, 15 iterations each, training mode so that both
   variants do the same number of iterations), forward only (no grad) and forward + backward
   (gradients to the query maps and the damping, as in training);
@@ -100,6 +101,9 @@ def workloads(jacobian_fn, levels, T_init, device) -> dict:
     for level in (2, 1, 0):
         jobs[f"L{level} x1"] = lambda level=level: one_level(short, level)
         jobs[f"L{level} x11"] = lambda level=level: one_level(long, level)
+    x = levels[0]
+    p3d_cam = T_init.transform(x.p3d)
+    jobs["jacobian"] = lambda: jacobian_fn(x.camera, T_init, x.p3d, p3d_cam)
     jobs["solve"], jobs["solve+bwd"] = solve, solve_backward
     return jobs
 
@@ -167,6 +171,7 @@ def main() -> None:
     for variant, t in medians.items():
         for level in (2, 1, 0):
             rows[variant][f"iter L{level} ms"] = (t[f"L{level} x11"] - t[f"L{level} x1"]) * 100
+        rows[variant]["J_p2d_pose ms"] = t["jacobian"] * 1e3
         rows[variant]["solve ms"] = t["solve"] * 1e3
         rows[variant]["solve+bwd ms"] = t["solve+bwd"] * 1e3
         for mode in ("solve", "solve+bwd"):
