@@ -78,7 +78,9 @@ class TensorValue:
 
     def __getitem__(self: T, index) -> T:
         index = index if isinstance(index, tuple) else (index,)
-        return self._map(lambda x, n: x[(*index, Ellipsis, *[slice(None)] * n)])
+        if not any(i is Ellipsis for i in index):
+            index = (*index, Ellipsis)
+        return self._map(lambda x, n: x[(*index, *[slice(None)] * n)])
 
     def to(self: T, *args, **kwargs) -> T:
         return self._map(lambda x, n: x.to(*args, **kwargs))

@@ -102,6 +102,9 @@ def test_batch_plumbing(dtype):
     assert pose.shape == (4, 2) and pose.dtype == dtype and len(pose) == 4
     assert pose[1].shape == (2,) and pose[1, 0].shape == ()
     torch.testing.assert_close(pose[1, 0].R, pose.R[1, 0])
+    assert pose[..., 1].shape == (4,) and torch.equal(pose[..., 1].t, pose.t[:, 1])
+    mask = torch.tensor([True, False, True, False])
+    assert pose[mask].shape == (2, 2) and torch.equal(pose[mask].R, pose.R[mask])
     assert Pose.stack([pose, pose]).shape == (2, 4, 2)
     assert Pose.stack([pose, pose], dim=-1).shape == (4, 2, 2)
     assert Pose.cat([pose, pose], dim=1).shape == (4, 4)
