@@ -144,8 +144,9 @@ def textured_points(view: RenderedView, num: int, rng: np.random.Generator) -> n
 class SyntheticPairs(_WorldDataset):
     """Two-view pairs (the sample dict of `datamodules.sampling`): a reference view at a
     random path position and a query near it under a random condition, kept when their overlap is
-    in (min_overlap, max_overlap] (up to ``max_tries`` draws). Points are lifted from the
-    reference depth at textured pixels (all observed)."""
+    in (min_overlap, max_overlap] (up to ``max_tries`` draws; the last one is kept when none
+    qualifies, with its true overlap in the sample). Points are lifted from the reference depth
+    at textured pixels (all observed)."""
 
     def __init__(
         self,
