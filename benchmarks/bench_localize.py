@@ -105,7 +105,12 @@ def reference_query(loc, model, image_root, entry, candidates):
                 tuple(f[sub] for f in kf.features),
                 tuple(c[sub] for c in kf.confidences),
             )
-        corr = kf.hypercolumn @ q_hc.reshape(q_hc.shape[0], -1)
+        q_flat, r = q_hc.reshape(q_hc.shape[0], -1), kf.hypercolumn
+        if opts.center_hypercolumns:  # as ours (matching.py), so that the poses are the same
+            mean = q_flat.mean(dim=1)
+            q_flat = torch.nn.functional.normalize(q_flat - mean[:, None], dim=0)
+            r = torch.nn.functional.normalize(r - mean, dim=-1)
+        corr = r @ q_flat
         p2d, p3d = [], []
         for n in range(len(corr)):  # the reference's per-point loop
             top = torch.topk(corr[n], k)

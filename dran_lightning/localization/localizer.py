@@ -321,6 +321,7 @@ class Localizer:
             factor=opts.ratio_factor,
             ratio=opts.ratio,
             max_chunk_bytes=opts.match_chunk_bytes,
+            center=opts.center_hypercolumns,
             compute_dtype=opts.torch_dtype,
         )
         p2d_all, valid_all = matches.p2d[0].cpu(), matches.valid[0].cpu()

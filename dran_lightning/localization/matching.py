@@ -10,6 +10,12 @@ The k-th value is never sorted for: ``kth <= thr`` holds exactly when fewer than
 of the row are strictly greater than ``thr``, so the test is one comparison and one count per
 row, fused with the product chunk by chunk (memory bounded by ``max_chunk_bytes``).
 
+Centering (option, off in the reference): post-ReLU hypercolumns share a large positive mean, so
+the cosine similarity of a point to most cells is close to its best one and the ratio test rejects
+nearly everything for networks whose features are not sparse. Subtracting the query map's mean
+hypercolumn from both sides (then re-normalising) removes that common component; it changes
+neither the cost nor, for a zero-mean map, the result.
+
 Pixel convention: cell ``a`` of a stride-``s`` map covers pixels ``s*a .. s*a + s - 1``; its
 centre is ``s*a + (s - 1)/2`` = ``4a + 1.5`` for stride 4 (the reference uses ``4a + 2``, 0.5 px
 off under the pixel-centre-at-integer convention, spec 10.3).
@@ -20,6 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 
@@ -57,6 +64,7 @@ def match_sparse_to_dense(
     stride: int = 4,
     max_chunk_bytes: int = 256 * 2**20,
     compute_dtype: torch.dtype | None = None,
+    center: bool = False,
 ) -> SparseToDenseMatches:
     """Match reference descriptors against dense query hypercolumns.
 
@@ -70,6 +78,8 @@ def match_sparse_to_dense(
         stride: stride of the hypercolumn in pixels.
         max_chunk_bytes: bound on the similarity block held at once.
         compute_dtype: dtype of the product (e.g. ``torch.bfloat16``); default the inputs'.
+        center: subtract the query map's mean hypercolumn from both sides and re-normalise
+            before the product (not in the reference; see the module docstring).
 
     Returns:
         :class:`SparseToDenseMatches`.
@@ -90,8 +100,12 @@ def match_sparse_to_dense(
     h, w = query_hypercolumn.shape[-2:]
     k = ratio_test_k(h, w, factor)
     dtype = compute_dtype or ref_desc.dtype
-    q = query_hypercolumn.reshape(B, C, h * w).to(dtype)
-    ref = ref_desc.to(dtype)
+    q, ref = query_hypercolumn.reshape(B, C, h * w), ref_desc
+    if center:
+        mean = q.mean(dim=-1, keepdim=True)
+        q = F.normalize(q - mean, dim=1)
+        ref = F.normalize(ref - mean.transpose(1, 2), dim=-1)
+    q, ref = q.to(dtype), ref.to(dtype)
     rows = max(1, max_chunk_bytes // (h * w * max(q.element_size(), 4)))
     scores, cells, passed = [], [], []
     for start in range(0, N, rows):

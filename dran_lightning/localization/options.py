@@ -21,6 +21,9 @@ class LocalizerOptions:
         num_candidates: keyframes re-ranked by matching + PnP (the reference's ``num_dbs`` = 5).
         ratio_factor, ratio: the ratio test (``k = int(factor * h * w)``, accept ``ratio**2 *
             best >= k-th best``).
+        center_hypercolumns: subtract the query map's mean hypercolumn before the correlation
+            (``matching``; not in the reference, which is ``False``): without it the ratio test
+            rejects nearly every point for networks whose hypercolumns are not sparse.
         pnp_max_error: RANSAC threshold in pixels at a longer image side of 1024 (scaled).
         pnp_min_matches, pnp_min_inliers: PnP gates (see ``pnp``).
         refine_candidates: candidates (best inlier counts first) whose features the LM uses.
@@ -37,6 +40,7 @@ class LocalizerOptions:
     num_candidates: int = 5
     ratio_factor: float = 0.12
     ratio: float = 0.9
+    center_hypercolumns: bool = True
     pnp_max_error: float = 12.0
     pnp_min_matches: int = 12
     pnp_min_inliers: int = 12

@@ -41,6 +41,23 @@ def test_ratio_test_matches_brute_force(factor):
     torch.testing.assert_close(m.p2d[0], torch.stack([4 * a_x + 1.5, 4 * a_y + 1.5], -1).float())
 
 
+def test_centering_equals_centred_brute_force():
+    g = torch.Generator().manual_seed(2)
+    C, h, w = 16, 10, 12
+    q = torch.nn.functional.normalize(torch.rand(C, h, w, generator=g) + 1.0, dim=0)  # all > 0
+    ref = torch.nn.functional.normalize(torch.rand(40, C, generator=g) + 1.0, dim=-1)
+    plain = match_sparse_to_dense(ref[None], q, factor=0.05)
+    assert not plain.valid.any()  # a common positive component defeats the ratio test
+    centred = match_sparse_to_dense(ref[None], q, factor=0.05, center=True)
+    mean = q.reshape(C, -1).mean(1)
+    q_c = torch.nn.functional.normalize(q - mean[:, None, None], dim=0)
+    ref_c = torch.nn.functional.normalize(ref - mean, dim=-1)
+    expected = brute_force(ref_c, q_c, 0.05)
+    assert centred.cell[0].tolist() == [c for c, _ in expected]
+    assert centred.valid[0].tolist() == [v for _, v in expected]
+    assert centred.valid.any()
+
+
 def test_ratio_test_boundary_and_ties():
     # With an identity query (C = h*w) the similarity rows are the reference rows themselves.
     h, w = 4, 5
