@@ -214,7 +214,9 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 def write_pictures(folder: Path, localizer, results) -> list[Path]:
-    """Matches, feature PCA and confidence pictures of some queries (PNG)."""
+    """Per query (with details): matches to the winning keyframe (PnP inliers green), feature
+    PCA per level (query | keyframe) and confidence per level (image | levels 0, 1, 2), PNG."""
+    import cv2
     import torch
 
     from callbacks.drawing import (
@@ -222,32 +224,39 @@ def write_pictures(folder: Path, localizer, results) -> list[Path]:
         draw_matches,
         features_to_rgb,
         hstack_images,
-        to_uint8_image,
-    )  # fmt: skip
+    )
     from dran_lightning.geometry import Camera
     from dran_lightning.io.images import read_image, write_image
     from dran_lightning.localization.features import prepare_image
+
+    def fit(picture: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+        return cv2.resize(picture, size, interpolation=cv2.INTER_NEAREST)
 
     db, written = localizer.database, []
     for r in results:
         d = r.details
         if d is None:
             continue
-        stem = r.name.replace("/", "_").rsplit(".", 1)[0]
-        ref_name = db.names[d.keyframe]
-        ref_cam = Camera(db.cameras.data[d.keyframe])
-        ref_image, ref_cam = prepare_image(read_image(localizer.images_root / ref_name), ref_cam,
-                                           db.options.resize_max)  # fmt: skip
-        p2d_ref, _ = ref_cam.project(db.poses[d.keyframe].transform(torch.from_numpy(d.p3d)))
-        matches = draw_matches(d.image, ref_image, d.p2d, p2d_ref, d.inliers)
-        out = localizer.model.extractor(ref_image[None].to(localizer.device))
-        pca = [hstack_images(features_to_rgb([d.features[lvl], out.features[lvl][0]]))
-               for lvl in range(3)]  # fmt: skip
-        conf = hstack_images(
-            [to_uint8_image(d.image)] + [confidence_to_heatmap(c) for c in d.confidences]
+        size = (d.image.shape[-1], d.image.shape[-2])
+        ref_image, ref_cam = prepare_image(
+            read_image(localizer.images_root / db.names[d.keyframe]),
+            Camera(db.cameras.data[d.keyframe]),
+            db.options.resize_max,
         )
-        pictures = {"matches": matches, "confidence": conf}
-        pictures.update({f"features_l{lvl}": pca[lvl] for lvl in range(3)})
+        p2d_ref, _ = ref_cam.project(db.poses[d.keyframe].transform(torch.from_numpy(d.p3d)))
+        with torch.no_grad():
+            ref = localizer.model.extractor(
+                ref_image[None].to(localizer.device), outputs=("features",)
+            )
+        pictures = {"matches": draw_matches(d.image, ref_image, d.p2d, p2d_ref, d.inliers)}
+        for level in range(3):
+            pair = features_to_rgb([d.features[level], ref.features[level][0]])
+            pictures[f"features_l{level}"] = hstack_images([fit(p, size) for p in pair])
+        heat = [fit(confidence_to_heatmap(c), size) for c in d.confidences]
+        pictures["confidence"] = hstack_images(
+            [fit(pictures["matches"][:, : size[0]], size), *heat]
+        )
+        stem = r.name.replace("/", "_").rsplit(".", 1)[0]
         for kind, picture in pictures.items():
             path = folder / f"{stem}_{kind}.png"
             write_image(path, picture)
