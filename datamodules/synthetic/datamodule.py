@@ -88,8 +88,9 @@ class SyntheticPairsDataModule(EpochDataModule):
 class SyntheticRetrievalDataModule(EpochDataModule):
     """Retrieval tuples ``{"images": (B, 2 + num_negatives, 3, H, W), "place": (B, 2 +
     num_negatives)}`` (index 0 the query, 1 the positive, the rest negatives) from the procedural
-    world. Arguments as `SyntheticPairsDataModule`, plus ``num_negatives`` and
-    ``min_negative_distance`` (m along the path for negatives from the query's own scene)."""
+    world. Arguments as `SyntheticPairsDataModule`, plus ``num_negatives``,
+    ``min_negative_distance`` (m along the path for negatives from the query's own scene) and the
+    overlap limits of positives and same-scene negatives (see `SyntheticTuples`)."""
 
     augment_key = ("images",)
 
@@ -109,6 +110,8 @@ class SyntheticRetrievalDataModule(EpochDataModule):
         val_tuples: int = 64,
         num_negatives: int = 3,
         min_negative_distance: float = 12.0,
+        min_positive_overlap: float = 0.3,
+        max_negative_overlap: float = 0.05,
         augment: bool = False,
         augment_strength: float = 1.0,
         seed: int = 0,
@@ -123,6 +126,8 @@ class SyntheticRetrievalDataModule(EpochDataModule):
             seed=h.seed,
             num_negatives=h.num_negatives,
             min_negative_distance=h.min_negative_distance,
+            min_positive_overlap=h.min_positive_overlap,
+            max_negative_overlap=h.max_negative_overlap,
         )
         self.datasets = {
             "train": SyntheticTuples(world, h.train_tuples, "train", **common),

@@ -19,7 +19,7 @@ from dran_lightning.geometry import Camera
 
 from ..sampling import PreparedView, initial_pose, pair_sample
 from .appearance import appearance
-from .render import RenderedView, camera_pose, pinhole_K, render
+from .render import RenderedView, camera_pose, pinhole_K, raycast, render
 from .scene import Scene, make_scene
 from .trajectory import QueryPerturbation, path_frame, path_length, query_pose
 
@@ -99,7 +99,19 @@ def _ref_pose(scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, float
     return T, s, offset
 
 
-def overlap(ref: RenderedView, query: RenderedView, stride: int = 6) -> float:
+@dataclass(frozen=True)
+class ViewGeometry:
+    """The geometry of a view without its image: ``depth (H, W)``, ``K (3, 3)``,
+    ``cam_from_world (4, 4)`` (a `RenderedView` has the same fields)."""
+
+    depth: np.ndarray
+    K: np.ndarray
+    cam_from_world: np.ndarray
+
+
+def overlap(
+    ref: ViewGeometry | RenderedView, query: ViewGeometry | RenderedView, stride: int = 6
+) -> float:
     """Fraction of the reference's surface pixels (on a grid) visible in the query."""
     ys, xs = np.mgrid[0 : ref.depth.shape[0] : stride, 0 : ref.depth.shape[1] : stride]
     z = ref.depth[ys, xs]
@@ -204,9 +216,12 @@ class SyntheticPairs(_WorldDataset):
 class SyntheticTuples(_WorldDataset):
     """Retrieval tuples ``{"images": (2 + num_negatives, 3, H, W), "place": (2 + num_negatives,)}``:
     a query (random condition), a positive (day view of the same place: same scene, within 1.5 m
-    along the path, same heading) and negatives of the same scene type elsewhere: the same scene
-    at least ``min_negative_distance`` m (at most 30 % of the path) away along the path, or another
-    scene of that type. Place ids encode (scene seed, heading, path segment of <= 5 m)."""
+    along the path, same heading; redrawn up to 8 times until it overlaps the query by more than
+    ``min_positive_overlap``, else the last draw) and negatives of the same scene type elsewhere:
+    another scene of that type, or the same scene at least ``min_negative_distance`` m (at most
+    30 % of the path) away along the path and overlapping the query by at most
+    ``max_negative_overlap`` (both ways). Place ids encode (scene seed, heading, path segment of <= 5 m); `views` gives the
+    poses of a tuple without rendering it."""
 
     def __init__(
         self,
@@ -216,11 +231,20 @@ class SyntheticTuples(_WorldDataset):
         seed: int = 0,
         num_negatives: int = 3,
         min_negative_distance: float = 12.0,
+        min_positive_overlap: float = 0.3,
+        max_negative_overlap: float = 0.05,
     ):
         super().__init__(config, length, split, seed)
         if num_negatives < 0:
             raise ValueError(f"num_negatives must be >= 0, got {num_negatives}")
         self.num_negatives, self.min_negative_distance = num_negatives, min_negative_distance
+        self.min_positive_overlap, self.max_negative_overlap = (
+            min_positive_overlap,
+            max_negative_overlap,
+        )
+
+    def _geometry(self, scene: Scene, T: np.ndarray) -> ViewGeometry:
+        return ViewGeometry(raycast(scene, T, self.K, self.config.image_size).depth, self.K, T)
 
     @staticmethod
     def _place(scene: Scene, scene_seed: int, s: float, offset: float) -> int:
@@ -228,7 +252,9 @@ class SyntheticTuples(_WorldDataset):
         segment = min(5.0, path_length(scene) / 8)
         return (scene_seed * 16 + heading) * 1000 + int(s // segment)
 
-    def __getitem__(self, index: int) -> dict:
+    def views(self, index: int) -> tuple[list[tuple[Scene, np.ndarray, str]], list[int], int]:
+        """The (scene, cam_from_world, condition) of every image of tuple ``index``, their place
+        ids, and the seed of the rendering noise."""
         rng, i = self._rng(index)
         kind, scene_seed, scene = self._pick_scene(i, rng)
         length = path_length(scene)
@@ -236,8 +262,12 @@ class SyntheticTuples(_WorldDataset):
         offset = float(rng.choice(scene.yaw_offsets_deg))
         place = self._place(scene, scene_seed, s, offset)
         T_q = query_pose(scene, s, rng, self.config.perturbation, offset)
-        point, heading = path_frame(scene, s + rng.uniform(-1.5, 1.5))
-        T_pos = camera_pose(point, heading + offset + rng.uniform(-5, 5))
+        query = self._geometry(scene, T_q)
+        for _ in range(8):
+            point, heading = path_frame(scene, s + rng.uniform(-1.5, 1.5))
+            T_pos = camera_pose(point, heading + offset + rng.uniform(-5, 5))
+            if overlap(query, self._geometry(scene, T_pos)) > self.min_positive_overlap:
+                break
         views = [(scene, T_q, str(rng.choice(self.config.conditions))), (scene, T_pos, "day")]
         places = [place, place]
         while len(views) < 2 + self.num_negatives:
@@ -249,6 +279,14 @@ class SyntheticTuples(_WorldDataset):
                     gap = min(gap, length - gap)
                 if gap < min(self.min_negative_distance, 0.3 * length):
                     continue
+                point, heading = path_frame(scene, s_neg)
+                T_neg = camera_pose(point, heading + offset_neg)
+                negative = self._geometry(scene, T_neg)
+                if (
+                    max(overlap(query, negative), overlap(negative, query))
+                    > self.max_negative_overlap
+                ):
+                    continue
                 scene_neg, seed_neg = scene, scene_seed
             else:  # another place of the same type
                 seed_neg = _SPLIT_SEEDS[self.split] + int(rng.integers(self.config.num_scenes))
@@ -257,9 +295,15 @@ class SyntheticTuples(_WorldDataset):
                 scene_neg = _scene(kind, seed_neg)
                 s_neg = rng.uniform(0.0, path_length(scene_neg))
                 offset_neg = float(rng.choice(scene_neg.yaw_offsets_deg))
-            point, heading = path_frame(scene_neg, s_neg)
-            views.append((scene_neg, camera_pose(point, heading + offset_neg), "day"))
+                point, heading = path_frame(scene_neg, s_neg)
+                T_neg = camera_pose(point, heading + offset_neg)
+            views.append((scene_neg, T_neg, "day"))
             places.append(self._place(scene_neg, seed_neg, s_neg, offset_neg))
+        return views, places, int(rng.integers(2**31))
+
+    def __getitem__(self, index: int) -> dict:
+        views, places, noise_seed = self.views(index)
+        rng = np.random.default_rng(noise_seed)
         images = [self._render(sc, T, condition, rng).image for sc, T, condition in views]
         return {
             "images": torch.from_numpy(np.stack(images).transpose(0, 3, 1, 2).copy()),

@@ -97,6 +97,25 @@ def test_retrieval_tuples():
     torch.testing.assert_close(batch["images"], again["images"])
 
 
+def test_retrieval_positives_overlap_and_negatives_do_not():
+    from datamodules.synthetic.datasets import SyntheticTuples, WorldConfig, overlap
+
+    dataset = SyntheticTuples(WorldConfig(image_size=(48, 48), num_scenes=2), 6, num_negatives=4)
+    same_scene_negatives = 0
+    for index in range(6):
+        views, places, _ = dataset.views(index)
+        (scene, T_q, _), (_, T_pos, _) = views[:2]
+        query = dataset._geometry(scene, T_q)
+        assert overlap(query, dataset._geometry(scene, T_pos)) > 0.3
+        for (scene_neg, T_neg, _), place in zip(views[2:], places[2:]):
+            assert place != places[0]
+            if scene_neg is scene:
+                same_scene_negatives += 1
+                negative = dataset._geometry(scene, T_neg)
+                assert max(overlap(query, negative), overlap(negative, query)) <= 0.05
+    assert same_scene_negatives > 0
+
+
 def test_bad_arguments():
     dm = SyntheticPairsDataModule(min_overlap=0.9, max_overlap=0.5)
     with pytest.raises(ValueError, match="min_overlap"):
