@@ -220,8 +220,8 @@ class SyntheticTuples(_WorldDataset):
     ``min_positive_overlap``, else the last draw) and negatives of the same scene type elsewhere:
     another scene of that type, or the same scene at least ``min_negative_distance`` m (at most
     30 % of the path) away along the path and overlapping the query by at most
-    ``max_negative_overlap`` (both ways). Place ids encode (scene seed, heading, path segment of <= 5 m); `views` gives the
-    poses of a tuple without rendering it."""
+    ``max_negative_overlap`` (both ways). Place ids encode (scene seed, heading, path segment of
+    <= 5 m); `views` gives the poses of a tuple without rendering it."""
 
     def __init__(
         self,
