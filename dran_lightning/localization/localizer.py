@@ -224,9 +224,14 @@ class Localizer:
                     [c[b] for c in out.confidences],
                 )
                 timings = {"image": t_image, "network": t_net}
-                results.append(
-                    self._localize_one(name, image, camera, maps, timings, return_details)
-                )
+                try:
+                    result = self._localize_one(name, image, camera, maps, timings, return_details)
+                except (RuntimeError, ValueError) as err:  # per-query failure is data
+                    logger.exception("query %s failed", name)
+                    result = QueryResult(
+                        name, "failed", None, message=f"{type(err).__name__}: {err}"
+                    )
+                results.append(result)
         order = {it[0]: i for i, it in enumerate(prepared)}
         return sorted(results, key=lambda r: order[r.name])
 

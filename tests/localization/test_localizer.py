@@ -129,3 +129,44 @@ def test_options_validation(localizer, small_map):
         LocalizerOptions(num_candidates=0)
     with pytest.raises(FileNotFoundError, match="checkpoint not found"):
         Localizer.from_checkpoint("/nonexistent.ckpt")
+
+
+def test_light_mode_and_bfloat16(tmp_path, small_map, stub_model):
+    sfm, images, model = small_map
+    light = Localizer(stub_model, LocalizerOptions(mode="light", num_candidates=2, lm_iters=10))
+    db = light.load_map(sfm, images, tmp_path / "light.h5", progress=False)
+    assert db.options.hypercolumn == "light"
+    assert db.keyframe(0).hypercolumn.shape[1] == 12  # TextureNet's light half
+    name = model.image_names[1]
+    res = light.localize(read_image(images / name), camera(model, 1), name)
+    assert res.status == "refined" and errors(res.q_from_world, gt_pose(model, 1))[1] < 0.05
+    subset = light.light_subset(2000)
+    assert len(subset) == 512 and len(set(subset.tolist())) == 512
+    np.testing.assert_array_equal(subset, light.light_subset(2000))  # fixed seed
+    np.testing.assert_array_equal(light.light_subset(100), np.arange(100))
+
+    bf16 = Localizer(stub_model, LocalizerOptions(compute_dtype="bfloat16", lm_iters=10))
+    bf16.load_map(sfm, images, tmp_path / "bf16.h5", progress=False)
+    res = bf16.localize(read_image(images / name), camera(model, 1), name)
+    assert res.status == "refined" and errors(res.q_from_world, gt_pose(model, 1))[1] < 0.05
+
+
+@pytest.mark.parametrize(
+    ("model_name", "params"),
+    [("SIMPLE_RADIAL", (200.0, 160.0, 120.0, -0.08)),
+     ("OPENCV", (200.0, 205.0, 160.0, 120.0, -0.05, 0.01, 0.001, -0.001))],
+)  # fmt: skip
+def test_distorted_camera_models(tmp_path, stub_model, model_name, params):
+    from dran_lightning.io.colmap import read_model
+    from tests.localization.helpers import make_reconstruction, write_images
+
+    sfm, _, _ = make_reconstruction(tmp_path, 3, 250, model=model_name, params=params)
+    sfm_model = read_model(sfm)
+    write_images(tmp_path / "images", list(sfm_model.image_names), (320, 240))
+    loc = Localizer(stub_model, LocalizerOptions(num_candidates=2, lm_iters=10))
+    loc.load_map(sfm, tmp_path / "images", progress=False)
+    name = sfm_model.image_names[2]
+    res = loc.localize(read_image(tmp_path / "images" / name), camera(sfm_model, 2), name)
+    assert res.status == "refined" and res.num_inliers > 100
+    dR, dt = errors(res.q_from_world, gt_pose(sfm_model, 2))
+    assert dR < 0.3 and dt < 0.03
