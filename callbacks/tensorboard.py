@@ -20,12 +20,11 @@ import copy
 import numpy as np
 import pytorch_lightning as pl
 import torch
-import torch.nn.functional as F
 from pytorch_lightning.loggers import TensorBoardLogger
 
-from dran_lightning.geometry import Camera, Pose, interpolate
+from dran_lightning.geometry import Camera, Pose
 from dran_lightning.lit.losses import masked_mean, squared_reprojection
-from dran_lightning.lit.two_view import LEVELS, level_inputs
+from dran_lightning.lit.two_view import LEVELS, level_inputs, sample_hypercolumn
 from dran_lightning.localization.matching import match_sparse_to_dense
 from dran_lightning.models import NetOutput
 
@@ -68,12 +67,9 @@ def lm_trace(model, out_ref, out_q, camera_ref, camera_q, p3d_ref, q_from_ref_in
 
 def sparse_to_dense_matches(out_ref, out_q, camera_ref, p3d_ref):
     """Hypercolumn matches of the reference points: (p2d_ref (B, N, 2), p2d_q, valid (B, N))."""
-    p2d_ref, visible = camera_ref.project(p3d_ref)
-    cells = camera_ref.scale(0.25).project(p3d_ref)[0]
-    desc, inside, _ = interpolate(out_ref.hypercolumn, cells, pad=0)
-    matches = match_sparse_to_dense(
-        F.normalize(desc, dim=-1), out_q.hypercolumn, ref_mask=visible & inside
-    )
+    p2d_ref, _ = camera_ref.project(p3d_ref)
+    desc, _, valid = sample_hypercolumn(out_ref.hypercolumn, camera_ref, p3d_ref)
+    matches = match_sparse_to_dense(desc, out_q.hypercolumn, ref_mask=valid)
     return p2d_ref, matches.p2d, matches.valid
 
 

@@ -30,7 +30,7 @@ from .losses import (
     relative_pose_error,
     reprojection_loss,
 )
-from .two_view import LEVELS, refine_two_view
+from .two_view import LEVELS, matching_loss, refine_two_view
 from .weights import load_model_weights
 
 logger = logging.getLogger(__name__)
@@ -53,6 +53,11 @@ class DRANLocalizationModule(pl.LightningModule):
             loaded at the start of ``fit``; a resumed fit restores its own weights instead.
         trainable: regular expression selecting the trained parameters (``re.search``).
         pose_recall_thresholds: (degrees, relative translation) pairs for validation recall.
+        match_weight: weight of an auxiliary dense matching loss on the hypercolumns (the
+            features of the sparse-to-dense matching); 0 (the paper) computes none. It only
+            trains what ``trainable`` selects, e.g. the encoder's blocks 0-3 when the encoder
+            has no retrieval pre-training to keep (the procedural default model).
+        match_temperature: softmax temperature of that loss.
     """
 
     def __init__(
@@ -71,10 +76,15 @@ class DRANLocalizationModule(pl.LightningModule):
         init_from: str | None = None,
         trainable: str = TRAINABLE,
         pose_recall_thresholds: Sequence[tuple[float, float]] = ((1.0, 0.01), (2.0, 0.05)),
+        match_weight: float = 0.0,
+        match_temperature: float = 0.05,
     ):
         super().__init__()
-        if lr <= 0 or damping_lr_scale <= 0:
-            raise ValueError(f"lr and damping_lr_scale must be > 0; got {lr}, {damping_lr_scale}")
+        if lr <= 0 or damping_lr_scale <= 0 or match_weight < 0 or match_temperature <= 0:
+            raise ValueError(
+                "expected lr, damping_lr_scale, match_temperature > 0 and match_weight >= 0; got "
+                f"{lr}, {damping_lr_scale}, {match_temperature}, {match_weight}"
+            )
         self.save_hyperparameters()
         self.model = DRAN(
             width=width,
@@ -96,14 +106,20 @@ class DRANLocalizationModule(pl.LightningModule):
             logger.info("initialised the network from %s", self.hparams.init_from)
 
     def forward(self, batch: dict) -> tuple[list, ReprojectionLoss, dict]:
-        """Refine a batch of pairs; returns (LM results coarse to fine, loss, frames)."""
+        """Refine a batch of pairs; returns (LM results coarse to fine, loss, frames).
+
+        ``frames`` holds the poses ("gt", "init"), the network outputs ("ref", "query") and,
+        with ``match_weight > 0``, the ``MatchingLoss`` ("matching").
+        """
         query, ref = batch["query"], batch["ref"]
         camera_q, camera_ref = Camera(query["camera"]), Camera(ref["camera"])
         p3d_ref = ref["points3D"]
         q_from_ref_gt = Pose.from_matrix(batch["T_r2q_gt"])
         q_from_ref_init = Pose.from_matrix(batch["T_r2q_init"])
-        out_ref = self.model.extractor(ref["image"], outputs=("features",))
-        out_q = self.model.extractor(query["image"], outputs=("features",))
+        match = self.hparams.match_weight > 0
+        outputs = ("features", "hypercolumn") if match else ("features",)
+        out_ref = self.model.extractor(ref["image"], outputs=outputs)
+        out_q = self.model.extractor(query["image"], outputs=outputs)
         _, results = refine_two_view(
             self.model.optimizer, out_ref, out_q, camera_ref, camera_q, p3d_ref, q_from_ref_init
         )
@@ -118,6 +134,11 @@ class DRANLocalizationModule(pl.LightningModule):
             clamp_error=self.hparams.clamp_error,
         )
         frames = {"gt": q_from_ref_gt, "init": q_from_ref_init, "ref": out_ref, "query": out_q}
+        if match:
+            frames["matching"] = matching_loss(
+                out_ref, out_q, camera_ref, camera_q, p3d_ref, q_from_ref_gt,
+                self.hparams.match_temperature,
+            )  # fmt: skip
         return results, loss, frames
 
     def _metrics(self, results: list, loss: ReprojectionLoss, frames: dict) -> dict:
@@ -143,6 +164,9 @@ class DRANLocalizationModule(pl.LightningModule):
             metrics["R_error/level0"],
             metrics["t_error/level0"],
         )
+        if "matching" in frames:
+            metrics["match_loss"] = frames["matching"].loss
+            metrics["match_acc"] = frames["matching"].accuracy
         return metrics
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
@@ -152,9 +176,24 @@ class DRANLocalizationModule(pl.LightningModule):
         with torch.no_grad():
             metrics = self._metrics(results, loss, frames)
         size = len(loss.total)
-        for key in ("loss", "reproj_px", "reproj_px/init", "R_error", "t_error"):
-            self.log(f"train/{key}", metrics[key].mean(), batch_size=size, prog_bar=key == "loss")
-        return loss.total.mean()
+        keys = (
+            "loss",
+            "reproj_px",
+            "reproj_px/init",
+            "R_error",
+            "t_error",
+            "match_loss",
+            "match_acc",
+        )
+        for key in keys:
+            if key in metrics:
+                self.log(
+                    f"train/{key}", metrics[key].mean(), batch_size=size, prog_bar=key == "loss"
+                )
+        total = loss.total.mean()
+        if "matching" in frames:
+            total = total + self.hparams.match_weight * frames["matching"].loss.mean()
+        return total
 
     def _eval_step(self, batch: dict, stage: str) -> None:
         results, loss, frames = self(batch)

@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 
 from ..geometry import Camera, Pose
 
@@ -205,3 +206,48 @@ def recall_at_k(
     """
     top = (query @ database.T).topk(min(k, len(database)), dim=-1).indices
     return (db_place[top] == query_place[:, None]).any(-1).float().mean()
+
+
+@dataclass(frozen=True)
+class MatchingLoss:
+    """Dense matching loss of reference descriptors against a query map, (B,) each.
+
+    Attributes:
+        loss: masked mean cross-entropy over the query cells (0 where no point is valid).
+        accuracy: fraction of valid points whose best cell is within one cell of the target.
+    """
+
+    loss: torch.Tensor
+    accuracy: torch.Tensor
+
+
+def dense_matching_loss(
+    ref_desc: torch.Tensor,
+    query_map: torch.Tensor,
+    target_xy: torch.Tensor,
+    valid: torch.Tensor,
+    temperature: float = 0.05,
+) -> MatchingLoss:
+    """Cross-entropy of each reference descriptor's similarities to every query cell.
+
+    The target is the cell nearest to the ground-truth position, so training makes the
+    sparse-to-dense argmax (the matching of the localization pipeline) land on it.
+
+    Args:
+        ref_desc: (B, N, C) L2-normalised reference descriptors.
+        query_map: (B, C, h, w) query descriptors, L2-normalised per cell.
+        target_xy: (B, N, 2) ground-truth positions in cell units (x, y).
+        valid: (B, N) points to use; points whose target falls outside the map are dropped.
+        temperature: softmax temperature of the cosine similarities.
+    """
+    h, w = query_map.shape[-2:]
+    cell = target_xy.round().long()
+    inside = (cell[..., 0] >= 0) & (cell[..., 0] < w) & (cell[..., 1] >= 0) & (cell[..., 1] < h)
+    valid = valid & inside
+    index = (cell[..., 1].clamp(0, h - 1) * w + cell[..., 0].clamp(0, w - 1)).flatten()
+    logits = ref_desc @ query_map.flatten(2) / temperature  # (B, N, h w)
+    ce = F.cross_entropy(logits.flatten(0, 1), index, reduction="none").view(valid.shape)
+    best = logits.argmax(-1)
+    best_xy = torch.stack([best % w, torch.div(best, w, rounding_mode="floor")], -1)
+    hit = ((best_xy - cell).abs().amax(-1) <= 1).to(ce.dtype)
+    return MatchingLoss(masked_mean(ce, valid), masked_mean(hit, valid))

@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from ..geometry import Camera, Pose, interpolate
 from ..models import NetOutput
 from ..optim import LMLevel, LMResult, coarse_to_fine
+from .losses import MatchingLoss, dense_matching_loss
 
 LEVELS = (2, 1, 0)
 
@@ -81,3 +82,39 @@ def refine_two_view(
         for level in range(len(NetOutput.strides))
     ]
     return inputs, coarse_to_fine(optimizers, inputs, q_from_ref_init, levels_to_run=levels)
+
+
+HYPERCOLUMN_STRIDE = 4
+
+
+def sample_hypercolumn(
+    hypercolumn: torch.Tensor, camera: Camera, p3d_cam: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Sample a stride-4 hypercolumn at the projections of camera-frame points.
+
+    Args:
+        hypercolumn: (B, C, h, w); camera: full-resolution camera (B,); p3d_cam: (B, N, 3).
+    Returns:
+        descriptors (B, N, C) L2-normalised, positions in cell units (B, N, 2) and valid (B, N)
+        (visible and inside the map). Cell ``a`` is centred on pixel ``4 a + 1.5``.
+    """
+    cells, visible = camera.scale(1.0 / HYPERCOLUMN_STRIDE).project(p3d_cam)
+    desc, inside, _ = interpolate(hypercolumn, cells, pad=0)
+    return F.normalize(desc, dim=-1), cells, visible & inside
+
+
+def matching_loss(
+    out_ref: NetOutput,
+    out_q: NetOutput,
+    camera_ref: Camera,
+    camera_q: Camera,
+    p3d_ref: torch.Tensor,
+    q_from_ref_gt: Pose,
+    temperature: float,
+) -> MatchingLoss:
+    """Dense matching loss of the reference points' hypercolumns in the query hypercolumn."""
+    desc, _, valid_ref = sample_hypercolumn(out_ref.hypercolumn, camera_ref, p3d_ref)
+    cells_q, valid_q = camera_q.scale(1.0 / HYPERCOLUMN_STRIDE).project(
+        q_from_ref_gt.transform(p3d_ref)
+    )
+    return dense_matching_loss(desc, out_q.hypercolumn, cells_q, valid_ref & valid_q, temperature)

@@ -161,3 +161,26 @@ def test_interrupted_fit_resumes_where_it_stopped(tmp_path):
     assert all(int(s) == 6 for s in step)
     for key, value in full.model.state_dict().items():
         torch.testing.assert_close(module.model.state_dict()[key], value, msg=key)
+
+
+def test_matching_loss_trains_the_encoder_when_unfrozen():
+    torch.manual_seed(0)
+    trainable = r"^extractor\.(encoder\.[0-3]|head|decoder|adaptation|uncertainty)\.|^optimizer\."
+    module = DRANLocalizationModule(
+        width=0.125, num_iters=2, lr=3e-3, match_weight=1.0, trainable=trainable
+    )
+    assert module.model.extractor.encoder[0][0].weight.requires_grad
+    assert not module.model.extractor.encoder[4][1].weight.requires_grad
+    batch = next(iter(StubPairsDataModule(size=80).train_dataloader()))
+    optimizer = module.configure_optimizers()
+    losses = []
+    for step in range(8):
+        total = module.training_step(batch, step)
+        optimizer.zero_grad()
+        total.backward()
+        optimizer.step()
+        _, _, frames = module(batch)
+        losses.append(frames["matching"].loss.mean().item())
+    assert losses[-1] < 0.8 * losses[0], losses
+    with pytest.raises(ValueError, match="match_weight >= 0"):
+        DRANLocalizationModule(match_weight=-1.0)

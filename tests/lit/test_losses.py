@@ -6,6 +6,7 @@ import torch
 from dran_lightning.geometry import Camera, Pose
 from dran_lightning.lit.losses import (
     contrastive_loss,
+    dense_matching_loss,
     hardest_negatives,
     masked_mean,
     pose_recall,
@@ -131,3 +132,21 @@ def test_hardest_negatives_and_recall_at_k():
     assert recall_at_k(q, cand, torch.tensor([7, 9]), places, k=1).item() == 1.0
     assert recall_at_k(q, cand, torch.tensor([8, 8]), places, k=1).item() == 0.0
     assert recall_at_k(q, cand, torch.tensor([8, 8]), places, k=2).item() == 1.0
+
+
+def test_dense_matching_loss_rewards_the_target_cell():
+    h, w, C = 4, 5, 8
+    g = torch.Generator().manual_seed(0)
+    query = torch.nn.functional.normalize(torch.randn(1, C, h, w, generator=g), dim=1)
+    target = torch.tensor([[[1.0, 2.0], [4.2, 0.4], [7.0, 1.0]]])  # the last is outside the map
+    cells = target.round().long().clamp(max=torch.tensor([w - 1, h - 1]))
+    exact = query[0, :, cells[0, :, 1], cells[0, :, 0]].T[None]  # descriptors of the targets
+    valid = torch.ones(1, 3, dtype=torch.bool)
+    good = dense_matching_loss(exact, query, target, valid, temperature=0.01)
+    bad = dense_matching_loss(-exact, query, target, valid, temperature=0.01)
+    assert good.accuracy.item() == 1.0 and bad.accuracy.item() == 0.0
+    assert good.loss.item() < 0.1 < bad.loss.item()
+    # Only the two points inside the map count: the loss is their mean cross-entropy.
+    logits = exact[0, :2] @ query[0].flatten(1) / 0.01
+    ce = torch.nn.functional.cross_entropy(logits, torch.tensor([2 * w + 1, 0 * w + 4]))
+    assert good.loss.item() == pytest.approx(ce.item(), rel=1e-5)
