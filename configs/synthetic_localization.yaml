@@ -1,15 +1,20 @@
-# Stage 2 of the embedded default model: localization training (head, decoder, adaptation,
-# uncertainty, damping through the unrolled LM) from the stage-1 network, on the procedural
-# world (CPU, at most 15 minutes). Run by scripts/train_default_weights.sh, or:
-#   dran fit --config configs/synthetic_localization.yaml \
-#     --model.init_args.init_from outputs/training/synthetic_retrieval/checkpoints/last.ckpt
-# Smaller than the paper's set-up for the CPU: width 0.25, 192x144 renders, 256 points, 10 LM
-# iterations per level; learning rate 1e-4 (the decoder starts from scratch).
+# Stage 1 of the embedded default model (scripts/train_default_weights.sh): localization training
+# of the width-0.25 network on the procedural world (CPU, about 15 minutes).
+#   dran fit --config configs/synthetic_localization.yaml
+#
+# Why the stage order and freezing differ from the paper: the paper's frozen encoder comes from
+# ImageNet + SfM-120k retrieval training; here there are no pretrained weights, so the encoder's
+# blocks 0-3 (the sparse-to-dense matching features) are trained in this stage, by the auxiliary
+# dense hypercolumn matching loss (match_weight) and the LM loss through the decoder skips. Only
+# conv5 (encoder.4) and GeM, the retrieval branch, stay frozen; they are trained afterwards on
+# top of these frozen blocks (configs/synthetic_retrieval.yaml), which keeps DRAN's principle of
+# one shared frozen feature hierarchy. The head starts random (the released code's choice).
+# Smaller than the paper's set-up for the CPU: 160x120 renders, 256 points, 10 LM iterations.
 seed_everything: 0
 trainer:
   accelerator: cpu
-  max_steps: 900
-  val_check_interval: 300
+  max_steps: 400
+  val_check_interval: 200
   check_val_every_n_epoch: null
   limit_val_batches: 8
   log_every_n_steps: 10
@@ -28,19 +33,22 @@ model:
   class_path: dran_lightning.lit.DRANLocalizationModule
   init_args:
     width: 0.25
-    head_init: conv5
+    head_init: random
     num_iters: 10
     pad: 2
-    lr: 1.0e-4
+    lr: 3.0e-4
     damping_lr_scale: 100.0
-    init_from: outputs/training/synthetic_retrieval/checkpoints/last.ckpt
+    trainable: ^extractor\.(encoder\.[0-3]|head|decoder|adaptation|uncertainty)\.|^optimizer\.
+    match_weight: 1.0
+    match_temperature: 0.05
 data:
   class_path: datamodules.SyntheticPairsDataModule
   init_args:
     batch_size: 2
-    image_size: [192, 144]
+    num_workers: 1
+    image_size: [160, 120]
     max_num_points3D: 256
     train_pairs: 1800
     val_pairs: 32
-    augment: true
+    augment: false
     seed: 0

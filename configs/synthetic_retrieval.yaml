@@ -1,13 +1,15 @@
-# Stage 1 of the embedded default model: retrieval training of the width-0.25 encoder + GeM on
-# the procedural world (CPU, minutes). Run by scripts/train_default_weights.sh, or:
-#   dran fit --config configs/synthetic_retrieval.yaml
-# There are no ImageNet weights here, so the encoder starts from PyTorch's random init and the
-# learning rate is that of training from scratch (1e-4), not cirtorch's fine-tuning 1e-6.
+# Stage 2 of the embedded default model (scripts/train_default_weights.sh): retrieval training
+# of conv5 (encoder.4) and GeM on top of the frozen blocks 0-3 of stage 1, with the contrastive
+# loss and hard negatives mined per batch (CPU, a few minutes).
+#   dran fit --config configs/synthetic_retrieval.yaml \
+#     --model.init_args.init_from outputs/training/synthetic_localization/checkpoints/last.ckpt
+# The localization branch (head, decoder, damping) is carried along untouched. Learning rate of
+# training from scratch (1e-4), not cirtorch's fine-tuning 1e-6: there is no ImageNet start.
 seed_everything: 0
 trainer:
   accelerator: cpu
-  max_steps: 600
-  val_check_interval: 200
+  max_steps: 300
+  val_check_interval: 150
   check_val_every_n_epoch: null
   log_every_n_steps: 10
   gradient_clip_val: 1.0
@@ -23,21 +25,24 @@ model:
   class_path: dran_lightning.lit.DRANRetrievalModule
   init_args:
     width: 0.25
-    head_init: conv5       # the paper's localization head: a copy of conv5 (follows it here)
-    num_iters: 15
+    head_init: random
+    num_iters: 10
     pad: 2
     lr: 1.0e-4
     pool_lr_scale: 10.0
     weight_decay: 1.0e-6
     margin: 0.7
     num_negatives: 5
+    trainable: ^extractor\.(encoder\.4|embedding)\.
+    init_from: outputs/training/synthetic_localization/checkpoints/last.ckpt
 data:
   class_path: datamodules.SyntheticRetrievalDataModule
   init_args:
-    batch_size: 4
-    image_size: [160, 120]
+    batch_size: 2
+    num_workers: 1
+    image_size: [128, 96]
     num_negatives: 5
     train_tuples: 2400
-    val_tuples: 96
-    augment: true
+    val_tuples: 48
+    augment: false
     seed: 0

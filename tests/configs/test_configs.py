@@ -19,10 +19,12 @@ OURS = {
 }
 TINY = {
     "synthetic_retrieval.yaml": [
+        "--model.init_args.init_from=null",
         "--data.init_args.image_size=[64, 48]",
         "--data.init_args.num_negatives=2",
         "--model.init_args.num_negatives=2",
         "--data.init_args.batch_size=2",
+        "--data.init_args.num_workers=0",
     ],
     "synthetic_localization.yaml": [
         "--model.init_args.init_from=null",
@@ -30,6 +32,7 @@ TINY = {
         "--data.init_args.image_size=[96, 64]",
         "--data.init_args.max_num_points3D=64",
         "--data.init_args.batch_size=1",
+        "--data.init_args.num_workers=0",
     ],
 }
 
