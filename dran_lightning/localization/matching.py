@@ -26,7 +26,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 
@@ -55,6 +54,32 @@ def ratio_test_k(h: int, w: int, factor: float) -> int:
     return max(1, int(factor * h * w))
 
 
+def _centred_operands(q: Tensor, ref: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
+    """Operands whose product is the centred cosine up to a positive factor per row.
+
+    With ``m`` the mean query cell and unit cells ``q_j``: ``|q_j - m|^2 = 1 - 2 m.q_j + |m|^2``
+    and ``(r - m).(q_j - m) = (r - m).q_j - (r - m).m``, so the product of the rows
+    ``[r - m, -(r - m).m]`` with the columns ``[q_j; 1] / |q_j - m|`` is the centred product
+    without centring the (C, hw) map: one scaling pass over it and one extra inner dimension.
+    Rows are left unnormalised (argmax and ratio test are invariant to a positive row factor);
+    the returned ``(B, N)`` norms ``|r - m|`` rescale the scores.
+
+    Args:
+        q: ``(B, C, hw)`` per-cell unit query hypercolumns; ref: ``(B, N, C)``.
+    """
+    B, C, hw = q.shape
+    mean = q.mean(dim=-1)  # (B, C)
+    dot = torch.bmm(mean.unsqueeze(1), q).squeeze(1)  # (B, hw)
+    inv_norm = (1 - 2 * dot + (mean * mean).sum(-1, keepdim=True)).clamp_min(1e-12).rsqrt()
+    q_aug = torch.empty(B, C + 1, hw, dtype=dtype, device=q.device)
+    torch.mul(q, inv_norm.unsqueeze(1), out=q_aug[:, :C])
+    q_aug[:, C] = inv_norm
+    ref_c = ref - mean.unsqueeze(1)
+    bias = (ref_c * mean.unsqueeze(1)).sum(-1, keepdim=True)
+    ref_aug = torch.cat([ref_c, -bias], dim=-1).to(dtype)
+    return q_aug, ref_aug, ref_c.norm(dim=-1).clamp_min(1e-12)
+
+
 def match_sparse_to_dense(
     ref_desc: Tensor,
     query_hypercolumn: Tensor,
@@ -79,7 +104,8 @@ def match_sparse_to_dense(
         max_chunk_bytes: bound on the similarity block held at once.
         compute_dtype: dtype of the product (e.g. ``torch.bfloat16``); default the inputs'.
         center: subtract the query map's mean hypercolumn from both sides and re-normalise
-            before the product (not in the reference; see the module docstring).
+            before the product (not in the reference; see the module docstring). Needs unit
+            query cells (the network's hypercolumns are).
 
     Returns:
         :class:`SparseToDenseMatches`.
@@ -101,18 +127,20 @@ def match_sparse_to_dense(
     k = ratio_test_k(h, w, factor)
     dtype = compute_dtype or ref_desc.dtype
     q, ref = query_hypercolumn.reshape(B, C, h * w), ref_desc
+    row_scale = None
     if center:
-        mean = q.mean(dim=-1, keepdim=True)
-        q = F.normalize(q - mean, dim=1)
-        ref = F.normalize(ref - mean.transpose(1, 2), dim=-1)
-    q, ref = q.to(dtype), ref.to(dtype)
+        q, ref, row_scale = _centred_operands(q, ref, dtype)
+    else:
+        q, ref = q.to(dtype), ref.to(dtype)
     rows = max(1, max_chunk_bytes // (h * w * max(q.element_size(), 4)))
     scores, cells, passed = [], [], []
     for start in range(0, N, rows):
         sim = torch.bmm(ref[:, start : start + rows], q)  # (B, n, hw)
         best, cell = sim.max(dim=-1)
         above = (sim > (ratio**2) * best.unsqueeze(-1)).sum(dim=-1)
-        scores.append(best.float())
+        scores.append(
+            best.float() if row_scale is None else best.float() / row_scale[:, start : start + rows]
+        )
         cells.append(cell)
         passed.append(above < k)
     score = torch.cat(scores, dim=1) if scores else ref_desc.new_zeros(B, 0)
