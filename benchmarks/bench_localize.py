@@ -48,15 +48,16 @@ def make_model(checkpoint: str | None, width: float):
 
 def reference_query(loc, model, image_root, entry, candidates):
     """One query the reference way; returns (pose, timings)."""
-    from dran_lightning.geometry import Camera, Pose
+    from dran_lightning.geometry import Pose
     from dran_lightning.io.images import read_image
-    from dran_lightning.localization.database import Keyframe
-    from dran_lightning.localization.features import prepare_image, sample_at_points
+    from dran_lightning.localization.database import Keyframe, process_keyframe
+    from dran_lightning.localization.features import prepare_image
     from dran_lightning.localization.matching import ratio_test_k
     from dran_lightning.localization.pnp import estimate_pose_pnp
     from dran_lightning.localization.refine import refine_pose
 
     opts, net, t = loc.options, loc.model.extractor, dict.fromkeys(STAGES, 0.0)
+    db_options = loc.database_options()
     tic = time.perf_counter()
     image, camera = prepare_image(read_image(image_root / entry.name), entry.camera(), 1024)
     out = net(image[None], hypercolumn=opts.hypercolumn)
@@ -67,36 +68,14 @@ def reference_query(loc, model, image_root, entry, candidates):
     results = {}
     for index in candidates:
         tic = time.perf_counter()
-        ref_cam = Camera(torch.from_numpy(model.cameras[index]), model.camera_models[index])
-        ref_image, ref_cam = prepare_image(
-            read_image(image_root / model.image_names[index]), ref_cam, 1024
-        )
-        ref = net(
-            ref_image[None], outputs=("hypercolumn", "features"), hypercolumn=opts.hypercolumn
+        record = process_keyframe(model, index, image_root, net, db_options, "cpu", None)
+        kf = Keyframe(
+            *(torch.from_numpy(x) for x in (record.p3d, record.hypercolumn)),
+            tuple(torch.from_numpy(f) for f in record.features),
+            tuple(torch.from_numpy(c) for c in record.confidences),
         )
         t["network"] += time.perf_counter() - tic
         tic = time.perf_counter()
-        pose = Pose(
-            torch.from_numpy(model.R_cam_from_world[index]),
-            torch.from_numpy(model.t_cam_from_world[index]),
-        )
-        pts = model.observed_points(index, 3)
-        s = sample_at_points(
-            ref.hypercolumn[0],
-            [f[0] for f in ref.features],
-            [c[0] for c in ref.confidences],
-            ref_cam,
-            pose,
-            torch.from_numpy(model.points3D[pts]),
-            loc.model.pad,
-        )
-        keep = s.valid.numpy()
-        kf = Keyframe(
-            torch.from_numpy(model.points3D[pts[keep]]),
-            s.hypercolumn[keep],
-            tuple(f[keep] for f in s.features),
-            tuple(c[keep] for c in s.confidences),
-        )
         if opts.mode == "light":
             sub = loc.light_subset(len(kf.p3d))
             kf = Keyframe(

@@ -210,14 +210,15 @@ class MapDatabase:
             for index in tqdm(todo, desc="map database", disable=not progress, unit="image"):
                 writer.write(
                     index,
-                    _process_keyframe(model, index, images, net, options, device, compute_dtype),
+                    process_keyframe(model, index, images, net, options, device, compute_dtype),
                 )
             writer.finalize()
         return cls(path, device)
 
 
 @torch.no_grad()
-def _process_keyframe(model, index, images, net, options, device, compute_dtype) -> KeyframeRecord:
+def process_keyframe(model, index, images, net, options, device, compute_dtype) -> KeyframeRecord:
+    """Run the network on keyframe ``index`` of an ``SfMModel`` and sample it at its points."""
     name = model.image_names[index]
     try:
         image = read_image(images / name)

@@ -62,7 +62,7 @@ def test_invalidation_weights_images_options(tmp_path, small_map):
 def test_build_resumes_after_interruption(tmp_path, small_map, monkeypatch):
     sfm, images, _ = small_map
     path = tmp_path / "db.h5"
-    original = database_module._process_keyframe
+    original = database_module.process_keyframe
     calls = []
 
     def failing(model, index, *args):
@@ -71,13 +71,13 @@ def test_build_resumes_after_interruption(tmp_path, small_map, monkeypatch):
             raise KeyboardInterrupt
         return original(model, index, *args)
 
-    monkeypatch.setattr(database_module, "_process_keyframe", failing)
+    monkeypatch.setattr(database_module, "process_keyframe", failing)
     with pytest.raises(KeyboardInterrupt):
         MapDatabase.build(path, sfm, images, TextureNet(), progress=False)
     assert not path.exists() and path.with_name("db.h5.partial").exists()
     calls.clear()
     monkeypatch.setattr(
-        database_module, "_process_keyframe", lambda *a: calls.append(a[1]) or original(*a)
+        database_module, "process_keyframe", lambda *a: calls.append(a[1]) or original(*a)
     )
     db = MapDatabase.build(path, sfm, images, TextureNet(), progress=False)
     assert calls == [2, 3] and len(db) == 4
