@@ -81,7 +81,31 @@ def test_queries_are_off_the_db_trajectory(bench):
         qw, qx, qy, qz, *t = map(float, row)
         R = pycolmap.Rotation3d(np.array([qx, qy, qz, qw])).matrix()
         centre = -R.T @ np.array(t)
-        assert np.linalg.norm(db_centres - centre, axis=1).min() > 0.3, name
+        assert 0.3 < np.linalg.norm(db_centres - centre, axis=1).min() < 4.0, name
+
+
+def test_query_images_are_seen_from_their_gt_poses(bench):
+    """A re-render from the GT pose correlates with the written day query, other poses less."""
+    from datamodules.synthetic import pinhole_K, render
+    from dran_lightning.io.lists import read_poses
+
+    world, K = make_scene("street", 2), pinhole_K(160, 120)
+    poses = read_poses(bench.gt_poses)
+
+    def gray_render(name):
+        q, t = poses[name]
+        T = np.eye(4)
+        T[:3, :3] = pycolmap.Rotation3d(np.array([q[1], q[2], q[3], q[0]])).matrix()
+        T[:3, 3] = t
+        return render(world, T, K, (160, 120), "day").image.mean(2)
+
+    def ncc(x, y):
+        x, y = x - x.mean(), y - y.mean()
+        return float((x * y).sum() / np.sqrt((x * x).sum() * (y * y).sum()))
+
+    written = read_image(bench.images / "query/day/0000.png").mean(2)
+    assert ncc(written, gray_render("query/day/0000.png")) > 0.9
+    assert ncc(written, gray_render("query/day/0001.png")) < 0.6
 
 
 def test_quaternion_convention():
