@@ -7,6 +7,8 @@ random feature maps at strides 1, 4, 16 of the image, exact correspondences):
 
 * time per LM iteration at each level: ``(t(11 iterations) - t(1 iteration)) / 10``;
 * time of the Jacobian ``J_p2d_pose`` alone for the batch's points (the part that differs);
+* sampling with gradients at level 0, forward + backward: ``interpolate`` (one ``grid_sample`` of
+  5N points) against the reference's five ``grid_sample`` calls of N points (spec 5.2);
 * time per full 3-level solve (levels 2 -> 1 -> 0, 15 iterations each, training mode so that both
   variants do the same number of iterations), forward only (no grad) and forward + backward
   (gradients to the query maps and the damping, as in training);
@@ -31,6 +33,7 @@ from dataclasses import replace
 
 import torch
 
+from dran_lightning.geometry import interpolate, sample_map
 from dran_lightning.optim import (
     FeatureMetricLM,
     analytic_jacobian,
@@ -108,6 +111,24 @@ def workloads(jacobian_fn, levels, T_init, device) -> dict:
     return jobs
 
 
+def sampling_jobs(level, T_init) -> dict[str, dict]:
+    """Forward + backward of sampling values and gradients: ours vs five separate samplings."""
+    fmap = level.F_q.detach().requires_grad_()
+    p2d, _ = level.camera.project(T_init.transform(level.p3d))
+
+    def batched():
+        values, _, grads = interpolate(fmap, p2d, 1, return_gradients=True)
+        (values.sum() + grads.sum()).backward()
+
+    def five_calls():
+        ex, ey = p2d.new_tensor([1.0, 0.0]), p2d.new_tensor([0.0, 1.0])
+        dx = (sample_map(fmap, p2d + ex) - sample_map(fmap, p2d - ex)) / 2
+        dy = (sample_map(fmap, p2d + ey) - sample_map(fmap, p2d - ey)) / 2
+        (sample_map(fmap, p2d).sum() + dx.sum() + dy.sum()).backward()
+
+    return {"one call": {"sample": batched}, "five calls": {"sample": five_calls}}
+
+
 def synchronize(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -177,6 +198,7 @@ def main() -> None:
         for mode in ("solve", "solve+bwd"):
             rows[variant][f"{mode} peak MiB"] = peak_memory(variant, mode, device, levels, T_init)
 
+    sampling = interleaved_medians(sampling_jobs(levels[0], T_init), device, args.repeats)
     memory = "cuda max allocated" if device.type == "cuda" else "peak RSS growth (VmHWM)"
     print(
         f"device {device}, {torch.get_num_threads()} thread(s), batch {args.batch}, "
@@ -188,6 +210,12 @@ def main() -> None:
         naive = rows["autograd"][key]
         ratio = f"{naive / ours:>18.2f}x" if ours > 0 else f"{'n/a':>19}"
         print(f"{key:<20}{ours:>12.2f}{naive:>12.2f}{ratio}")
+    ours, reference = sampling["one call"]["sample"], sampling["five calls"]["sample"]
+    print(
+        f"sampling values + gradients at level 0, fwd+bwd: one 5N-point grid_sample "
+        f"{ours * 1e3:.1f} ms, five N-point grid_samples (reference) {reference * 1e3:.1f} ms, "
+        f"{reference / ours:.2f}x"
+    )
 
 
 if __name__ == "__main__":
