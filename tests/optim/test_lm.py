@@ -57,15 +57,8 @@ def test_singular_and_failed_elements_keep_their_pose():
     T_init = perturb(problem.q_from_world, max_deg=5, max_dist=0.2, seed=4)
     F_q, F_ref, p3d = problem.F_q.clone(), problem.F_ref.clone(), problem.p3d.clone()
     F_q[1] = 0.5  # constant field: no information on the pose -> singular
-    p3d[2] = (
-        T_init[2]
-        .inv()
-        .transform(
-            -problem.camera[2].unproject(  # all behind the camera
-                torch.full((64, 2), 10.0), torch.full((64,), 3.0)
-            )
-        )
-    )
+    behind_camera = torch.tensor([0.0, 0.0, -3.0]).expand(64, 3)  # every point invalid
+    p3d[2] = T_init[2].inv().transform(behind_camera)
     F_ref[3, 0, 0] = float("nan")
     optimizer = FeatureMetricLM(num_iters=20).eval()
     p = problem
