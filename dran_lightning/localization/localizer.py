@@ -37,7 +37,7 @@ from dran_lightning.io.lists import QueryEntry
 
 from .database import DatabaseOptions, MapDatabase
 from .features import prepare_image
-from .matching import match_sparse_to_dense
+from .matching import best_per_cell, match_sparse_to_dense
 from .options import LocalizerOptions
 from .pnp import PnPResult, estimate_pose_pnp
 from .refine import refine_pose
@@ -330,13 +330,18 @@ class Localizer:
             compute_dtype=opts.torch_dtype,
         )
         p2d_all, valid_all = matches.p2d[0].cpu(), matches.valid[0].cpu()
+        cells_all, scores_all = matches.cell[0].cpu(), matches.score[0].cpu()
         timings["matching"] = time.perf_counter() - tic
         tic = time.perf_counter()
         max_error = opts.pnp_max_error * float(camera.size.max()) / PNP_REFERENCE_SIZE
         out, start = {}, 0
         for index, kf, subset in zip(candidates, keyframes, subsets):
             stop = start + len(subset)
-            valid = valid_all[start:stop]
+            valid = valid_all[start:stop].clone()
+            if opts.unique_cells:
+                index_valid = valid.nonzero().squeeze(1)
+                keep = best_per_cell(cells_all[start:stop][valid], scores_all[start:stop][valid])
+                valid[index_valid[~keep]] = False
             p2d = p2d_all[start:stop][valid]
             p3d = kf.p3d[subset].cpu()[valid]
             result = estimate_pose_pnp(

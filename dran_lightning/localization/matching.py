@@ -151,3 +151,28 @@ def match_sparse_to_dense(
     offset = (stride - 1) / 2.0
     p2d = torch.stack([cell % w, torch.div(cell, w, rounding_mode="floor")], dim=-1).float()
     return SparseToDenseMatches(p2d=p2d * stride + offset, score=score, valid=valid, cell=cell)
+
+
+def best_per_cell(cell: Tensor, score: Tensor) -> Tensor:
+    """Keep, among matches that share a query cell, only the best-scoring one.
+
+    Without it many points of a poorly textured region match the same few cells, and RANSAC
+    prefers a degenerate pose that projects them all there (a camera far away, every point on
+    one pixel) over the true one. Ties go to the earlier match.
+
+    Args:
+        cell: ``(M,)`` flat cell indices; score: ``(M,)``.
+
+    Returns:
+        ``(M,)`` bool mask of the kept matches.
+    """
+    keep = torch.zeros(len(cell), dtype=torch.bool, device=cell.device)
+    if len(cell) == 0:
+        return keep
+    order = torch.sort(score, descending=True, stable=True).indices
+    _, inverse = torch.unique(cell[order], return_inverse=True)
+    rank = torch.arange(len(order), device=cell.device)
+    first = torch.full((int(inverse.max()) + 1,), len(order), device=cell.device)
+    first = first.scatter_reduce(0, inverse, rank, reduce="amin")
+    keep[order[first]] = True
+    return keep

@@ -24,6 +24,8 @@ class LocalizerOptions:
         center_hypercolumns: subtract the query map's mean hypercolumn before the correlation
             (``matching``; not in the reference, which is ``False``): without it the ratio test
             rejects nearly every point for networks whose hypercolumns are not sparse.
+        unique_cells: per candidate, keep only the best match of each query cell (not in the
+            reference; see ``matching.best_per_cell``).
         pnp_max_error: RANSAC threshold in pixels at a longer image side of 1024 (scaled).
         pnp_min_matches, pnp_min_inliers: PnP gates (see ``pnp``).
         refine_candidates: candidates (best inlier counts first) whose features the LM uses.
@@ -41,6 +43,7 @@ class LocalizerOptions:
     ratio_factor: float = 0.12
     ratio: float = 0.9
     center_hypercolumns: bool = True
+    unique_cells: bool = True
     pnp_max_error: float = 12.0
     pnp_min_matches: int = 12
     pnp_min_inliers: int = 12

@@ -125,3 +125,18 @@ def test_pnp_gates_noise_and_few_matches():
     assert not few.success and few.q_from_world is None and few.num_inliers == 0
     with pytest.raises(ValueError, match="expected p2d"):
         estimate_pose_pnp(np.zeros((5, 3)), np.ones((5, 3)), camera)
+
+
+def test_best_per_cell_keeps_one_match_per_cell():
+    from dran_lightning.localization.matching import best_per_cell
+
+    cell = torch.tensor([3, 3, 5, 3, 7])
+    score = torch.tensor([0.5, 0.9, 0.1, 0.9, 0.2])
+    assert best_per_cell(cell, score).tolist() == [False, True, True, False, True]
+    assert best_per_cell(cell[:0], score[:0]).tolist() == []
+    g = torch.Generator().manual_seed(0)
+    cell, score = torch.randint(0, 50, (400,), generator=g), torch.rand(400, generator=g)
+    keep = best_per_cell(cell, score)
+    assert sorted(cell[keep].tolist()) == sorted(set(cell.tolist()))
+    for c in set(cell.tolist()):
+        assert score[keep & (cell == c)].item() == score[cell == c].max().item()
