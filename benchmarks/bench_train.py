@@ -11,7 +11,9 @@ level), the reprojection loss, backward, value clipping and the Adam update, as 
   reference's train.py leaves on.
 
 Each configuration runs in its own subprocess so that the peak memory is its own (CPU: peak RSS
-growth over the process before the first step; CUDA: ``max_memory_allocated``).
+growth over the process before the first step; CUDA: ``max_memory_allocated``). The times come
+from one more subprocess that alternates the configurations step by step, so that both see the
+same machine load (this CPU is shared); the best of ``--steps`` is reported.
 
     python benchmarks/bench_train.py            # full width, 512x512 crops, batch 1 (the paper)
     python benchmarks/bench_train.py --quick    # width 0.25, 128x128
@@ -67,25 +69,15 @@ def make_batch(batch: int, size: int, num_points: int, seed: int = 0):
     }
 
 
-def child(config: str, args: argparse.Namespace) -> dict:
+def _setup(args: argparse.Namespace):
     import torch
 
     from dran_lightning.lit import DRANLocalizationModule
-    from dran_lightning.optim import autograd_jacobian
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     device = torch.device(args.device)
     module = DRANLocalizationModule(width=args.width, num_iters=args.iters, lr=5e-6).to(device)
-    if config.startswith("naive"):
-
-        def naive_jacobian(camera, pose, p3d, p3d_cam):
-            args = (camera.double(), pose.double(), p3d.double(), p3d_cam.double())
-            return autograd_jacobian(*args).to(p3d.dtype)
-
-        for lm in module.model.optimizer:
-            lm.jacobian_fn = naive_jacobian
-    torch.autograd.set_detect_anomaly(config.endswith("anomaly"))
     batch = {
         k: {kk: vv.to(device) for kk, vv in v.items()} if isinstance(v, dict) else v.to(device)
         for k, v in make_batch(args.batch, args.size, args.points).items()
@@ -93,7 +85,14 @@ def child(config: str, args: argparse.Namespace) -> dict:
     optimizer = module.configure_optimizers()
     params = [p for p in module.parameters() if p.requires_grad]
 
-    def step() -> float:
+    def step(config: str) -> float:
+        from dran_lightning.optim import analytic_jacobian
+
+        jacobian = naive_jacobian if config.startswith("naive") else analytic_jacobian
+        for lm in module.model.optimizer:
+            lm.jacobian_fn = jacobian
+        torch.autograd.set_detect_anomaly(config.endswith("anomaly"))
+        start = time.perf_counter()
         _, loss, _ = module(batch)
         optimizer.zero_grad(set_to_none=True)
         loss.total.mean().backward()
@@ -101,23 +100,42 @@ def child(config: str, args: argparse.Namespace) -> dict:
         optimizer.step()
         if device.type == "cuda":
             torch.cuda.synchronize()
-        return float(loss.total.mean().detach())
+        return time.perf_counter() - start
 
+    return device, step
+
+
+def naive_jacobian(camera, pose, p3d, p3d_cam):
+    """``autograd_jacobian`` evaluated in float64 (it fails in float32), cast back."""
+    from dran_lightning.optim import autograd_jacobian
+
+    args = (camera.double(), pose.double(), p3d.double(), p3d_cam.double())
+    return autograd_jacobian(*args).to(p3d.dtype)
+
+
+def child_memory(config: str, args: argparse.Namespace) -> dict:
+    import torch
+
+    device, step = _setup(args)
     before = _rss_kib("VmRSS")
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
-    step()  # warm-up (allocations, lazy inits)
-    times = []
+    step(config)
+    step(config)
+    if device.type == "cuda":
+        return {"peak_mib": torch.cuda.max_memory_allocated() / 2**20}
+    return {"peak_mib": (_rss_kib("VmHWM") - before) / 1024}
+
+
+def child_times(configs: list[str], args: argparse.Namespace) -> dict:
+    _, step = _setup(args)
+    for config in configs:  # warm-up (allocations, lazy inits)
+        step(config)
+    times = {config: [] for config in configs}
     for _ in range(args.steps):
-        start = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - start)
-    peak = (
-        torch.cuda.max_memory_allocated() / 2**20
-        if device.type == "cuda"
-        else (_rss_kib("VmHWM") - before) / 1024
-    )
-    return {"config": config, "s_per_step": min(times), "peak_mib": peak}
+        for config in configs:
+            times[config].append(step(config))
+    return {config: min(t) for config, t in times.items()}
 
 
 def main() -> None:
@@ -132,31 +150,36 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--anomaly", action="store_true", help="also run naive+anomaly")
-    parser.add_argument("--child", choices=CONFIGS, help=argparse.SUPPRESS)
+    parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     args.size = args.size or (128 if args.quick else 512)
     args.width = args.width or (0.25 if args.quick else 1.0)
-    if args.child:
-        print(json.dumps(child(args.child, args)))
+    configs = list(CONFIGS if args.anomaly else CONFIGS[:2])
+    if args.child == "times":
+        print(json.dumps(child_times(configs, args)))
         return
-    forwarded = [a for a in sys.argv[1:] if a != "--anomaly"]
-    results = {}
-    for config in CONFIGS if args.anomaly else CONFIGS[:2]:
+    if args.child:
+        print(json.dumps(child_memory(args.child, args)))
+        return
+
+    def run(child: str) -> dict:
         out = subprocess.run(
-            [sys.executable, __file__, *forwarded, "--child", config],
+            [sys.executable, __file__, *sys.argv[1:], "--child", child],
             check=True, capture_output=True, text=True,
         )  # fmt: skip
-        results[config] = json.loads(out.stdout.strip().splitlines()[-1])
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    peaks = {config: run(config)["peak_mib"] for config in configs}
+    times = run("times")
     print(
         f"training step, width {args.width}, {args.size}x{args.size}, batch {args.batch}, "
         f"{args.points} points, {args.iters} LM iterations x 3 levels, {args.device}, "
-        f"{args.threads} threads"
+        f"{args.threads} threads, best of {args.steps} interleaved steps"
     )
-    ours = results["ours"]
-    for config, r in results.items():
+    for config in configs:
         print(
-            f"  {config:14s} {r['s_per_step']:8.3f} s/step  peak {r['peak_mib']:8.1f} MiB  "
-            f"x{r['s_per_step'] / ours['s_per_step']:.2f} time vs ours"
+            f"  {config:14s} {times[config]:8.3f} s/step  peak {peaks[config]:8.1f} MiB  "
+            f"x{times[config] / times['ours']:.2f} time vs ours"
         )
 
 
