@@ -25,7 +25,7 @@ STATUS_ORDER = ("refined", "pnp_only", "retrieval_only", "failed")
 TIMING_STAGES = ("image", "network", "retrieval", "matching", "pnp", "refinement", "total")
 
 
-def _localizer_arguments(p: argparse.ArgumentParser) -> None:
+def _localizer_arguments(p: argparse.ArgumentParser, lm_damping: float | None = None) -> None:
     p.add_argument("--checkpoint", type=Path, default=None, help="default: the embedded weights")
     p.add_argument("--retrieval-top-k", type=int, default=5, help="keyframes retrieved (K)")
     p.add_argument("--num-candidates", type=int, default=5, help="keyframes re-ranked (N)")
@@ -34,6 +34,12 @@ def _localizer_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resize-max", type=int, default=1024, help="longer image side (px)")
     p.add_argument("--batch-size", type=int, default=1, help="queries per forward pass")
     p.add_argument("--lm-iters", type=int, default=100, help="LM iterations per level")
+    p.add_argument(
+        "--lm-damping",
+        type=float,
+        default=lm_damping,
+        help=f"fixed LM damping (default: {lm_damping or 'the learned one'})",
+    )
 
 
 def _guard(func):
@@ -77,7 +83,9 @@ def register(subparsers) -> None:
     demo.add_argument("--num-db", type=int, default=None, help="default 40 (16 with --quick)")
     demo.add_argument("--queries-per-condition", type=int, default=None, help="10 (4 quick)")
     demo.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"))
-    _localizer_arguments(demo)
+    # The embedded model's learned damping (trained with 10 LM iterations) stalls localization's
+    # 100: the demo uses a fixed one unless told otherwise.
+    _localizer_arguments(demo, lm_damping=1e-2)
     demo.set_defaults(func=_guard(run_demo))
 
 
@@ -102,6 +110,7 @@ def _make_localizer(args, **options):
         num_candidates=args.num_candidates,
         compute_dtype=args.compute_dtype,
         lm_iters=args.lm_iters,
+        lm_damping=args.lm_damping,
         **options,
     )
 

@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from dran_lightning.geometry import Camera
 from dran_lightning.io.images import read_image
 from dran_lightning.io.lists import QueryEntry
+from dran_lightning.optim import FixedDamping
 
 from .database import DatabaseOptions, MapDatabase
 from .features import prepare_image
@@ -86,6 +87,8 @@ class Localizer:
         self.optimizers = copy.deepcopy(self.model.optimizer)
         for optimizer in self.optimizers:
             optimizer.num_iters = self.options.lm_iters
+            if self.options.lm_damping is not None:
+                optimizer.dampingnet = FixedDamping(self.options.lm_damping)
         self.database: MapDatabase | None = None
         self.images_root: Path | None = None
         self._whitening: tuple[torch.Tensor, torch.Tensor] | None = None

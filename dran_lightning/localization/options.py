@@ -30,6 +30,9 @@ class LocalizerOptions:
         pnp_min_matches, pnp_min_inliers: PnP gates (see ``pnp``).
         refine_candidates: candidates (best inlier counts first) whose features the LM uses.
         lm_iters: LM iterations per level (reference: 100 CMU, 150 Aachen).
+        lm_damping: None = the checkpoint's learned per-level damping (the reference); a number
+            = that fixed damping for every level and DoF (for a model whose damping, learned
+            with few training iterations, stalls the many iterations of localization).
         light_points: points per candidate in light mode (sampled with a fixed seed).
         whitening: PCA-whiten descriptors, fitted on the database.
         compute_dtype: "float32" or "bfloat16" (network under autocast + channels-last and the
@@ -49,6 +52,7 @@ class LocalizerOptions:
     pnp_min_inliers: int = 12
     refine_candidates: int = 1
     lm_iters: int = 100
+    lm_damping: float | None = None
     light_points: int = 512
     whitening: bool = False
     compute_dtype: Literal["float32", "bfloat16"] = "float32"
