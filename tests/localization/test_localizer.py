@@ -120,6 +120,18 @@ def test_fallback_without_pnp_and_bad_queries(tmp_path, localizer, small_map):
     assert "camera says 640x480" in results[3].message
 
 
+def test_lm_options_apply_to_own_optimizer_copies(stub_model):
+    from dran_lightning.optim import FixedDamping, LearnedDamping
+
+    loc = Localizer(stub_model, LocalizerOptions(lm_iters=7, lm_damping=0.05))
+    assert all(isinstance(o.dampingnet, FixedDamping) for o in loc.optimizers)
+    assert all(float(o.dampingnet().max()) == pytest.approx(0.05) for o in loc.optimizers)
+    assert all(o.num_iters == 7 for o in loc.optimizers)
+    # the model's own optimizers are untouched
+    assert all(isinstance(o.dampingnet, LearnedDamping) for o in stub_model.optimizer)
+    assert all(o.num_iters == 15 for o in stub_model.optimizer)
+
+
 def test_options_validation(localizer, small_map):
     with pytest.raises(ValueError, match="mode must be one of"):
         LocalizerOptions(mode="R+X")
