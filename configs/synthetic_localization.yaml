@@ -13,8 +13,8 @@
 seed_everything: 0
 trainer:
   accelerator: cpu
-  max_steps: 400
-  val_check_interval: 200
+  max_steps: 800
+  val_check_interval: 400
   check_val_every_n_epoch: null
   limit_val_batches: 8
   log_every_n_steps: 10
