@@ -1,15 +1,14 @@
 """What the synthetic training buys, on held-out procedural scenes (validation split).
 
-- Retrieval: recall@1 (and @5) of the global descriptor on held-out places, trained encoder vs
-  the untrained (randomly initialised) one. Queries are the tuples' first images, the database
-  all their other images.
+- Retrieval: recall@1 (and @5) of the global descriptor on held-out places, trained network vs
+  the untrained (randomly initialised) one, and optionally vs the network before its retrieval
+  stage (``--before-retrieval``: the localization-stage checkpoint). Queries are the tuples'
+  first images, the database all their other images.
 - Localization: median over held-out pairs of the mean reprojection error (px) after the
-  coarse-to-fine LM, from the same initial poses, for the trained network vs the untrained
-  localization branch (the stage-1 network: retrieval encoder, random head/decoder) and vs a
-  fully random network.
+  coarse-to-fine LM, from the same initial poses, for the trained network vs the untrained one.
 
     python benchmarks/bench_training_gain.py                      # the embedded checkpoint
-    python benchmarks/bench_training_gain.py --checkpoint X.ckpt --stage1 Y.ckpt --quick
+    python benchmarks/bench_training_gain.py --checkpoint X.ckpt --before-retrieval Y.ckpt
 """
 
 from __future__ import annotations
@@ -67,7 +66,7 @@ def localization_errors(module: DRANLocalizationModule, loader) -> dict[str, flo
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", default=str(DEFAULT), help="trained DRAN checkpoint")
-    parser.add_argument("--stage1", default=None, help="stage-1 (retrieval) checkpoint")
+    parser.add_argument("--before-retrieval", default=None, help="checkpoint before retrieval")
     parser.add_argument("--quick", action="store_true", help="fewer held-out samples")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
@@ -85,7 +84,10 @@ def main() -> None:
     tuples.setup("validate")
     print(f"retrieval, {n_tuples} held-out tuples (query vs all other images), width "
           f"{config['width']}:")  # fmt: skip
-    for name, model in (("untrained", random), ("trained", trained)):
+    rows = [("untrained", random), ("trained", trained)]
+    if args.before_retrieval:
+        rows.insert(1, ("before", load_dran(args.before_retrieval)))
+    for name, model in rows:
         recall = retrieval_recall(with_weights(DRANRetrievalModule, model), tuples.val_dataloader())
         print(f"  {name:10s} recall@1 {100 * recall[1]:5.1f} %  recall@5 {100 * recall[5]:5.1f} %")
 
@@ -94,11 +96,8 @@ def main() -> None:
         seed=args.seed,
     )  # fmt: skip
     pairs.setup("validate")
-    rows = [("random", random), ("trained", trained)]
-    if args.stage1:
-        rows.insert(1, ("stage-1", load_dran(args.stage1)))
     print(f"localization, {n_pairs} held-out pairs, median mean reprojection error (px):")
-    for name, model in rows:
+    for name, model in (("untrained", random), ("trained", trained)):
         module = with_weights(DRANLocalizationModule, model, num_iters=trained.num_iters)
         err = localization_errors(module, pairs.val_dataloader())
         print(
