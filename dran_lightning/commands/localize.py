@@ -25,7 +25,9 @@ STATUS_ORDER = ("refined", "pnp_only", "retrieval_only", "failed")
 TIMING_STAGES = ("image", "network", "retrieval", "matching", "pnp", "refinement", "total")
 
 
-def _localizer_arguments(p: argparse.ArgumentParser, lm_damping: float | None = None) -> None:
+def _localizer_arguments(
+    p: argparse.ArgumentParser, lm_damping: float | None = None, lm_iters: int = 100
+) -> None:
     p.add_argument("--checkpoint", type=Path, default=None, help="default: the embedded weights")
     p.add_argument("--retrieval-top-k", type=int, default=5, help="keyframes retrieved (K)")
     p.add_argument("--num-candidates", type=int, default=5, help="keyframes re-ranked (N)")
@@ -33,7 +35,7 @@ def _localizer_arguments(p: argparse.ArgumentParser, lm_damping: float | None = 
     p.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default="float32")
     p.add_argument("--resize-max", type=int, default=1024, help="longer image side (px)")
     p.add_argument("--batch-size", type=int, default=1, help="queries per forward pass")
-    p.add_argument("--lm-iters", type=int, default=100, help="LM iterations per level")
+    p.add_argument("--lm-iters", type=int, default=lm_iters, help="LM iterations per level")
     p.add_argument(
         "--lm-damping",
         type=float,
@@ -80,12 +82,12 @@ def register(subparsers) -> None:
     demo.add_argument("--output", type=Path, default=Path("outputs/demo"))
     demo.add_argument("--quick", action="store_true", help="fewer, smaller images")
     demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--num-db", type=int, default=None, help="default 40 (16 with --quick)")
-    demo.add_argument("--queries-per-condition", type=int, default=None, help="10 (4 quick)")
+    demo.add_argument("--num-db", type=int, default=None, help="default 30 (16 with --quick)")
+    demo.add_argument("--queries-per-condition", type=int, default=None, help="8 (4 quick)")
     demo.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"))
     # The embedded model's learned damping (trained with 10 LM iterations) stalls localization's
     # 100: the demo uses a fixed one unless told otherwise.
-    _localizer_arguments(demo, lm_damping=1e-2)
+    _localizer_arguments(demo, lm_damping=1e-2, lm_iters=30)
     demo.set_defaults(func=_guard(run_demo))
 
 
@@ -187,9 +189,9 @@ def run_demo(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     out = Path(args.output)
-    size = tuple(args.image_size or ((320, 240) if args.quick else (640, 480)))
-    num_db = args.num_db or (16 if args.quick else 40)
-    per_condition = args.queries_per_condition or (4 if args.quick else 10)
+    size = tuple(args.image_size or ((320, 240) if args.quick else (480, 360)))
+    num_db = args.num_db or (16 if args.quick else 30)
+    per_condition = args.queries_per_condition or (4 if args.quick else 8)
     tic = time.perf_counter()
     bench = export_benchmark(
         out / "benchmark", seed=args.seed, num_db=num_db, queries_per_condition=per_condition,
