@@ -1,0 +1,49 @@
+"""The pipeline with the embedded default weights on a tiny procedural benchmark."""
+
+import pytest
+import torch
+
+from dran_lightning.geometry import Pose
+from dran_lightning.io.images import read_image
+from dran_lightning.io.lists import read_poses, read_query_list
+from dran_lightning.localization import Localizer, refine_pose
+from dran_lightning.localization.features import prepare_image
+from dran_lightning.localization.localizer import DEFAULT_CHECKPOINT
+
+pytestmark = pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no embedded weights")
+
+
+def test_embedded_weights_pose_per_query_and_refinement(tmp_path):
+    from datamodules.synthetic import export_benchmark
+
+    bench = export_benchmark(tmp_path / "b", seed=0, num_db=6, queries_per_condition=1,
+                             image_size=(320, 240))  # fmt: skip
+    loc = Localizer.from_checkpoint(None, num_candidates=3, lm_iters=30, lm_damping=1e-2)
+    loc.load_map(bench.sfm, bench.images, tmp_path / "db.h5", progress=False)
+    entries = read_query_list(bench.queries)
+    results = loc.localize_list(entries, bench.images)
+    assert [r.name for r in results] == [e.name for e in entries]
+    assert all(r.q_from_world is not None and r.status != "failed" for r in results)
+
+    # from a perturbed ground-truth pose, the refinement against the keyframe that sees most of
+    # the query's points cuts the error
+    gt = read_poses(bench.gt_poses)
+    entry = entries[0]
+    T = Pose.from_colmap(*(torch.from_numpy(x) for x in gt[entry.name]))
+    image, camera = prepare_image(read_image(bench.images / entry.name), entry.camera())
+    with torch.no_grad():
+        out = loc.model.extractor(image[None])
+    keyframes = [loc.database.keyframe(i) for i in range(len(loc.database))]
+    visible = [int(camera.project(T.transform(kf.p3d))[1].sum()) for kf in keyframes]
+    keyframe = keyframes[max(range(len(visible)), key=visible.__getitem__)]  # best overlap
+    before, after = [], []
+    g = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        delta = torch.cat([0.3 * torch.randn(3, generator=g), 0.03 * torch.randn(3, generator=g)])
+        init = T.retract(delta.double())
+        pose, message = refine_pose(loc.optimizers, [keyframe], [f[0] for f in out.features],
+                                    [c[0] for c in out.confidences], camera, init)  # fmt: skip
+        assert pose is not None, message
+        before.append(float((init.inv() @ T).magnitude()[1]))
+        after.append(float((pose.inv() @ T).magnitude()[1]))
+    assert sum(after) < 0.6 * sum(before), (before, after)
