@@ -219,6 +219,7 @@ def main() -> None:
     p.add_argument("--max-size", type=int, default=1024, help="longer image side")
     p.add_argument("--quick", action="store_true", help="temple ring at 640 px only")
     p.add_argument("--lm-iters", type=int, default=100)
+    p.add_argument("--lm-damping", type=float, default=None, help="fixed LM damping")
     args = p.parse_args()
     if not DATA.is_dir():
         print(f"no data at {DATA}: nothing to do")
@@ -228,7 +229,9 @@ def main() -> None:
     from dran_lightning.localization import Localizer
 
     def factory():
-        return Localizer.from_checkpoint(args.checkpoint, lm_iters=args.lm_iters)
+        return Localizer.from_checkpoint(
+            args.checkpoint, lm_iters=args.lm_iters, lm_damping=args.lm_damping
+        )
 
     print(
         f"bench_real: checkpoint {args.checkpoint or 'embedded'}; recall thresholds = "
