@@ -6,6 +6,7 @@ trainer:
   accelerator: auto
   devices: 1
   logger: false
+  default_root_dir: outputs/predict  # where LightningCLI saves the resolved config.yaml
   callbacks:
     - class_path: callbacks.pose_writer.PoseWriter
       init_args:

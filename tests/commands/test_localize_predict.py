@@ -31,6 +31,7 @@ def test_predict_writes_poses(tmp_path):
     run_lightning_cli([
         "predict", "--config", str(CONFIG),
         "--trainer.accelerator", "cpu",
+        "--trainer.default_root_dir", str(tmp_path),
         "--trainer.callbacks.init_args.output", str(out),
         "--model.init_args.sfm", str(paths.sfm),
         "--model.init_args.images", str(paths.images),
