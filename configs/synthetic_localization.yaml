@@ -13,7 +13,7 @@
 seed_everything: 0
 trainer:
   accelerator: cpu
-  max_steps: 800
+  max_steps: 1200
   val_check_interval: 400
   check_val_every_n_epoch: null
   limit_val_batches: 8

@@ -8,8 +8,8 @@
 seed_everything: 0
 trainer:
   accelerator: cpu
-  max_steps: 300
-  val_check_interval: 150
+  max_steps: 500
+  val_check_interval: 250
   check_val_every_n_epoch: null
   log_every_n_steps: 10
   gradient_clip_val: 1.0
