@@ -37,11 +37,11 @@ STAGES = ("network", "matching", "pnp", "refinement", "total")
 
 
 def make_model(checkpoint: str | None, width: float):
-    from dran_lightning.localization.localizer import load_model
+    from dran_lightning.io.checkpoint import load_dran
     from dran_lightning.models import DRAN
 
     if checkpoint:
-        return load_model(None if checkpoint == "embedded" else checkpoint)
+        return load_dran(None if checkpoint == "embedded" else checkpoint)
     torch.manual_seed(0)
     return DRAN(width=width)
 

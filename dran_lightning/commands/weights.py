@@ -16,15 +16,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import dran_lightning
 from dran_lightning.io.checkpoint import (
+    DEFAULT_CHECKPOINT,
     check_state_dict,
     load_checkpoint_file,
     load_dran,
     save_dran,
 )
 
-DEFAULT_CHECKPOINT = Path(dran_lightning.__file__).parent / "weights" / "dran_synthetic.ckpt"
 # Keys that may legitimately keep their initialisation when no DRAN checkpoint is imported.
 TRAINED_BY_DRAN = ("extractor.head.", "extractor.decoder.", "extractor.adaptation.",
                    "extractor.uncertainty.", "optimizer.")  # fmt: skip
@@ -57,7 +56,7 @@ def register(subparsers) -> None:
         "--checkpoint",
         type=Path,
         default=None,
-        help=f"dran_lightning checkpoint (default: {DEFAULT_CHECKPOINT.name})",
+        help=f"dran_lightning checkpoint (default: {DEFAULT_CHECKPOINT.name}, embedded)",
     )
     ext.add_argument("--resize", type=int, default=None, help="resize the longer side to N px")
     ext.add_argument("--hypercolumn", choices=("full", "light"), default="full")
@@ -136,11 +135,7 @@ def run_export(args: argparse.Namespace) -> int:
 def run_extract(args: argparse.Namespace) -> int:
     from dran_lightning.io.images import read_image, resize_image
 
-    checkpoint = args.checkpoint or DEFAULT_CHECKPOINT
-    if args.checkpoint is None and not DEFAULT_CHECKPOINT.is_file():
-        raise FileNotFoundError(
-            f"no --checkpoint given and the embedded default {DEFAULT_CHECKPOINT} is absent"
-        )
+    net = load_dran(args.checkpoint).extractor
     image = read_image(args.image)
     if args.resize is not None:
         if args.resize < 16:
@@ -150,7 +145,6 @@ def run_extract(args: argparse.Namespace) -> int:
         image = resize_image(
             image, size=(round(w * scale), round(h * scale)), interpolation="linear"
         )
-    net = load_dran(checkpoint).extractor
     tensor = torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1)))[None].float()
     with torch.inference_mode():
         out = net(tensor, hypercolumn=args.hypercolumn)

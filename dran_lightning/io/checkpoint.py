@@ -32,6 +32,8 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 
+#: The embedded default weights (package data), loaded when no checkpoint is given.
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "weights" / "dran_synthetic.ckpt"
 FORMAT_VERSION = 1
 KIND = "dran"
 STATE_PREFIX = "model."
@@ -174,16 +176,22 @@ def _model_kwargs(hyper_parameters: Mapping, state: Mapping[str, torch.Tensor]) 
     return kwargs
 
 
-def load_dran(path: str | os.PathLike, map_location="cpu") -> DRAN:
+def load_dran(path: str | os.PathLike | None = None, map_location="cpu") -> DRAN:
     """Rebuild a :class:`DRAN` (in eval mode) from a dran_lightning or Lightning checkpoint.
 
+    ``path`` None loads the embedded default weights (:data:`DEFAULT_CHECKPOINT`).
+
     Raises:
-        FileNotFoundError: ``path`` does not exist.
+        FileNotFoundError: ``path`` does not exist (or the embedded weights are missing).
         ValueError: the file is another kind of checkpoint (named in the message), or its
             state_dict has unknown, missing or mis-shaped keys (named).
     """
     from dran_lightning.models import DRAN
 
+    if path is None:
+        if not DEFAULT_CHECKPOINT.is_file():
+            raise FileNotFoundError(f"embedded default weights missing: {DEFAULT_CHECKPOINT}")
+        path = DEFAULT_CHECKPOINT
     checkpoint = load_checkpoint_file(path, map_location)
     state = checkpoint.get("state_dict") if isinstance(checkpoint, Mapping) else None
     if not isinstance(state, Mapping) or not any(str(k).startswith(STATE_PREFIX) for k in state):

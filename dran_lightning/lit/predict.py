@@ -14,9 +14,9 @@ from typing import Literal
 
 import pytorch_lightning as pl
 
+from dran_lightning.io.checkpoint import load_dran
 from dran_lightning.io.lists import QueryEntry
 from dran_lightning.localization import Localizer, LocalizerOptions, QueryResult
-from dran_lightning.localization.localizer import load_model
 
 
 class LocalizationPredictModule(pl.LightningModule):
@@ -53,7 +53,7 @@ class LocalizationPredictModule(pl.LightningModule):
             mode=mode, retrieval_top_k=retrieval_top_k, num_candidates=num_candidates,
             lm_iters=lm_iters, compute_dtype=compute_dtype, whitening=whitening,
         )  # fmt: skip
-        self.model = load_model(checkpoint)
+        self.model = load_dran(checkpoint)
         self.options = options
         self.localizer: Localizer | None = None
 

@@ -32,6 +32,7 @@ import torch
 import torch.nn.functional as F
 
 from dran_lightning.geometry import Camera
+from dran_lightning.io.checkpoint import load_dran
 from dran_lightning.io.images import read_image
 from dran_lightning.io.lists import QueryEntry
 from dran_lightning.optim import FixedDamping
@@ -46,21 +47,7 @@ from .results import QueryDetails, QueryResult
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "weights" / "dran_synthetic.ckpt"
 PNP_REFERENCE_SIZE = 1024
-
-
-def load_model(path: str | Path | None = None):
-    """The :class:`~dran_lightning.models.DRAN` of a checkpoint; None = the embedded default."""
-    from dran_lightning.io.checkpoint import load_dran
-
-    path = Path(path) if path is not None else DEFAULT_CHECKPOINT
-    if not path.is_file():
-        embedded = (
-            " (the embedded default weights are missing)" if path == DEFAULT_CHECKPOINT else ""
-        )
-        raise FileNotFoundError(f"checkpoint not found: {path}{embedded}")
-    return load_dran(path, map_location="cpu")
 
 
 class Localizer:
@@ -100,7 +87,7 @@ class Localizer:
 
         ``options`` are :class:`LocalizerOptions` fields.
         """
-        return cls(load_model(path), LocalizerOptions(**options), device)
+        return cls(load_dran(path), LocalizerOptions(**options), device)
 
     def database_options(self, **overrides) -> DatabaseOptions:
         """The :class:`DatabaseOptions` matching this localizer (hypercolumn kind, LM pad)."""

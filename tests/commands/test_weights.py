@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from dran_lightning import cli
-from dran_lightning.commands import weights
+from dran_lightning.io import checkpoint
 from dran_lightning.io.checkpoint import load_dran, save_dran
 from dran_lightning.models import DRAN
 from tests.models.reference import random_reference_state_dict, reference_shapes
@@ -204,7 +204,7 @@ def test_extract_writes_network_outputs(tmp_path):
 
 
 def test_extract_without_default_checkpoint(tmp_path, monkeypatch):
-    monkeypatch.setattr(weights, "DEFAULT_CHECKPOINT", tmp_path / "absent.ckpt")
+    monkeypatch.setattr(checkpoint, "DEFAULT_CHECKPOINT", tmp_path / "absent.ckpt")
     with pytest.raises(FileNotFoundError, match=r"absent\.ckpt"):
         run("extract", "--image", tmp_path / "img.png", "--output", tmp_path / "o.npz")
 

@@ -4,11 +4,11 @@ import pytest
 import torch
 
 from dran_lightning.geometry import Pose
+from dran_lightning.io.checkpoint import DEFAULT_CHECKPOINT
 from dran_lightning.io.images import read_image
 from dran_lightning.io.lists import read_poses, read_query_list
 from dran_lightning.localization import Localizer, refine_pose
 from dran_lightning.localization.features import prepare_image
-from dran_lightning.localization.localizer import DEFAULT_CHECKPOINT
 
 pytestmark = pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no embedded weights")
 
