@@ -14,7 +14,6 @@ Gradient clipping: set ``trainer.gradient_clip_val`` (e.g. 1.0) and
 from __future__ import annotations
 
 import logging
-import re
 from collections import defaultdict
 from collections.abc import Sequence
 from typing import Literal
@@ -23,7 +22,7 @@ import pytorch_lightning as pl
 import torch
 
 from ..geometry import Camera, Pose
-from ..models import DRAN, NetOutput
+from ..models import NetOutput
 from .losses import (
     PoseErrors,
     ReprojectionLoss,
@@ -32,7 +31,7 @@ from .losses import (
     reprojection_loss,
 )
 from .two_view import LEVELS, matching_loss, refine_two_view
-from .weights import load_model_weights
+from .weights import build_dran, load_model_weights
 
 logger = logging.getLogger(__name__)
 
@@ -87,7 +86,8 @@ class DRANLocalizationModule(pl.LightningModule):
                 f"{lr}, {damping_lr_scale}, {match_temperature}, {match_weight}"
             )
         self.save_hyperparameters()
-        self.model = DRAN(
+        self.model = build_dran(
+            trainable,
             width=width,
             head_init=head_init,
             output_dims=output_dims,
@@ -96,9 +96,6 @@ class DRANLocalizationModule(pl.LightningModule):
             num_iters=num_iters,
             pad=pad,
         )
-        pattern = re.compile(trainable)
-        for name, param in self.model.named_parameters():
-            param.requires_grad_(bool(pattern.search(name)))
         self._val_records: dict[str, list[torch.Tensor]] = defaultdict(list)
 
     def setup(self, stage: str) -> None:

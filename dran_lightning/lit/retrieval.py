@@ -10,7 +10,6 @@ localization branch untouched), so the checkpoint initialises ``DRANLocalization
 
 from __future__ import annotations
 
-import re
 from collections import defaultdict
 from collections.abc import Sequence
 from typing import Literal
@@ -18,9 +17,8 @@ from typing import Literal
 import pytorch_lightning as pl
 import torch
 
-from ..models import DRAN
 from .losses import contrastive_loss, hardest_negatives, recall_at_k
-from .weights import load_model_weights
+from .weights import build_dran, load_model_weights
 
 TRAINABLE = r"^extractor\.(encoder|embedding)\."
 
@@ -66,7 +64,8 @@ class DRANRetrievalModule(pl.LightningModule):
                 f"{margin}, {lr}"
             )
         self.save_hyperparameters()
-        self.model = DRAN(
+        self.model = build_dran(
+            trainable,
             width=width,
             head_init=head_init,
             output_dims=output_dims,
@@ -75,9 +74,6 @@ class DRANRetrievalModule(pl.LightningModule):
             num_iters=num_iters,
             pad=pad,
         )
-        pattern = re.compile(trainable)
-        for name, param in self.model.named_parameters():
-            param.requires_grad_(bool(pattern.search(name)))
         self._val_records: dict[str, list[torch.Tensor]] = defaultdict(list)
 
     def setup(self, stage: str) -> None:

@@ -1,10 +1,21 @@
-"""Loading DRAN checkpoint files into the network of a LightningModule."""
+"""Building the network of a LightningModule and loading DRAN checkpoint files into it."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from ..models import DRAN
+
+
+def build_dran(trainable: str, **network) -> DRAN:
+    """A :class:`DRAN` (``network`` = its keyword arguments) whose parameters whose names match
+    the regular expression ``trainable`` (``re.search``) require grad; all others are frozen."""
+    model = DRAN(**network)
+    pattern = re.compile(trainable)
+    for name, param in model.named_parameters():
+        param.requires_grad_(bool(pattern.search(name)))
+    return model
 
 
 def load_model_weights(model: DRAN, path: str | Path) -> None:
