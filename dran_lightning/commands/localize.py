@@ -82,8 +82,8 @@ def register(subparsers) -> None:
     demo.add_argument("--output", type=Path, default=Path("outputs/demo"))
     demo.add_argument("--quick", action="store_true", help="fewer, smaller images")
     demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--num-db", type=int, default=None, help="default 30 (16 with --quick)")
-    demo.add_argument("--queries-per-condition", type=int, default=None, help="8 (4 quick)")
+    demo.add_argument("--num-db", type=int, default=None, help="default 40 (16 with --quick)")
+    demo.add_argument("--queries-per-condition", type=int, default=None, help="10 (4 quick)")
     demo.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"))
     # The embedded model's learned damping (trained with 10 LM iterations) stalls localization's
     # 100: the demo uses a fixed one unless told otherwise.
@@ -189,9 +189,9 @@ def run_demo(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     out = Path(args.output)
-    size = tuple(args.image_size or ((320, 240) if args.quick else (480, 360)))
-    num_db = args.num_db or (16 if args.quick else 30)
-    per_condition = args.queries_per_condition or (4 if args.quick else 8)
+    size = tuple(args.image_size or ((320, 240) if args.quick else (640, 480)))
+    num_db = args.num_db or (16 if args.quick else 40)
+    per_condition = args.queries_per_condition or (4 if args.quick else 10)
     tic = time.perf_counter()
     bench = export_benchmark(
         out / "benchmark", seed=args.seed, num_db=num_db, queries_per_condition=per_condition,
