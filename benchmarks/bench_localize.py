@@ -241,6 +241,8 @@ def main() -> None:
     p.add_argument("--lm-iters", type=int, default=100)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-bf16", action="store_true")
+    p.add_argument("--sizes", nargs="+", default=["1024x768", "640x480"], help="WxH ...")
+    p.add_argument("--settings", nargs="+", choices=("full", "light"), default=["full", "light"])
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--bench", help=argparse.SUPPRESS)
     p.add_argument("--candidates", help=argparse.SUPPRESS)
@@ -257,8 +259,10 @@ def main() -> None:
 
     if args.quick:
         args.num_queries = 1
-    sizes = [(640, 480)] if args.quick else [(1024, 768), (640, 480)]
-    settings = ["full"] if args.quick else ["full", "light"]
+    sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes]
+    settings = args.settings
+    if args.quick:
+        sizes, settings = [(640, 480)], ["full"]
     dtypes = ["float32"] + ([] if args.no_bf16 else ["bfloat16"])
     net = f"checkpoint {args.checkpoint}" if args.checkpoint else f"random DRAN width {args.width}"
     print(

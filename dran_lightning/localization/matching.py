@@ -39,6 +39,9 @@ class SparseToDenseMatches:
         score: ``(B, N)`` best similarity.
         valid: ``(B, N)`` bool, True where the point passed the ratio test (and the input mask).
         cell: ``(B, N)`` int64 flat index of the best cell (row-major over ``(h, w)``).
+
+    With screening, ``cell`` and ``score`` of points that fail the ratio test come from the
+    bfloat16 product (the best cell there, its score within the error bound).
     """
 
     p2d: Tensor
@@ -54,30 +57,89 @@ def ratio_test_k(h: int, w: int, factor: float) -> int:
     return max(1, int(factor * h * w))
 
 
-def _centred_operands(q: Tensor, ref: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
-    """Operands whose product is the centred cosine up to a positive factor per row.
+#: Block of the screened product: its passes over the block stay in cache (fastest of 16, 32,
+#: 64 and 256 MB on a 2-core Xeon).
+SCREEN_BLOCK_BYTES = 32 * 2**20
 
-    With ``m`` the mean query cell and unit cells ``q_j``: ``|q_j - m|^2 = 1 - 2 m.q_j + |m|^2``
-    and ``(r - m).(q_j - m) = (r - m).q_j - (r - m).m``, so the product of the rows
-    ``[r - m, -(r - m).m]`` with the columns ``[q_j; 1] / |q_j - m|`` is the centred product
-    without centring the (C, hw) map: one scaling pass over it and one extra inner dimension.
-    Rows are left unnormalised (argmax and ratio test are invariant to a positive row factor);
-    the returned ``(B, N)`` norms ``|r - m|`` rescale the scores.
+#: Unit roundoff of bfloat16 (8 significant bits, round to nearest).
+_BF16_U = 2.0**-8
+
+
+def screen_error_bound(num_channels: int) -> float:
+    """Bound ``g`` with ``|bf16 product - exact product| <= g * |row| * |column|``.
+
+    Rounding both operands to bfloat16 changes each term ``a_i b_i`` by at most ``(2u + u^2)
+    |a_i b_i|``; the float32 accumulation of ``K`` exact bf16 products adds at most ``K 2^-24
+    sum|a_i b_i|`` and rounding the result to bfloat16 another ``u`` of it. With
+    ``sum|a_i b_i| <= |a||b|`` (Cauchy-Schwarz) the total is below ``(3u + 2u^2 + K 2^-24)
+    |a||b|``; the returned value rounds ``3u`` up to ``3.1u`` for the float32 arithmetic that
+    evaluates the bound itself.
+    """
+    return 3.1 * _BF16_U + 2 * _BF16_U**2 + num_channels * 2.0**-24
+
+
+def _column_norms(q: Tensor) -> Tensor:
+    """Norms of the columns of ``(C, hw)`` (2.4x faster than ``norm(dim=0)`` on the CPU)."""
+    return q.square().sum(dim=0).sqrt()
+
+
+def _exact_rows(r: Tensor, q: Tensor, k: int, ratio2: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Best value, best cell and ratio-test outcome of rows ``r`` against ``q`` (one product)."""
+    sim = r @ q  # (n, hw)
+    best, cell = sim.max(dim=-1)
+    # strictly above ratio^2 * best, counted in place (sim is not needed any more)
+    above = sim.gt_(ratio2 * best.unsqueeze(-1)).sum(dim=-1, dtype=torch.float32)
+    return best.float(), cell, above < k
+
+
+def _count_above(sim: Tensor, threshold: Tensor, buffer: Tensor) -> Tensor:
+    """Per-row count of ``sim > threshold`` through a float32 scratch ``buffer`` (fast path)."""
+    buffer = buffer[: len(sim)]
+    buffer.copy_(sim)
+    return buffer.gt_(threshold.unsqueeze(-1)).sum(dim=-1)
+
+
+def _screened_rows(
+    r: Tensor, q_t: Tensor, q_bf16: Tensor, q_norm: float, k: int, ratio2: float, buffer: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`_exact_rows` decided from a bfloat16 product, except where it cannot decide.
+
+    With ``e`` the bound of :func:`screen_error_bound` on each entry of the bf16 product ``S'``
+    and ``m'`` its row maximum, the exact maximum ``m`` lies in ``[m' - e, m' + e]`` and an
+    entry is surely above the exact threshold ``ratio^2 m`` when ``S' > ratio^2 (m' + e) + e``
+    and surely not when ``S' <= ratio^2 (m' - e) - e``. The two counts bound the exact count:
+    a row passes when even the upper count is below ``k``, fails when the lower count reaches
+    ``k``, and is undecided otherwise (the caller recomputes it in float32, in one product with
+    the other undecided rows). The best cell of a passing row is the best, in float32, of the
+    entries within ``2e`` of ``m'`` (the only ones that can be the maximum).
 
     Args:
-        q: ``(B, C, hw)`` per-cell unit query hypercolumns; ref: ``(B, N, C)``.
+        r: ``(n, C)`` float32 rows; q_t: ``(hw, C)`` float32 query cells; q_bf16: ``(C, hw)``
+            the same in bfloat16; q_norm: the largest cell norm; buffer: float32 scratch of at
+            least ``(n, hw)``.
     """
-    B, C, hw = q.shape
-    mean = q.mean(dim=-1)  # (B, C)
-    dot = torch.bmm(mean.unsqueeze(1), q).squeeze(1)  # (B, hw)
-    inv_norm = (1 - 2 * dot + (mean * mean).sum(-1, keepdim=True)).clamp_min(1e-12).rsqrt()
-    q_aug = torch.empty(B, C + 1, hw, dtype=dtype, device=q.device)
-    torch.mul(q, inv_norm.unsqueeze(1), out=q_aug[:, :C])
-    q_aug[:, C] = inv_norm
-    ref_c = ref - mean.unsqueeze(1)
-    bias = (ref_c * mean.unsqueeze(1)).sum(-1, keepdim=True)
-    ref_aug = torch.cat([ref_c, -bias], dim=-1).to(dtype)
-    return q_aug, ref_aug, ref_c.norm(dim=-1).clamp_min(1e-12)
+    sim = r.to(torch.bfloat16) @ q_bf16
+    best, cell = sim.max(dim=-1)
+    best = best.float()
+    err = screen_error_bound(r.shape[1]) * r.norm(dim=-1) * q_norm
+    passed = _count_above(sim, ratio2 * (best - err) - err, buffer) < k
+    undecided = ~passed
+    if undecided.any():  # rows that may fail: do they surely fail?
+        rows = undecided.nonzero().squeeze(1)
+        lower = _count_above(sim[rows], ratio2 * (best[rows] + err[rows]) + err[rows], buffer)
+        undecided[rows[lower >= k]] = False
+    if passed.any():  # entries that can be the maximum of a passing row, in float32
+        near = buffer[: len(sim)]
+        near.copy_(sim).sub_(torch.where(passed, best - 2 * err, torch.inf).unsqueeze(-1))
+        which, cols = near.ge_(0).nonzero(as_tuple=True)  # row-major: columns ascending
+        values = (r[which] * q_t[cols]).sum(dim=-1)
+        top = values.new_full((len(r),), -torch.inf).scatter_reduce(0, which, values, "amax")
+        at_top = values == top[which]
+        first = torch.full_like(cell, len(q_t)).scatter_reduce(
+            0, which[at_top], cols[at_top], "amin"
+        )
+        best, cell = torch.where(passed, top, best), torch.where(passed, first, cell)
+    return best, cell, passed, undecided
 
 
 def match_sparse_to_dense(
@@ -90,62 +152,79 @@ def match_sparse_to_dense(
     max_chunk_bytes: int = 256 * 2**20,
     compute_dtype: torch.dtype | None = None,
     center: bool = False,
+    screen: bool = False,
 ) -> SparseToDenseMatches:
     """Match reference descriptors against dense query hypercolumns.
 
     Args:
         ref_desc: ``(B, N, C)`` reference hypercolumn samples.
         query_hypercolumn: ``(B, C, h, w)`` query hypercolumns (L2-normalised per cell), or
-            ``(C, h, w)`` shared by the whole batch.
+            ``(C, h, w)`` shared by the whole batch (then all B x N rows form one product).
         ref_mask: ``(B, N)`` bool, points to match (padding False); None = all.
         factor: ratio-test rank factor (``k = int(factor * h * w)``).
         ratio: ratio (squared in the test, as the reference).
         stride: stride of the hypercolumn in pixels.
         max_chunk_bytes: bound on the similarity block held at once.
         compute_dtype: dtype of the product (e.g. ``torch.bfloat16``); default the inputs'.
+            Ignored when screening.
         center: subtract the query map's mean hypercolumn from both sides and re-normalise
-            before the product (not in the reference; see the module docstring). Needs unit
-            query cells (the network's hypercolumns are).
+            before the product (not in the reference; see the module docstring).
+        screen: decide from a bfloat16 product and recompute in float32 only what it cannot
+            decide (see :func:`_screened_rows`): the float32 decisions, about 3x faster where
+            bf16 matrix units exist.
 
     Returns:
         :class:`SparseToDenseMatches`.
     """
     if ref_desc.ndim != 3:
         raise ValueError(f"ref_desc must be (B, N, C), got shape {tuple(ref_desc.shape)}")
-    if query_hypercolumn.ndim == 3:
-        query_hypercolumn = query_hypercolumn.unsqueeze(0).expand(len(ref_desc), -1, -1, -1)
+    B, N, C = ref_desc.shape
+    shared = query_hypercolumn.ndim == 3
+    if shared:
+        query_hypercolumn = query_hypercolumn.unsqueeze(0)
     if query_hypercolumn.ndim != 4 or query_hypercolumn.shape[:2] != (
-        ref_desc.shape[0],
-        ref_desc.shape[2],
+        1 if shared else B,
+        C,
     ):
         raise ValueError(
-            f"query_hypercolumn must be (B, C, h, w) with B, C = {tuple(ref_desc.shape[::2])} "
+            f"query_hypercolumn must be (B, C, h, w) with B, C = {(B, C)} "
             f"of ref_desc, got {tuple(query_hypercolumn.shape)}"
         )
-    B, N, C = ref_desc.shape
     h, w = query_hypercolumn.shape[-2:]
-    k = ratio_test_k(h, w, factor)
-    dtype = compute_dtype or ref_desc.dtype
-    q, ref = query_hypercolumn.reshape(B, C, h * w), ref_desc
-    row_scale = None
-    if center:
-        q, ref, row_scale = _centred_operands(q, ref, dtype)
-    else:
-        q, ref = q.to(dtype), ref.to(dtype)
-    rows = max(1, max_chunk_bytes // (h * w * max(q.element_size(), 4)))
+    k, ratio2 = ratio_test_k(h, w, factor), ratio**2
+    refs = ref_desc.reshape(1, B * N, C) if shared else ref_desc
+    dtype = torch.float32 if screen else compute_dtype or ref_desc.dtype
+    # exact blocks: large enough for an efficient product; screened blocks: cache-sized
+    exact_rows = max(1, max_chunk_bytes // (h * w * max(dtype.itemsize, 4)))
+    rows = max(1, min(max_chunk_bytes, SCREEN_BLOCK_BYTES) // (h * w * 6)) if screen else exact_rows
     scores, cells, passed = [], [], []
-    for start in range(0, N, rows):
-        sim = torch.bmm(ref[:, start : start + rows], q)  # (B, n, hw)
-        best, cell = sim.max(dim=-1)
-        above = (sim > (ratio**2) * best.unsqueeze(-1)).sum(dim=-1)
-        scores.append(
-            best.float() if row_scale is None else best.float() / row_scale[:, start : start + rows]
-        )
-        cells.append(cell)
-        passed.append(above < k)
-    score = torch.cat(scores, dim=1) if scores else ref_desc.new_zeros(B, 0)
-    cell = torch.cat(cells, dim=1) if cells else ref_desc.new_zeros(B, 0, dtype=torch.long)
-    valid = torch.cat(passed, dim=1) if passed else ref_desc.new_zeros(B, 0, dtype=torch.bool)
+    for qmap, ref in zip(query_hypercolumn.reshape(-1, C, h * w), refs if N else []):
+        if center:
+            mean = qmap.mean(dim=-1, keepdim=True)
+            qmap = qmap - mean
+            qmap = qmap.div_(_column_norms(qmap).clamp_min(1e-12))  # in place: one map copy
+            ref = torch.nn.functional.normalize(ref - mean.T, dim=-1)
+        qmap, ref = qmap.to(dtype), ref.to(dtype)
+        if screen:  # float32 cells as rows (the gathers of _screened_rows), bf16 as columns
+            q_bf16, q_norm = qmap.to(torch.bfloat16), float(_column_norms(qmap).max())
+            qmap = qmap.T.contiguous()
+            buffer = qmap.new_empty(min(rows, len(ref)), h * w)
+        outputs = [
+            _screened_rows(ref[i : i + rows], qmap, q_bf16, q_norm, k, ratio2, buffer)
+            if screen
+            else _exact_rows(ref[i : i + rows], qmap, k, ratio2)
+            for i in range(0, len(ref), rows)
+        ]
+        best, cell, ok = (torch.cat(out) for out in list(zip(*outputs))[:3])
+        if screen:  # the undecided rows, in float32, in blocks as large as the exact path's
+            undecided = torch.cat([out[3] for out in outputs]).nonzero().squeeze(1)
+            for i in range(0, len(undecided), exact_rows):
+                index = undecided[i : i + exact_rows]
+                best[index], cell[index], ok[index] = _exact_rows(ref[index], qmap.T, k, ratio2)
+        scores.append(best), cells.append(cell), passed.append(ok)
+    score = torch.cat(scores).reshape(B, N) if scores else ref_desc.new_zeros(B, N)
+    cell = torch.cat(cells).reshape(B, N) if cells else ref_desc.new_zeros(B, N, dtype=torch.long)
+    valid = torch.cat(passed).reshape(B, N) if passed else ref_desc.new_zeros(B, N).bool()
     if ref_mask is not None:
         valid = valid & ref_mask
     offset = (stride - 1) / 2.0

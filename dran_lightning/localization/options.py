@@ -35,8 +35,11 @@ class LocalizerOptions:
             with few training iterations, stalls the many iterations of localization).
         light_points: points per candidate in light mode (sampled with a fixed seed).
         whitening: PCA-whiten descriptors, fitted on the database.
-        compute_dtype: "float32" or "bfloat16" (network under autocast + channels-last and the
-            correlation; LM and PnP stay float32/float64).
+        compute_dtype: "float32" or "bfloat16" (network under autocast + channels-last, and the
+            correlation when ``match_screen`` is off; LM and PnP stay float32/float64).
+        match_screen: take the matching decisions of the float32 correlation from a bfloat16
+            one, recomputing in float32 only the rows and cells it cannot decide (``matching``;
+            about 1.5-2x faster on CPUs with bf16 matrix units, the same matches).
         match_chunk_bytes: bound on the similarity block held at once.
     """
 
@@ -56,7 +59,8 @@ class LocalizerOptions:
     light_points: int = 512
     whitening: bool = False
     compute_dtype: Literal["float32", "bfloat16"] = "float32"
-    match_chunk_bytes: int = 256 * 2**20
+    match_screen: bool = True
+    match_chunk_bytes: int = 128 * 2**20
 
     def __post_init__(self):
         if self.mode not in MODES:

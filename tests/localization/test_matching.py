@@ -20,8 +20,9 @@ def brute_force(ref, q, factor, ratio=0.9):
     return out
 
 
+@pytest.mark.parametrize("screen", [False, True])
 @pytest.mark.parametrize("factor", [0.006, 0.12, 0.5])
-def test_ratio_test_matches_brute_force(factor):
+def test_ratio_test_matches_brute_force(factor, screen):
     g = torch.Generator().manual_seed(0)
     C, h, w, N = 32, 24, 40, 300
     q = torch.nn.functional.normalize(torch.randn(C, h, w, generator=g), dim=0)
@@ -29,10 +30,15 @@ def test_ratio_test_matches_brute_force(factor):
     cells = torch.randint(0, h * w, (N // 2,), generator=g)
     ref = torch.cat([q.reshape(C, -1)[:, cells].T, torch.randn(N // 2, C, generator=g)])
     ref = ref + 0.1 * torch.randn(N, C, generator=g)
-    m = match_sparse_to_dense(ref[None], q, factor=factor, max_chunk_bytes=4 * h * w * 37)
+    m = match_sparse_to_dense(
+        ref[None], q, factor=factor, max_chunk_bytes=4 * h * w * 37, screen=screen
+    )
     expected = brute_force(ref, q, factor)
-    assert m.cell[0].tolist() == [c for c, _ in expected]
     assert m.valid[0].tolist() == [v for _, v in expected]
+    # when screening, only the cells of the points that pass are exact
+    assert [c for c, v in zip(m.cell[0].tolist(), m.valid[0]) if v or not screen] == [
+        c for c, v in expected if v or not screen
+    ]
     assert m.valid.any()
     if factor == 0.006:  # a strict rank: random points fail, copies of query cells pass
         assert m.valid[0, : N // 2].float().mean() > 0.5 > m.valid[0, N // 2 :].float().mean()
@@ -41,24 +47,28 @@ def test_ratio_test_matches_brute_force(factor):
     torch.testing.assert_close(m.p2d[0], torch.stack([4 * a_x + 1.5, 4 * a_y + 1.5], -1).float())
 
 
-def test_centering_equals_centred_brute_force():
+@pytest.mark.parametrize("screen", [False, True])
+def test_centering_equals_centred_brute_force(screen):
     g = torch.Generator().manual_seed(2)
     C, h, w = 16, 10, 12
     q = torch.nn.functional.normalize(torch.rand(C, h, w, generator=g) + 1.0, dim=0)  # all > 0
     ref = torch.nn.functional.normalize(torch.rand(40, C, generator=g) + 1.0, dim=-1)
     plain = match_sparse_to_dense(ref[None], q, factor=0.05)
     assert not plain.valid.any()  # a common positive component defeats the ratio test
-    centred = match_sparse_to_dense(ref[None], q, factor=0.05, center=True)
+    centred = match_sparse_to_dense(ref[None], q, factor=0.05, center=True, screen=screen)
     mean = q.reshape(C, -1).mean(1)
     q_c = torch.nn.functional.normalize(q - mean[:, None, None], dim=0)
     ref_c = torch.nn.functional.normalize(ref - mean, dim=-1)
     expected = brute_force(ref_c, q_c, 0.05)
-    assert centred.cell[0].tolist() == [c for c, _ in expected]
     assert centred.valid[0].tolist() == [v for _, v in expected]
+    assert [c for c, v in zip(centred.cell[0].tolist(), centred.valid[0]) if v or not screen] == [
+        c for c, v in expected if v or not screen
+    ]
     assert centred.valid.any()
 
 
-def test_ratio_test_boundary_and_ties():
+@pytest.mark.parametrize("screen", [False, True])
+def test_ratio_test_boundary_and_ties(screen):
     # With an identity query (C = h*w) the similarity rows are the reference rows themselves.
     h, w = 4, 5
     q = torch.eye(h * w).reshape(h * w, h, w)
@@ -71,7 +81,7 @@ def test_ratio_test_boundary_and_ties():
         rows.append(row)
     ref = torch.stack(rows)
     factor = 4 / (h * w)  # k = 4: the k-th best is the third copy of `kth`
-    m = match_sparse_to_dense(ref[None], q, factor=factor)
+    m = match_sparse_to_dense(ref[None], q, factor=factor, screen=screen)
     assert m.valid[0].tolist() == [True, False, False, True]
     assert m.valid[0].tolist() == [v for _, v in brute_force(ref, q, factor)]
 
@@ -92,6 +102,54 @@ def test_matching_batch_mask_and_shared_query():
         match_sparse_to_dense(ref, q[:, :4])
     with pytest.raises(ValueError, match="factor must be in"):
         ratio_test_k(4, 4, 0.0)
+
+
+def test_screen_error_bound_holds():
+    from dran_lightning.localization.matching import screen_error_bound
+
+    g = torch.Generator().manual_seed(3)
+    C = 512
+    # random rows, and rows equal to columns (every term positive: the worst case of the bound)
+    q = torch.randn(C, 300, generator=g) * torch.rand(1, 300, generator=g) * 10
+    r = torch.cat([torch.randn(200, C, generator=g), q[:, :100].T * 0.3])
+    error = (r.bfloat16() @ q.bfloat16()).double() - r.double() @ q.double()
+    bound = screen_error_bound(C) * r.norm(dim=1, keepdim=True) * q.norm(dim=0, keepdim=True)
+    assert (error.abs() <= bound).all()
+    assert error.abs().max() > 0.1 * bound.max()  # the bound is not vacuous
+
+
+def test_screened_matching_takes_the_float32_decisions(monkeypatch):
+    import dran_lightning.localization.matching as matching
+
+    g = torch.Generator().manual_seed(4)
+    C, h, w = 64, 30, 40
+    q = torch.nn.functional.normalize(torch.randn(C, h, w, generator=g), dim=0)
+    q[:, 3, 5:9] = q[:, 3, 4:5]  # exact ties: the first cell must win, as in float32
+    flat = q.reshape(C, -1)
+    cells = torch.randint(0, h * w, (300,), generator=g)
+    ref = torch.cat(
+        [
+            flat[:, cells].T + s * torch.randn(300, C, generator=g)
+            for s in (0.05, 0.5, 4.0)  # distinctive, borderline and random points
+        ]
+        + [flat[:, 3 * w + 4].repeat(20, 1)]
+    )
+    recomputed = []
+    exact_rows = matching._exact_rows
+    monkeypatch.setattr(
+        matching, "_exact_rows", lambda r, *a: recomputed.append(len(r)) or exact_rows(r, *a)
+    )
+    for center in (False, True):
+        kwargs = dict(factor=0.004, center=center, max_chunk_bytes=6 * h * w * 97)
+        exact = match_sparse_to_dense(ref[None], q, **kwargs)
+        recomputed.clear()
+        screened = match_sparse_to_dense(ref[None], q, screen=True, **kwargs)
+        assert 0 < exact.valid.float().mean() < 1
+        assert torch.equal(screened.valid, exact.valid)
+        assert torch.equal(screened.cell[exact.valid], exact.cell[exact.valid])
+        torch.testing.assert_close(screened.score[exact.valid], exact.score[exact.valid])
+        assert 0 < sum(recomputed) < 0.5 * len(ref)  # undecided rows exist, not all
+    assert screened.cell[0, -20:].eq(3 * w + 4).all()
 
 
 def test_pnp_recovers_known_pose_with_outliers():
