@@ -1,20 +1,23 @@
-"""Shared LightningDataModule plumbing: epoch-seeded dataloaders and optional augmentation."""
+"""Shared LightningDataModule plumbing: epoch-seeded dataloaders (the training one resumable
+mid-epoch) and optional augmentation."""
 
 from __future__ import annotations
 
 import pytorch_lightning as pl
 from torch.utils.data import DataLoader, Dataset
 
-from .sampling import EpochSampler, photometric_augmentation
+from .sampling import EpochSampler, ResumableDataLoader, photometric_augmentation
 
 
 class EpochDataModule(pl.LightningDataModule):
     """Base of the datamodules: subclasses fill ``self.datasets[split]`` in ``setup``.
 
-    Training loaders shuffle with an `EpochSampler` (new, deterministic items every epoch);
-    validation and test loaders keep their order. With ``augment``, the query images of training
-    batches get a light photometric augmentation (kornia) after the transfer to the device, where it
-    is cheapest; in the reference frame nothing changes (the augmentation is photometric only).
+    Training loaders shuffle with an `EpochSampler` (new, deterministic items every epoch) and are
+    resumable (`ResumableDataLoader`: a fit resumed from a mid-epoch checkpoint continues the epoch
+    at the next batch); validation and test loaders keep their order. With ``augment``, the query
+    images of training batches get a light photometric augmentation (kornia) after the transfer to
+    the device, where it is cheapest; in the reference frame nothing changes (the augmentation is
+    photometric only).
 
     Args:
         batch_size: samples per batch.
@@ -38,27 +41,28 @@ class EpochDataModule(pl.LightningDataModule):
         self.augmentation = photometric_augmentation(augment_strength) if augment else None
         self.datasets: dict[str, Dataset] = {}
 
-    def _loader(self, split: str, shuffle: bool) -> DataLoader:
+    def _loader(self, split: str, train: bool) -> DataLoader:
         if split not in self.datasets:
             raise RuntimeError(f"no {split} dataset: call setup() with the matching stage first")
         dataset = self.datasets[split]
-        return DataLoader(
+        loader = ResumableDataLoader if train else DataLoader
+        return loader(
             dataset,
             batch_size=self.batch_size,
-            sampler=EpochSampler(len(dataset), shuffle=shuffle, seed=self.seed),
+            sampler=EpochSampler(len(dataset), shuffle=train, seed=self.seed),
             num_workers=self.num_workers,
             persistent_workers=self.num_workers > 0,
             drop_last=False,
         )
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader("train", shuffle=True)
+        return self._loader("train", train=True)
 
     def val_dataloader(self) -> DataLoader:
-        return self._loader("val", shuffle=False)
+        return self._loader("val", train=False)
 
     def test_dataloader(self) -> DataLoader:
-        return self._loader("test" if "test" in self.datasets else "val", shuffle=False)
+        return self._loader("test" if "test" in self.datasets else "val", train=False)
 
     def on_after_batch_transfer(self, batch, dataloader_idx: int):
         trainer = self.trainer

@@ -11,11 +11,14 @@ A sample is a dict of plain tensors (the default collate stacks them)::
 
 `prepare_view` applies the resize/crop rules to an image and its camera, `sample_points3D` the
 point subsampling / forcing, `initial_pose` the initial-pose perturbation, and `pair_sample`
-assembles the dict. `EpochSampler` makes epochs resample their items deterministically.
+assembles the dict. `EpochSampler` makes epochs resample their items deterministically, and
+`ResumableDataLoader` lets Lightning resume a training epoch at the batch where a checkpoint was
+saved.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Literal
@@ -23,7 +26,7 @@ from typing import Literal
 import cv2
 import numpy as np
 import torch
-from torch.utils.data import Sampler
+from torch.utils.data import DataLoader, Sampler
 
 from dran_lightning.geometry import Camera
 from dran_lightning.io.images import resize_image
@@ -222,22 +225,84 @@ class EpochSampler(Sampler[int]):
     Lightning calls ``set_epoch`` on the sampler of a train dataloader at every epoch, so datasets
     decode ``(epoch, i) = divmod(index, num_items)`` and resample their items per epoch while
     staying deterministic, in the main process and in every DataLoader worker alike.
+
+    Attributes:
+        skip: indices of the current epoch's order to leave out at the start of the next iteration
+            only (set by `ResumableDataLoader` to resume an epoch; reset to 0 once used, and by
+            ``set_epoch`` to another epoch).
     """
 
     def __init__(self, num_items: int, shuffle: bool, seed: int):
         self.num_items, self.shuffle, self.seed, self.epoch = num_items, shuffle, seed, 0
+        self.skip = 0
 
     def set_epoch(self, epoch: int) -> None:
+        if epoch != self.epoch:
+            self.skip = 0
         self.epoch = epoch
 
     def __iter__(self) -> Iterator[int]:
         order = np.arange(self.num_items)
         if self.shuffle:
             order = np.random.default_rng([self.seed, self.epoch]).permutation(self.num_items)
-        return iter((self.epoch * self.num_items + order).tolist())
+        skip, self.skip = self.skip, 0
+        return iter((self.epoch * self.num_items + order[skip:]).tolist())
 
     def __len__(self) -> int:
         return self.num_items
+
+
+class ResumableDataLoader(DataLoader):
+    """A DataLoader over an `EpochSampler` that a checkpoint can resume in the middle of an epoch.
+
+    Lightning saves the ``state_dict`` of its training loader in every checkpoint and, when a fit
+    resumes, calls ``load_state_dict`` on the new loader before iterating it (and before
+    ``set_epoch``). The state is the epoch of the current iteration and the number of batches
+    already handed to the consumer (the training loop; counted in the main process as they are
+    yielded, so batches that workers prefetched do not count). After loading, the next iteration
+    skips the items of those batches and yields the rest of the epoch, batch for batch as an
+    uninterrupted run (the last, partial batch kept or dropped as ``drop_last`` says); a finished
+    epoch resumes at the start of the next one. The iteration starts at the first ``next``, so a
+    ``set_epoch`` between ``iter`` and ``next`` applies to it, with and without workers.
+
+    Takes the arguments of `torch.utils.data.DataLoader`, with a ``batch_size`` and an
+    `EpochSampler` as ``sampler``. Under a sampler that wraps it (Lightning's distributed
+    sampler), ``load_state_dict`` warns and the epoch restarts from its first batch.
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        if self.batch_size is None:
+            raise ValueError("ResumableDataLoader needs a batch_size (not a batch_sampler)")
+        self._epoch, self._batches = 0, 0
+
+    def __iter__(self) -> Iterator:
+        epoch, skip = getattr(self.sampler, "epoch", 0), getattr(self.sampler, "skip", 0)
+        self._epoch, self._batches = epoch, skip // self.batch_size
+        for batch in super().__iter__():
+            self._batches += 1
+            yield batch
+
+    def state_dict(self) -> dict[str, int]:
+        """``{"epoch", "batches"}``: the epoch of the current (or last) iteration and the batches
+        it has yielded, counting those skipped on resume."""
+        return {"epoch": self._epoch, "batches": self._batches}
+
+    def load_state_dict(self, state_dict: dict[str, int]) -> None:
+        """Make the next iteration continue the epoch of ``state_dict`` after its batches."""
+        epoch, batches = state_dict["epoch"], state_dict["batches"]
+        if not isinstance(self.sampler, EpochSampler):
+            warnings.warn(
+                f"ResumableDataLoader needs an EpochSampler to resume, got "
+                f"{type(self.sampler).__name__}: the epoch restarts from its first batch",
+                stacklevel=2,
+            )
+            return
+        if batches >= len(self):
+            epoch, batches = epoch + 1, 0
+        self.sampler.set_epoch(epoch)
+        self.sampler.skip = batches * self.batch_size
+        self._epoch, self._batches = epoch, batches
 
 
 def photometric_augmentation(strength: float = 1.0) -> torch.nn.Module:

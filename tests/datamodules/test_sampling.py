@@ -1,10 +1,17 @@
+import warnings
+
 import cv2
 import numpy as np
 import pytest
+import pytorch_lightning as pl
 import torch
+from pytorch_lightning.callbacks import ModelCheckpoint
+from torch.utils.data import Dataset, SequentialSampler
 
+from datamodules.base import EpochDataModule
 from datamodules.sampling import (
     EpochSampler,
+    ResumableDataLoader,
     initial_pose,
     pair_sample,
     photometric_augmentation,
@@ -13,6 +20,8 @@ from datamodules.sampling import (
     sample_points3D,
 )
 from dran_lightning.geometry import Camera
+
+from ..lit.stub_data import quiet_trainer
 
 
 def _camera(w=40, h=30, f=35.0):
@@ -123,6 +132,141 @@ def test_epoch_sampler_is_seeded_per_epoch():
     second = list(a)
     assert sorted(second) == list(range(20, 30)) and [x - 20 for x in second] != first
     assert list(EpochSampler(4, False, seed=0)) == [0, 1, 2, 3]
+
+
+def test_epoch_sampler_skips_only_in_the_next_iteration():
+    sampler = EpochSampler(10, True, seed=3)
+    full = list(sampler)
+    sampler.skip = 4
+    assert list(sampler) == full[4:] and list(sampler) == full
+    sampler.skip = 4
+    sampler.set_epoch(0)  # the same epoch keeps the skip, another drops it
+    assert list(sampler) == full[4:]
+    sampler.skip = 4
+    sampler.set_epoch(1)
+    assert len(list(sampler)) == 10
+
+
+def _indices(loader) -> list[list[int]]:
+    return [batch.tolist() for batch in loader]
+
+
+@pytest.mark.parametrize("drop_last", [False, True])
+def test_resumable_loader_continues_the_epoch(drop_last):
+    def loader():
+        return ResumableDataLoader(
+            range(100), batch_size=2, sampler=EpochSampler(11, True, seed=0), drop_last=drop_last
+        )
+
+    reference = loader()
+    reference.sampler.set_epoch(1)
+    epoch1 = _indices(reference)
+    reference.sampler.set_epoch(2)
+    epoch2 = _indices(reference)
+    assert len(epoch1) == (5 if drop_last else 6)
+
+    interrupted = loader()
+    interrupted.sampler.set_epoch(1)
+    iterator = iter(interrupted)
+    head = [next(iterator).tolist() for _ in range(3)]
+    state = interrupted.state_dict()
+    assert head == epoch1[:3] and state == {"epoch": 1, "batches": 3}
+
+    resumed = loader()
+    resumed.load_state_dict(state)
+    resumed.sampler.set_epoch(1)  # Lightning sets the epoch after loading the state
+    iterator = iter(resumed)
+    assert next(iterator).tolist() == epoch1[3]
+    assert resumed.state_dict() == {"epoch": 1, "batches": 4}  # counts the skipped batches too
+    assert [b.tolist() for b in iterator] == epoch1[4:]
+    resumed.sampler.set_epoch(2)
+    assert _indices(resumed) == epoch2
+
+
+def test_resumable_loader_after_a_finished_epoch_starts_the_next():
+    loader = ResumableDataLoader(range(100), batch_size=3, sampler=EpochSampler(10, True, seed=0))
+    epoch0 = _indices(loader)
+    state = loader.state_dict()
+    assert state == {"epoch": 0, "batches": 4}
+    loader.sampler.set_epoch(1)
+    epoch1 = _indices(loader)
+    resumed = ResumableDataLoader(range(100), batch_size=3, sampler=EpochSampler(10, True, seed=0))
+    resumed.load_state_dict(state)
+    assert resumed.state_dict() == {"epoch": 1, "batches": 0}
+    assert _indices(resumed) == epoch1 != epoch0
+    other = ResumableDataLoader(range(4), batch_size=2, sampler=SequentialSampler(range(4)))
+    with pytest.warns(UserWarning, match="restarts from its first batch"):
+        other.load_state_dict({"epoch": 0, "batches": 1})
+    assert _indices(other) == [[0, 1], [2, 3]]
+
+
+class _Indices(Dataset):
+    def __len__(self) -> int:
+        return 10
+
+    def __getitem__(self, index: int) -> dict:
+        return {"index": torch.tensor(index)}
+
+
+class _IndexDataModule(EpochDataModule):
+    """10 training items in batches of 3: 4 batches per epoch, the last one partial."""
+
+    def __init__(self, num_workers: int):
+        super().__init__(3, num_workers, augment=False, augment_strength=1.0, seed=0)
+
+    def setup(self, stage: str | None = None) -> None:
+        self.datasets = {"train": _Indices(), "val": _Indices()}
+
+
+class _IndexRecorder(pl.LightningModule):
+    """Records the item indices of its training batches; one weight, trained on them."""
+
+    def __init__(self):
+        super().__init__()
+        self.weight = torch.nn.Parameter(torch.zeros(()))
+        self.seen: list[list[int]] = []
+
+    def training_step(self, batch, batch_idx):
+        self.seen.append(batch["index"].tolist())
+        return (self.weight - batch["index"].float()).square().mean()
+
+    def configure_optimizers(self):
+        return torch.optim.SGD(self.parameters(), lr=1e-3)
+
+
+@pytest.mark.parametrize("num_workers", [0, 1])
+def test_fit_resumed_mid_epoch_sees_the_batches_of_an_uninterrupted_run(tmp_path, num_workers):
+    def fit(root, ckpt_path=None):
+        module = _IndexRecorder()
+        checkpoint = ModelCheckpoint(
+            dirpath=root, filename="{step}", every_n_train_steps=2, save_top_k=-1
+        )
+        trainer = quiet_trainer(
+            root,
+            max_steps=10,
+            callbacks=[checkpoint],
+            enable_checkpointing=True,
+            limit_val_batches=0,
+        )
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            trainer.fit(module, _IndexDataModule(num_workers), ckpt_path=ckpt_path)
+        assert not [w for w in caught if "not resumable" in str(w.message)]
+        return module
+
+    def loader_state(path):
+        return torch.load(path, weights_only=True)["loops"]["fit_loop"]["state_dict"]
+
+    full = fit(tmp_path / "full")
+    assert len(full.seen) == 10 and sorted(i for b in full.seen[:4] for i in b) == list(range(10))
+    # steps 2 and 6: in the middle of epochs 0 and 1; step 4: after the last batch of epoch 0
+    for step in (2, 4, 6):
+        ckpt = tmp_path / "full" / f"step={step}.ckpt"
+        resumed = fit(tmp_path / f"resumed{step}", ckpt_path=ckpt)
+        assert resumed.seen == full.seen[step:], step
+        torch.testing.assert_close(resumed.weight, full.weight)
+        saved = tmp_path / f"resumed{step}" / "step=8.ckpt"
+        assert loader_state(saved) == loader_state(tmp_path / "full" / "step=8.ckpt")
 
 
 def test_photometric_augmentation_stays_in_range():
