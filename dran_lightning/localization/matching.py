@@ -10,6 +10,14 @@ The k-th value is never sorted for: ``kth <= thr`` holds exactly when fewer than
 of the row are strictly greater than ``thr``, so the test is one comparison and one count per
 row, fused with the product chunk by chunk (memory bounded by ``max_chunk_bytes``).
 
+Screening (option ``screen``): the product is the cost (at 1024x768, 5 candidates of ~3800
+points: 3.9 TFLOP in float32). A bfloat16 product runs about 5x faster on CPUs with bf16 matrix
+units, and a rigorous bound on its error (:func:`screen_error_bound`) tells, per row, whether
+the float32 ratio test surely passes, surely fails, or cannot be decided from it; undecided rows
+(a few percent) are recomputed in float32, and the best cell of a passing row is picked in
+float32 among the cells the bound cannot rule out. The decisions are those of the float32
+product (up to float32 rounding, like any other summation order).
+
 Centering (option, off in the reference): post-ReLU hypercolumns share a large positive mean, so
 the cosine similarity of a point to most cells is close to its best one and the ratio test rejects
 nearly everything for networks whose features are not sparse. Subtracting the query map's mean
@@ -99,6 +107,20 @@ def _count_above(sim: Tensor, threshold: Tensor, buffer: Tensor) -> Tensor:
     return buffer.gt_(threshold.unsqueeze(-1)).sum(dim=-1)
 
 
+def _bf16_product(a: Tensor, b: Tensor) -> Tensor:
+    """``a @ b`` accumulated in float32, as :func:`screen_error_bound` assumes (cuBLAS may
+    otherwise reduce split-K partial sums in bfloat16)."""
+    if not a.is_cuda:
+        return a @ b
+    flags = torch.backends.cuda.matmul
+    reduced = flags.allow_bf16_reduced_precision_reduction
+    flags.allow_bf16_reduced_precision_reduction = False
+    try:
+        return a @ b
+    finally:
+        flags.allow_bf16_reduced_precision_reduction = reduced
+
+
 def _screened_rows(
     r: Tensor, q_t: Tensor, q_bf16: Tensor, q_norm: float, k: int, ratio2: float, buffer: Tensor
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -118,7 +140,7 @@ def _screened_rows(
             the same in bfloat16; q_norm: the largest cell norm; buffer: float32 scratch of at
             least ``(n, hw)``.
     """
-    sim = r.to(torch.bfloat16) @ q_bf16
+    sim = _bf16_product(r.to(torch.bfloat16), q_bf16)
     best, cell = sim.max(dim=-1)
     best = best.float()
     err = screen_error_bound(r.shape[1]) * r.norm(dim=-1) * q_norm
