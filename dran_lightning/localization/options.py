@@ -36,10 +36,10 @@ class LocalizerOptions:
         light_points: points per candidate in light mode (sampled with a fixed seed).
         whitening: PCA-whiten descriptors, fitted on the database.
         compute_dtype: "float32" or "bfloat16" (network under autocast + channels-last, and the
-            correlation when ``match_screen`` is off; LM and PnP stay float32/float64).
-        match_screen: take the matching decisions of the float32 correlation from a bfloat16
-            one, recomputing in float32 only the rows and cells it cannot decide (``matching``;
-            about 1.5-2x faster on CPUs with bf16 matrix units, the same matches).
+            correlation; LM and PnP stay float32/float64).
+        match_screen: in float32, take the matching decisions of the float32 correlation from a
+            bfloat16 one, recomputing in float32 only the rows and cells it cannot decide
+            (``matching``; about 1.5x faster on CPUs with bf16 matrix units, the same matches).
         match_chunk_bytes: bound on the similarity block held at once.
     """
 

@@ -61,6 +61,20 @@ def test_keyframe_queries_all_modes(localizer, small_map):
             }
 
 
+def test_screened_matching_gives_the_float32_poses(localizer, small_map):
+    _, images, model = small_map
+    exact = localizer.with_options(match_screen=False)
+    for i in (1, 2):
+        name, cam = model.image_names[i], camera(model, i)
+        screened = localizer.localize(read_image(images / name), cam, name)
+        plain = exact.localize(read_image(images / name), cam, name)
+        assert screened.status == plain.status == "refined"
+        assert screened.num_matches == plain.num_matches > 100
+        assert screened.num_inliers == plain.num_inliers
+        dR, dt = errors(screened.q_from_world, plain.q_from_world)
+        assert dR < 1e-4 and dt < 1e-5
+
+
 def test_refinement_reduces_error_from_perturbed_pose(localizer, small_map):
     _, images, model = small_map
     db = localizer.database
