@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Train the embedded default model dran_lightning/weights/dran_synthetic.ckpt from scratch on the
-# procedural world, on the CPU (about 25 minutes on 2 shared cores):
+# procedural world, on the CPU (about 25 minutes on 2 cores: 15 + 10):
 #   1. localization training: encoder blocks 0-3 + head + decoder + damping, through the
 #      unrolled LM plus a dense hypercolumn matching loss (configs/synthetic_localization.yaml);
 #   2. retrieval training of conv5 + GeM on the frozen blocks (configs/synthetic_retrieval.yaml);
