@@ -85,7 +85,7 @@ def register(subparsers) -> None:
     demo.add_argument("--num-db", type=int, default=None, help="default 40 (16 with --quick)")
     demo.add_argument("--queries-per-condition", type=int, default=None, help="10 (4 quick)")
     demo.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"))
-    # The embedded model's learned damping (trained with 10 LM iterations) stalls localization's
+    # The embedded model's learned damping (trained with 5 LM iterations) stalls localization's
     # 100: the demo uses a fixed one unless told otherwise.
     _localizer_arguments(demo, lm_damping=1e-2, lm_iters=30)
     demo.set_defaults(func=_guard(run_demo))
