@@ -81,7 +81,7 @@ def screen_error_bound(num_channels: int) -> float:
     sum|a_i b_i|`` and rounding the result to bfloat16 another ``u`` of it. With
     ``sum|a_i b_i| <= |a||b|`` (Cauchy-Schwarz) the total is below ``(3u + 2u^2 + K 2^-24)
     |a||b|``; the returned value rounds ``3u`` up to ``3.1u`` for the float32 arithmetic that
-    evaluates the bound itself.
+    evaluates the bound itself, including the norms (within a relative ``K 2^-24``).
     """
     return 3.1 * _BF16_U + 2 * _BF16_U**2 + num_channels * 2.0**-24
 
@@ -228,7 +228,9 @@ def match_sparse_to_dense(
             ref = torch.nn.functional.normalize(ref - mean.T, dim=-1)
         qmap, ref = qmap.to(dtype), ref.to(dtype)
         if screen:  # float32 cells as rows (the gathers of _screened_rows), bf16 as columns
-            q_bf16, q_norm = qmap.to(torch.bfloat16), float(_column_norms(qmap).max())
+            # centred cells were just normalised: norm 1 up to rounding (within the bound's slack)
+            q_norm = 1.0 if center else float(_column_norms(qmap).max())
+            q_bf16 = qmap.to(torch.bfloat16)
             qmap = qmap.T.contiguous()
             buffer = qmap.new_empty(min(rows, len(ref)), h * w)
         outputs = [
