@@ -65,9 +65,13 @@ def ratio_test_k(h: int, w: int, factor: float) -> int:
     return max(1, int(factor * h * w))
 
 
-#: Block of the screened product: its passes over the block stay in cache (fastest of 16, 32,
-#: 64 and 256 MB on a 2-core Xeon).
+#: Float32 scratch of the screen's passes: rows of the (larger) bf16 product block are screened
+#: this many bytes at a time, so that the passes stay in cache.
 SCREEN_BLOCK_BYTES = 32 * 2**20
+
+#: Entries per row of the screened product kept as candidates for its maximum (rows with more
+#: candidates fall back to a scan of the whole row).
+SCREEN_TOP_K = 32
 
 #: Unit roundoff of bfloat16 (8 significant bits, round to nearest).
 _BF16_U = 2.0**-8
@@ -91,13 +95,29 @@ def _column_norms(q: Tensor) -> Tensor:
     return q.square().sum(dim=0).sqrt()
 
 
-def _exact_rows(r: Tensor, q: Tensor, k: int, ratio2: float) -> tuple[Tensor, Tensor, Tensor]:
-    """Best value, best cell and ratio-test outcome of rows ``r`` against ``q`` (one product)."""
-    sim = r @ q  # (n, hw)
+#: Rows of a reduced-precision similarity block converted to float32 at once for counting.
+_COUNT_ROWS = 64
+
+
+def _exact_rows(
+    r: Tensor, q: Tensor, k: int, ratio2: float, out: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Best value, best cell and ratio-test outcome of rows ``r`` against ``q`` (one product
+    into the preallocated ``out`` of at least ``(n, hw)``: no fresh pages per block)."""
+    sim = torch.mm(r, q, out=out[: len(r)])
     best, cell = sim.max(dim=-1)
-    # strictly above ratio^2 * best, counted in place (sim is not needed any more)
-    above = sim.gt_(ratio2 * best.unsqueeze(-1)).sum(dim=-1, dtype=torch.float32)
-    return best.float(), cell, above < k
+    best = best.float()
+    if sim.dtype == torch.float32:  # strictly above ratio^2 * best, counted in place
+        above = sim.gt_(ratio2 * best.unsqueeze(-1)).sum(dim=-1)
+    else:  # comparisons and sums of bfloat16 are slow on the CPU: count through float32 slices
+        scratch = sim.new_empty((min(len(sim), _COUNT_ROWS), sim.shape[1]), dtype=torch.float32)
+        above = torch.cat(
+            [
+                _count_above(sim[i : i + _COUNT_ROWS], ratio2 * best[i : i + _COUNT_ROWS], scratch)
+                for i in range(0, len(sim), _COUNT_ROWS)
+            ]
+        )
+    return best, cell, above < k
 
 
 def _count_above(sim: Tensor, threshold: Tensor, buffer: Tensor) -> Tensor:
@@ -107,53 +127,72 @@ def _count_above(sim: Tensor, threshold: Tensor, buffer: Tensor) -> Tensor:
     return buffer.gt_(threshold.unsqueeze(-1)).sum(dim=-1)
 
 
-def _bf16_product(a: Tensor, b: Tensor) -> Tensor:
-    """``a @ b`` accumulated in float32, as :func:`screen_error_bound` assumes (cuBLAS may
-    otherwise reduce split-K partial sums in bfloat16)."""
+def _bf16_product(a: Tensor, b: Tensor, out: Tensor) -> Tensor:
+    """``a @ b`` into ``out``, accumulated in float32 as :func:`screen_error_bound` assumes
+    (cuBLAS may otherwise reduce split-K partial sums in bfloat16)."""
     if not a.is_cuda:
-        return a @ b
+        return torch.mm(a, b, out=out)
     flags = torch.backends.cuda.matmul
     reduced = flags.allow_bf16_reduced_precision_reduction
     flags.allow_bf16_reduced_precision_reduction = False
     try:
-        return a @ b
+        return torch.mm(a, b, out=out)
     finally:
         flags.allow_bf16_reduced_precision_reduction = reduced
 
 
 def _screened_rows(
-    r: Tensor, q_t: Tensor, q_bf16: Tensor, q_norm: float, k: int, ratio2: float, buffer: Tensor
+    r: Tensor, sim: Tensor, q_t: Tensor, q_norm: float, k: int, ratio2: float, buffer: Tensor
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """:func:`_exact_rows` decided from a bfloat16 product, except where it cannot decide.
 
     With ``e`` the bound of :func:`screen_error_bound` on each entry of the bf16 product ``S'``
-    and ``m'`` its row maximum, the exact maximum ``m`` lies in ``[m' - e, m' + e]`` and an
-    entry is surely above the exact threshold ``ratio^2 m`` when ``S' > ratio^2 (m' + e) + e``
-    and surely not when ``S' <= ratio^2 (m' - e) - e``. The two counts bound the exact count:
-    a row passes when even the upper count is below ``k``, fails when the lower count reaches
-    ``k``, and is undecided otherwise (the caller recomputes it in float32, in one product with
-    the other undecided rows). The best cell of a passing row is the best, in float32, of the
-    entries within ``2e`` of ``m'`` (the only ones that can be the maximum).
+    (``sim``, computed by the caller in blocks larger than these rows: an efficient product),
+    ``m'`` its row maximum and ``v`` the float32 value of the cell where ``S'`` peaks, the exact
+    maximum ``m`` lies in ``[max(v, m' - e), m' + e]``. An entry is surely above the exact
+    threshold ``ratio^2 m`` when ``S' > ratio^2 (m' + e) + e`` and surely not when ``S' <=
+    ratio^2 max(v, m' - e) - e``. The two counts bound the exact count: a row passes when even
+    the upper count is below ``k``, fails when the lower count reaches ``k``, and is undecided
+    otherwise (the caller recomputes it in float32, in one product with the other undecided
+    rows). The best cell of a passing row is the best, in float32, of the entries with ``S' >=
+    v - e``: only they can reach ``v`` (ties included, which go to the first cell).
 
     Args:
-        r: ``(n, C)`` float32 rows; q_t: ``(hw, C)`` float32 query cells; q_bf16: ``(C, hw)``
-            the same in bfloat16; q_norm: the largest cell norm; buffer: float32 scratch of at
-            least ``(n, hw)``.
+        r: ``(n, C)`` float32 rows; sim: ``(n, hw)`` their bf16 product with the query cells
+            ``q_t``: ``(hw, C)`` float32; q_norm: the largest cell norm; buffer: float32 scratch
+            of at least ``(n, hw)``.
     """
-    sim = _bf16_product(r.to(torch.bfloat16), q_bf16)
-    best, cell = sim.max(dim=-1)
-    best = best.float()
+    # the SCREEN_TOP_K largest entries: the peak, and usually every cell that can reach it
+    top_values, top_cells = sim.topk(min(SCREEN_TOP_K, sim.shape[1]), dim=-1, sorted=False)
+    best = top_values.amax(dim=-1, keepdim=True)
+    cell = torch.where(top_values == best, top_cells, sim.shape[1]).amin(dim=-1)  # first peak
+    best = best.squeeze(-1).float()
     err = screen_error_bound(r.shape[1]) * r.norm(dim=-1) * q_norm
-    passed = _count_above(sim, ratio2 * (best - err) - err, buffer) < k
+    at_peak = (r * q_t[cell]).sum(dim=-1)
+    low, high = torch.maximum(at_peak, best - err), best + err
+    passed = _count_above(sim, ratio2 * low - err, buffer) < k
     undecided = ~passed
     if undecided.any():  # rows that may fail: do they surely fail?
         rows = undecided.nonzero().squeeze(1)
-        lower = _count_above(sim[rows], ratio2 * (best[rows] + err[rows]) + err[rows], buffer)
+        lower = _count_above(sim[rows], ratio2 * high[rows] + err[rows], buffer)
         undecided[rows[lower >= k]] = False
-    if passed.any():  # entries that can be the maximum of a passing row, in float32
-        near = buffer[: len(sim)]
-        near.copy_(sim).sub_(torch.where(passed, best - 2 * err, torch.inf).unsqueeze(-1))
-        which, cols = near.ge_(0).nonzero(as_tuple=True)  # row-major: columns ascending
+    if passed.any():  # entries that can reach the value at the peak of a passing row, in float32
+        floor = (at_peak - err).unsqueeze(-1)
+        # a row whose k-th largest entry is below the floor has all its candidates in the top k
+        complete = top_values.float().min(dim=-1).values < floor.squeeze(-1)
+        which, slot = (
+            (passed & complete)
+            .unsqueeze(-1)
+            .logical_and(top_values >= floor)
+            .nonzero(as_tuple=True)
+        )
+        cols = top_cells[which, slot]
+        rest = (passed & ~complete).nonzero().squeeze(1)
+        if len(rest):  # the others: every entry of the row above the floor
+            near = buffer[: len(rest)]
+            near.copy_(sim[rest]).sub_(floor[rest])
+            rest_which, rest_cols = near.ge_(0).nonzero(as_tuple=True)
+            which, cols = torch.cat([which, rest[rest_which]]), torch.cat([cols, rest_cols])
         values = (r[which] * q_t[cols]).sum(dim=-1)
         top = values.new_full((len(r),), -torch.inf).scatter_reduce(0, which, values, "amax")
         at_top = values == top[which]
@@ -216,9 +255,11 @@ def match_sparse_to_dense(
     k, ratio2 = ratio_test_k(h, w, factor), ratio**2
     refs = ref_desc.reshape(1, B * N, C) if shared else ref_desc
     dtype = torch.float32 if screen else compute_dtype or ref_desc.dtype
-    # exact blocks: large enough for an efficient product; screened blocks: cache-sized
-    exact_rows = max(1, max_chunk_bytes // (h * w * max(dtype.itemsize, 4)))
-    rows = max(1, min(max_chunk_bytes, SCREEN_BLOCK_BYTES) // (h * w * 6)) if screen else exact_rows
+    # product blocks of max_chunk_bytes (large: an efficient product); the screen's passes go
+    # SCREEN_BLOCK_BYTES of float32 at a time, its undecided rows in float32 blocks
+    rows = max(1, max_chunk_bytes // (h * w * (2 if screen else dtype.itemsize)))
+    sub = max(1, SCREEN_BLOCK_BYTES // (h * w * 4))
+    exact_rows = max(1, max_chunk_bytes // (h * w * 4))
     scores, cells, passed = [], [], []
     for qmap, ref in zip(query_hypercolumn.reshape(-1, C, h * w), refs if N else []):
         if center:
@@ -232,19 +273,34 @@ def match_sparse_to_dense(
             q_norm = 1.0 if center else float(_column_norms(qmap).max())
             q_bf16 = qmap.to(torch.bfloat16)
             qmap = qmap.T.contiguous()
-            buffer = qmap.new_empty(min(rows, len(ref)), h * w)
-        outputs = [
-            _screened_rows(ref[i : i + rows], qmap, q_bf16, q_norm, k, ratio2, buffer)
-            if screen
-            else _exact_rows(ref[i : i + rows], qmap, k, ratio2)
-            for i in range(0, len(ref), rows)
-        ]
+            out = q_bf16.new_empty(min(rows, len(ref)), h * w)
+            buffer = qmap.new_empty(min(sub, len(ref)), h * w)
+            outputs = []
+            for i in range(0, len(ref), rows):
+                block = ref[i : i + rows]
+                sim = _bf16_product(block.to(torch.bfloat16), q_bf16, out[: len(block)])
+                outputs += [
+                    _screened_rows(
+                        block[j : j + sub], sim[j : j + sub], qmap, q_norm, k, ratio2, buffer
+                    )
+                    for j in range(0, len(block), sub)
+                ]
+            del out, buffer, sim
+        else:
+            out = qmap.new_empty(min(rows, len(ref)), h * w)
+            outputs = [
+                _exact_rows(ref[i : i + rows], qmap, k, ratio2, out)
+                for i in range(0, len(ref), rows)
+            ]
         best, cell, ok = (torch.cat(out) for out in list(zip(*outputs))[:3])
         if screen:  # the undecided rows, in float32, in blocks as large as the exact path's
             undecided = torch.cat([out[3] for out in outputs]).nonzero().squeeze(1)
+            out = qmap.new_empty(min(exact_rows, len(undecided)), h * w)
             for i in range(0, len(undecided), exact_rows):
                 index = undecided[i : i + exact_rows]
-                best[index], cell[index], ok[index] = _exact_rows(ref[index], qmap.T, k, ratio2)
+                best[index], cell[index], ok[index] = _exact_rows(
+                    ref[index], qmap.T, k, ratio2, out
+                )
         scores.append(best), cells.append(cell), passed.append(ok)
     score = torch.cat(scores).reshape(B, N) if scores else ref_desc.new_zeros(B, N)
     cell = torch.cat(cells).reshape(B, N) if cells else ref_desc.new_zeros(B, N, dtype=torch.long)

@@ -47,6 +47,26 @@ def test_ratio_test_matches_brute_force(factor, screen):
     torch.testing.assert_close(m.p2d[0], torch.stack([4 * a_x + 1.5, 4 * a_y + 1.5], -1).float())
 
 
+def test_bfloat16_matching_decides_on_the_bfloat16_product():
+    # more rows than one float32 counting slice (64), in product blocks of 150 rows
+    g = torch.Generator().manual_seed(3)
+    C, h, w, N = 32, 24, 40, 300
+    q = torch.nn.functional.normalize(torch.randn(C, h, w, generator=g), dim=0)
+    cells = torch.randint(0, h * w, (N,), generator=g)
+    noise = torch.linspace(0.05, 2.0, N)[:, None]  # distinctive to random
+    ref = q.reshape(C, -1)[:, cells].T + noise * torch.randn(N, C, generator=g)
+    m = match_sparse_to_dense(
+        ref[None], q, factor=0.006, compute_dtype=torch.bfloat16, max_chunk_bytes=2 * h * w * 150
+    )
+    sim = (ref.bfloat16() @ q.reshape(C, -1).bfloat16()).float()
+    best, cell = sim.max(dim=1)
+    passed = (sim > 0.81 * best[:, None]).sum(dim=1) < ratio_test_k(h, w, 0.006)
+    assert 0.1 < passed.float().mean() < 0.9
+    assert torch.equal(m.valid[0], passed)
+    assert torch.equal(m.cell[0], cell)
+    torch.testing.assert_close(m.score[0], best)
+
+
 @pytest.mark.parametrize("screen", [False, True])
 def test_centering_equals_centred_brute_force(screen):
     g = torch.Generator().manual_seed(2)
@@ -118,11 +138,14 @@ def test_screen_error_bound_holds():
     assert error.abs().max() > 0.1 * bound.max()  # the bound is not vacuous
 
 
-def test_screened_matching_takes_the_float32_decisions(monkeypatch):
+@pytest.mark.parametrize("top_k", [1, 32])  # 1: every passing row scans its whole row
+def test_screened_matching_takes_the_float32_decisions(monkeypatch, top_k):
     import dran_lightning.localization.matching as matching
 
+    monkeypatch.setattr(matching, "SCREEN_TOP_K", top_k)
     g = torch.Generator().manual_seed(4)
     C, h, w = 64, 30, 40
+    monkeypatch.setattr(matching, "SCREEN_BLOCK_BYTES", 4 * h * w * 40)  # 40-row passes
     q = torch.nn.functional.normalize(torch.randn(C, h, w, generator=g), dim=0)
     q[:, 3, 5:9] = q[:, 3, 4:5]  # exact ties: the first cell must win, as in float32
     flat = q.reshape(C, -1)
