@@ -90,11 +90,6 @@ def screen_error_bound(num_channels: int) -> float:
     return 3.1 * _BF16_U + 2 * _BF16_U**2 + num_channels * 2.0**-24
 
 
-def _column_norms(q: Tensor) -> Tensor:
-    """Norms of the columns of ``(C, hw)`` (2.4x faster than ``norm(dim=0)`` on the CPU)."""
-    return q.square().sum(dim=0).sqrt()
-
-
 #: Rows of a reduced-precision similarity block converted to float32 at once for counting.
 _COUNT_ROWS = 64
 
@@ -261,18 +256,22 @@ def match_sparse_to_dense(
     sub = max(1, SCREEN_BLOCK_BYTES // (h * w * 4))
     exact_rows = max(1, max_chunk_bytes // (h * w * 4))
     scores, cells, passed = [], [], []
-    for qmap, ref in zip(query_hypercolumn.reshape(-1, C, h * w), refs if N else []):
+    for qmap, ref in zip(query_hypercolumn, refs if N else []):
+        # the cells as rows (h*w, C): a view, contiguous for a channels-last map
+        q_rows = qmap.permute(1, 2, 0).flatten(0, 1)
         if center:
-            mean = qmap.mean(dim=-1, keepdim=True)
-            qmap = qmap - mean
-            qmap = qmap.div_(_column_norms(qmap).clamp_min(1e-12))  # in place: one map copy
-            ref = torch.nn.functional.normalize(ref - mean.T, dim=-1)
+            mean = q_rows.mean(dim=0)
+            q_rows = torch.sub(q_rows, mean, out=q_rows.new_empty(q_rows.shape))  # contiguous
+            q_rows = q_rows.div_(q_rows.norm(dim=1, keepdim=True).clamp_min(1e-12))
+            ref = torch.nn.functional.normalize(ref - mean, dim=-1)
+        elif screen:  # the gathers of _screened_rows read rows
+            q_rows = q_rows.contiguous()
+        qmap = q_rows.T  # (C, h*w)
         qmap, ref = qmap.to(dtype), ref.to(dtype)
         if screen:  # float32 cells as rows (the gathers of _screened_rows), bf16 as columns
             # centred cells were just normalised: norm 1 up to rounding (within the bound's slack)
-            q_norm = 1.0 if center else float(_column_norms(qmap).max())
-            q_bf16 = qmap.to(torch.bfloat16)
-            qmap = qmap.T.contiguous()
+            q_norm = 1.0 if center else float(q_rows.norm(dim=1).max())
+            q_bf16, qmap = q_rows.to(torch.bfloat16).T, q_rows
             out = q_bf16.new_empty(min(rows, len(ref)), h * w)
             buffer = qmap.new_empty(min(sub, len(ref)), h * w)
             outputs = []

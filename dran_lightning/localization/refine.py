@@ -59,7 +59,11 @@ def refine_pose(
             p3d=p3d,
             F_ref=torch.cat([kf.features[level][s] for kf, s in zip(keyframes, picks)])[None],
             W_ref=torch.cat([kf.confidences[level][s] for kf, s in zip(keyframes, picks)])[None],
-            F_q=F.normalize(features[level], dim=0)[None],
+            # channels-last (as bf16 compute gives them): the norm and grid_sample then read
+            # each point's channels contiguously, several times faster on the CPU
+            F_q=F.normalize(
+                features[level][None].contiguous(memory_format=torch.channels_last), dim=1
+            ),
             C_q=confidences[level][None],
             camera=camera.scale(1.0 / STRIDES[level]).to(device, dtype).unsqueeze(0),
         )

@@ -38,27 +38,31 @@ def hypercolumn_channels(kind: HypercolumnKind, width: float = 1.0) -> int:
 def build_hypercolumn(taps: list[torch.Tensor]) -> torch.Tensor:
     """taps: maps (B, C_i, H_i, W_i), the first at stride 4 -> (B, sum C_i, H_0, W_0) float32.
 
-    Each tap is resized straight into its slice of one preallocated tensor, which is then
-    normalised in place when no gradient is needed (about a third of the naive peak memory).
+    Each tap is resized straight into its slice of one preallocated tensor. Without gradients
+    that tensor is channels-last (each cell's hypercolumn contiguous, the rows the correlation
+    reads), the taps are made channels-last before they are upsampled (fewer elements to
+    reorder) and the map is normalised in place. With gradients it is a plain contiguous tensor.
     """
     batch, _, height, width = taps[0].shape
     channels = sum(t.shape[1] for t in taps)
-    hypercolumn = taps[0].new_empty((batch, channels, height, width), dtype=torch.float32)
-    start, square_sum = 0, 0.0
+    grad = torch.is_grad_enabled() and any(t.requires_grad for t in taps)
+    layout = torch.contiguous_format if grad else torch.channels_last
+    hypercolumn = torch.empty(
+        (batch, channels, height, width),
+        dtype=torch.float32,
+        device=taps[0].device,
+        memory_format=layout,
+    )
+    start = 0
     for tap in taps:
         end = start + tap.shape[1]
-        if tap.shape[-2:] == (height, width):
-            value = tap.float()
-        else:
-            value = F.interpolate(
-                tap.float(), size=(height, width), mode="bilinear", align_corners=True
-            )
+        value = tap.float().contiguous(memory_format=layout)
+        if value.shape[-2:] != (height, width):
+            value = F.interpolate(value, size=(height, width), mode="bilinear", align_corners=True)
         hypercolumn[:, start:end] = value
-        # per tap: a channel reduction of a (B, C, H, W) map is 2.4x faster this way than
-        # norm(dim=1), without a full-size temporary
-        square_sum = square_sum + value.square().sum(dim=1, keepdim=True)
         start = end
-    norm = square_sum.sqrt().clamp_min(HYPERCOLUMN_EPS)
-    if torch.is_grad_enabled() and hypercolumn.requires_grad:
-        return hypercolumn / norm
-    return hypercolumn.div_(norm)
+    if grad:
+        norm = hypercolumn.square().sum(dim=1, keepdim=True).sqrt()
+        return hypercolumn / norm.clamp_min(HYPERCOLUMN_EPS)
+    cells = hypercolumn.permute(0, 2, 3, 1)  # contiguous (B, H, W, C)
+    return hypercolumn.div_(cells.norm(dim=-1).clamp_min(HYPERCOLUMN_EPS)[:, None])
