@@ -15,8 +15,15 @@ points: 3.9 TFLOP in float32). A bfloat16 product runs about 5x faster on CPUs w
 units, and a rigorous bound on its error (:func:`screen_error_bound`) tells, per row, whether
 the float32 ratio test surely passes, surely fails, or cannot be decided from it; undecided rows
 (a few percent) are recomputed in float32, and the best cell of a passing row is picked in
-float32 among the cells the bound cannot rule out. The decisions are those of the float32
-product (up to float32 rounding, like any other summation order).
+float32 among the cells the bound cannot rule out: those of the row's top 32 in bf16, unless
+more cells can reach the float32 value at the bf16 peak (then the whole row is scanned). The
+decisions are those of the float32 product (up to float32 rounding, like any other summation
+order). At 1024x768 this takes about 5 s where the float32 product takes 16 s.
+
+Memory and speed on the CPU: every product goes into a preallocated block (fresh pages for each
+block cost as much as a bf16 product); comparisons and sums run on float32 (on bf16 they are
+several times slower), through a cache-sized scratch; the query cells are read as rows of a
+channels-last hypercolumn (`models.hypercolumn`), which the product takes transposed for free.
 
 Centering (option, off in the reference): post-ReLU hypercolumns share a large positive mean, so
 the cosine similarity of a point to most cells is close to its best one and the ratio test rejects
@@ -65,9 +72,9 @@ def ratio_test_k(h: int, w: int, factor: float) -> int:
     return max(1, int(factor * h * w))
 
 
-#: Float32 scratch of the screen's passes: rows of the (larger) bf16 product block are screened
-#: this many bytes at a time, so that the passes stay in cache.
-SCREEN_BLOCK_BYTES = 32 * 2**20
+#: Float32 scratch of the passes over a reduced-precision product: rows of the (larger) bf16
+#: product block are screened or counted this many bytes at a time, so that they stay in cache.
+PASS_BLOCK_BYTES = 32 * 2**20
 
 #: Entries per row of the screened product kept as candidates for its maximum (rows with more
 #: candidates fall back to a scan of the whole row).
@@ -90,29 +97,26 @@ def screen_error_bound(num_channels: int) -> float:
     return 3.1 * _BF16_U + 2 * _BF16_U**2 + num_channels * 2.0**-24
 
 
-#: Rows of a reduced-precision similarity block converted to float32 at once for counting.
-_COUNT_ROWS = 64
-
-
 def _exact_rows(
     r: Tensor, q: Tensor, k: int, ratio2: float, out: Tensor
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Best value, best cell and ratio-test outcome of rows ``r`` against ``q`` (one product
     into the preallocated ``out`` of at least ``(n, hw)``: no fresh pages per block)."""
     sim = torch.mm(r, q, out=out[: len(r)])
-    best, cell = sim.max(dim=-1)
-    best = best.float()
     if sim.dtype == torch.float32:  # strictly above ratio^2 * best, counted in place
-        above = sim.gt_(ratio2 * best.unsqueeze(-1)).sum(dim=-1)
-    else:  # comparisons and sums of bfloat16 are slow on the CPU: count through float32 slices
-        scratch = sim.new_empty((min(len(sim), _COUNT_ROWS), sim.shape[1]), dtype=torch.float32)
-        above = torch.cat(
-            [
-                _count_above(sim[i : i + _COUNT_ROWS], ratio2 * best[i : i + _COUNT_ROWS], scratch)
-                for i in range(0, len(sim), _COUNT_ROWS)
-            ]
-        )
-    return best, cell, above < k
+        best, cell = sim.max(dim=-1)
+        return best, cell, sim.gt_(ratio2 * best.unsqueeze(-1)).sum(dim=-1) < k
+    # reduced precision: comparisons and sums of bf16 are slow on the CPU, so the maximum and
+    # the count run on float32 copies of cache-sized slices (exact: bf16 values are float32s)
+    step = max(1, PASS_BLOCK_BYTES // (sim.shape[1] * 4))
+    scratch = sim.new_empty((min(len(sim), step), sim.shape[1]), dtype=torch.float32)
+    parts = []
+    for i in range(0, len(sim), step):
+        block = scratch[: len(sim) - i].copy_(sim[i : i + step])
+        best, cell = block.max(dim=-1)
+        parts.append((best, cell, block.gt_(ratio2 * best.unsqueeze(-1)).sum(dim=-1) < k))
+    best, cell, passed = (torch.cat(x) for x in zip(*parts))
+    return best, cell, passed
 
 
 def _count_above(sim: Tensor, threshold: Tensor, buffer: Tensor) -> Tensor:
@@ -251,9 +255,9 @@ def match_sparse_to_dense(
     refs = ref_desc.reshape(1, B * N, C) if shared else ref_desc
     dtype = torch.float32 if screen else compute_dtype or ref_desc.dtype
     # product blocks of max_chunk_bytes (large: an efficient product); the screen's passes go
-    # SCREEN_BLOCK_BYTES of float32 at a time, its undecided rows in float32 blocks
+    # PASS_BLOCK_BYTES of float32 at a time, its undecided rows in float32 blocks
     rows = max(1, max_chunk_bytes // (h * w * (2 if screen else dtype.itemsize)))
-    sub = max(1, SCREEN_BLOCK_BYTES // (h * w * 4))
+    sub = max(1, PASS_BLOCK_BYTES // (h * w * 4))
     exact_rows = max(1, max_chunk_bytes // (h * w * 4))
     scores, cells, passed = [], [], []
     for qmap, ref in zip(query_hypercolumn, refs if N else []):

@@ -39,7 +39,7 @@ class LocalizerOptions:
             correlation; LM and PnP stay float32/float64).
         match_screen: in float32, take the matching decisions of the float32 correlation from a
             bfloat16 one, recomputing in float32 only the rows and cells it cannot decide
-            (``matching``; about 1.5x faster on CPUs with bf16 matrix units, the same matches).
+            (``matching``; about 3x faster on CPUs with bf16 matrix units, the same matches).
         match_chunk_bytes: bound on the similarity block held at once.
     """
 

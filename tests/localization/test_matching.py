@@ -47,10 +47,13 @@ def test_ratio_test_matches_brute_force(factor, screen):
     torch.testing.assert_close(m.p2d[0], torch.stack([4 * a_x + 1.5, 4 * a_y + 1.5], -1).float())
 
 
-def test_bfloat16_matching_decides_on_the_bfloat16_product():
-    # more rows than one float32 counting slice (64), in product blocks of 150 rows
+def test_bfloat16_matching_decides_on_the_bfloat16_product(monkeypatch):
+    import dran_lightning.localization.matching as matching
+
+    # product blocks of 150 rows, counted in float32 slices of 64 rows
     g = torch.Generator().manual_seed(3)
     C, h, w, N = 32, 24, 40, 300
+    monkeypatch.setattr(matching, "PASS_BLOCK_BYTES", 4 * h * w * 64)
     q = torch.nn.functional.normalize(torch.randn(C, h, w, generator=g), dim=0)
     cells = torch.randint(0, h * w, (N,), generator=g)
     noise = torch.linspace(0.05, 2.0, N)[:, None]  # distinctive to random
@@ -145,7 +148,7 @@ def test_screened_matching_takes_the_float32_decisions(monkeypatch, top_k):
     monkeypatch.setattr(matching, "SCREEN_TOP_K", top_k)
     g = torch.Generator().manual_seed(4)
     C, h, w = 64, 30, 40
-    monkeypatch.setattr(matching, "SCREEN_BLOCK_BYTES", 4 * h * w * 40)  # 40-row passes
+    monkeypatch.setattr(matching, "PASS_BLOCK_BYTES", 4 * h * w * 40)  # 40-row passes
     q = torch.nn.functional.normalize(torch.randn(C, h, w, generator=g), dim=0)
     q[:, 3, 5:9] = q[:, 3, 4:5]  # exact ties: the first cell must win, as in float32
     flat = q.reshape(C, -1)
