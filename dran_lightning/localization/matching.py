@@ -73,8 +73,9 @@ def ratio_test_k(h: int, w: int, factor: float) -> int:
 
 
 #: Float32 scratch of the passes over a reduced-precision product: rows of the (larger) bf16
-#: product block are screened or counted this many bytes at a time, so that they stay in cache.
-PASS_BLOCK_BYTES = 32 * 2**20
+#: product block are screened or counted this many bytes at a time, so that they stay in cache
+#: (fastest of 1, 4, 6, 8, 12, 16 and 32 MB on a 2-core Xeon with 2 MB of L2 per core).
+PASS_BLOCK_BYTES = 8 * 2**20
 
 #: Entries per row of the screened product kept as candidates for its maximum (rows with more
 #: candidates fall back to a scan of the whole row).
