@@ -305,11 +305,14 @@ class Localizer:
         opts, db = self.options, self.database
         tic = time.perf_counter()
         keyframes = [db.keyframe(i) for i in candidates]
+        light = opts.mode == "light"
         subsets = [
-            self.light_subset(len(kf.p3d)) if opts.mode == "light" else np.arange(len(kf.p3d))
-            for kf in keyframes
+            self.light_subset(len(kf.p3d)) if light else np.arange(len(kf.p3d)) for kf in keyframes
         ]
-        ref = torch.cat([kf.hypercolumn[s] for kf, s in zip(keyframes, subsets)])
+        # the full mode takes every point: no indexed copy of the hypercolumns
+        ref = torch.cat(
+            [kf.hypercolumn[s] if light else kf.hypercolumn for kf, s in zip(keyframes, subsets)]
+        )
         matches = match_sparse_to_dense(
             ref[None],
             hypercolumn,
