@@ -296,9 +296,9 @@ def match_sparse_to_dense(
                 _exact_rows(ref[i : i + rows], qmap, k, ratio2, out)
                 for i in range(0, len(ref), rows)
             ]
-        best, cell, ok = (torch.cat(out) for out in list(zip(*outputs))[:3])
+        best, cell, ok = (torch.cat(part) for part in list(zip(*outputs))[:3])
         if screen:  # the undecided rows, in float32, in blocks as large as the exact path's
-            undecided = torch.cat([out[3] for out in outputs]).nonzero().squeeze(1)
+            undecided = torch.cat([output[3] for output in outputs]).nonzero().squeeze(1)
             out = qmap.new_empty(min(exact_rows, len(undecided)), h * w)
             for i in range(0, len(undecided), exact_rows):
                 index = undecided[i : i + exact_rows]
