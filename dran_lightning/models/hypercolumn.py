@@ -53,16 +53,17 @@ def build_hypercolumn(taps: list[torch.Tensor]) -> torch.Tensor:
         device=taps[0].device,
         memory_format=layout,
     )
-    start = 0
+    start, square_sum = 0, 0.0
     for tap in taps:
         end = start + tap.shape[1]
         value = tap.float().contiguous(memory_format=layout)
         if value.shape[-2:] != (height, width):
             value = F.interpolate(value, size=(height, width), mode="bilinear", align_corners=True)
         hypercolumn[:, start:end] = value
+        if grad:  # per tap, without a full-size temporary (the training's arithmetic, unchanged)
+            square_sum = square_sum + value.square().sum(dim=1, keepdim=True)
         start = end
     if grad:
-        norm = hypercolumn.square().sum(dim=1, keepdim=True).sqrt()
-        return hypercolumn / norm.clamp_min(HYPERCOLUMN_EPS)
+        return hypercolumn / square_sum.sqrt().clamp_min(HYPERCOLUMN_EPS)
     cells = hypercolumn.permute(0, 2, 3, 1)  # contiguous (B, H, W, C)
     return hypercolumn.div_(cells.norm(dim=-1).clamp_min(HYPERCOLUMN_EPS)[:, None])
