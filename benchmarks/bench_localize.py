@@ -14,6 +14,7 @@ own. Usage::
 
     python benchmarks/bench_localize.py            # 1024x768 and 640x480, full and light
     python benchmarks/bench_localize.py --quick    # 640x480, full only, 1 query
+    python benchmarks/bench_localize.py --device cuda --threads 16   # both designs on a GPU
 """
 
 from __future__ import annotations
@@ -46,8 +47,14 @@ def make_model(checkpoint: str | None, width: float):
     return DRAN(width=width)
 
 
+def synchronize(device: torch.device) -> None:
+    """Wait for queued GPU work, so that a stage's seconds are its own."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 def reference_query(loc, model, image_root, entry, candidates):
-    """One query the reference way; returns (pose, timings)."""
+    """One query the reference way, on ``loc.device``; returns (pose, timings)."""
     from dran_lightning.geometry import Pose
     from dran_lightning.io.images import read_image
     from dran_lightning.localization.database import Keyframe, process_keyframe
@@ -57,10 +64,11 @@ def reference_query(loc, model, image_root, entry, candidates):
     from dran_lightning.localization.refine import refine_pose
 
     opts, net, t = loc.options, loc.model.extractor, dict.fromkeys(STAGES, 0.0)
-    db_options = loc.database_options()
+    db_options, device = loc.database_options(), loc.device
     tic = time.perf_counter()
     image, camera = prepare_image(read_image(image_root / entry.name), entry.camera(), 1024)
-    out = net(image[None], hypercolumn=opts.hypercolumn)
+    out = net(image[None].to(device), hypercolumn=opts.hypercolumn)
+    synchronize(device)
     t["network"] += time.perf_counter() - tic
     q_hc = out.hypercolumn[0]
     h, w = q_hc.shape[-2:]
@@ -68,11 +76,11 @@ def reference_query(loc, model, image_root, entry, candidates):
     results = {}
     for index in candidates:
         tic = time.perf_counter()
-        record = process_keyframe(model, index, image_root, net, db_options, "cpu", None)
+        record = process_keyframe(model, index, image_root, net, db_options, device, None)
         kf = Keyframe(
-            *(torch.from_numpy(x) for x in (record.p3d, record.hypercolumn)),
-            tuple(torch.from_numpy(f) for f in record.features),
-            tuple(torch.from_numpy(c) for c in record.confidences),
+            *(torch.from_numpy(x).to(device) for x in (record.p3d, record.hypercolumn)),
+            tuple(torch.from_numpy(f).to(device) for f in record.features),
+            tuple(torch.from_numpy(c).to(device) for c in record.confidences),
         )
         t["network"] += time.perf_counter() - tic
         tic = time.perf_counter()
@@ -149,7 +157,7 @@ def worker(args) -> dict:
     bench = Path(args.bench)
     mode = "light" if args.setting == "light" else "full"
     options = LocalizerOptions(mode=mode, lm_iters=args.lm_iters, compute_dtype=args.dtype)
-    loc = Localizer(make_model(args.checkpoint, args.width), options)
+    loc = Localizer(make_model(args.checkpoint, args.width), options, device=args.device)
     build = 0.0
     if args.design == "ours":
         tic = time.perf_counter()
@@ -212,6 +220,8 @@ def run_worker(bench, design, setting, dtype, args, candidates: dict | None = No
         str(args.threads),
         "--width",
         str(args.width),
+        "--device",
+        args.device,
     ] + (["--checkpoint", args.checkpoint] if args.checkpoint else [])
     out = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if out.returncode:
@@ -240,6 +250,7 @@ def main() -> None:
     p.add_argument("--num-queries", type=int, default=2)
     p.add_argument("--lm-iters", type=int, default=100)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--device", default="cpu", help="cpu or cuda (both designs run there)")
     p.add_argument("--no-bf16", action="store_true")
     p.add_argument("--sizes", nargs="+", default=["1024x768", "640x480"], help="WxH ...")
     p.add_argument("--settings", nargs="+", choices=("full", "light"), default=["full", "light"])
@@ -252,6 +263,8 @@ def main() -> None:
         "--dtype", choices=("float32", "bfloat16"), default="float32", help=argparse.SUPPRESS
     )
     args = p.parse_args()
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        p.error(f"--device {args.device}: no CUDA device is available")
     if args.worker:
         print(json.dumps(worker(args)))
         return
@@ -266,7 +279,8 @@ def main() -> None:
     dtypes = ["float32"] + ([] if args.no_bf16 else ["bfloat16"])
     net = f"checkpoint {args.checkpoint}" if args.checkpoint else f"random DRAN width {args.width}"
     print(
-        f"bench_localize: {net}, {args.threads} threads, {args.num_queries} queries, N=5, "
+        f"bench_localize: {net}, {args.device}, {args.threads} threads, "
+        f"{args.num_queries} queries, N=5, "
         f"LM {args.lm_iters} iters/level; seconds per query (mean)"
     )
     with tempfile.TemporaryDirectory() as tmp:

@@ -205,6 +205,8 @@ class Localizer:
                 hypercolumn=self.options.hypercolumn,
                 compute_dtype=self.options.torch_dtype,
             )
+            if self.device.type == "cuda":  # queued kernels belong to the network's seconds
+                torch.cuda.synchronize(self.device)
             t_net = (time.perf_counter() - t0) / len(items)
             for b, (name, image, camera, t_image) in enumerate(items):
                 maps = (
