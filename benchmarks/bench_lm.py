@@ -34,6 +34,7 @@ from dataclasses import replace
 import torch
 
 from dran_lightning.geometry import interpolate, sample_map
+from dran_lightning.localization.localizer import synchronize
 from dran_lightning.optim import (
     FeatureMetricLM,
     analytic_jacobian,
@@ -127,11 +128,6 @@ def sampling_jobs(level, T_init) -> dict[str, dict]:
         (sample_map(fmap, p2d).sum() + dx.sum() + dy.sum()).backward()
 
     return {"one call": {"sample": batched}, "five calls": {"sample": five_calls}}
-
-
-def synchronize(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def interleaved_medians(jobs: dict[str, dict], device, repeats) -> dict[str, dict[str, float]]:

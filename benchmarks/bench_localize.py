@@ -47,18 +47,13 @@ def make_model(checkpoint: str | None, width: float):
     return DRAN(width=width)
 
 
-def synchronize(device: torch.device) -> None:
-    """Wait for queued GPU work, so that a stage's seconds are its own."""
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def reference_query(loc, model, image_root, entry, candidates):
     """One query the reference way, on ``loc.device``; returns (pose, timings)."""
     from dran_lightning.geometry import Pose
     from dran_lightning.io.images import read_image
     from dran_lightning.localization.database import Keyframe, process_keyframe
     from dran_lightning.localization.features import prepare_image
+    from dran_lightning.localization.localizer import synchronize
     from dran_lightning.localization.matching import ratio_test_k
     from dran_lightning.localization.pnp import estimate_pose_pnp
     from dran_lightning.localization.refine import refine_pose

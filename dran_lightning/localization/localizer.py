@@ -47,6 +47,13 @@ from .results import QueryDetails, QueryResult
 
 logger = logging.getLogger(__name__)
 
+
+def synchronize(device: torch.device) -> None:
+    """Wait for the work queued on a CUDA ``device``, so that a stage's seconds are its own."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 PNP_REFERENCE_SIZE = 1024
 
 
@@ -205,8 +212,7 @@ class Localizer:
                 hypercolumn=self.options.hypercolumn,
                 compute_dtype=self.options.torch_dtype,
             )
-            if self.device.type == "cuda":  # queued kernels belong to the network's seconds
-                torch.cuda.synchronize(self.device)
+            synchronize(self.device)  # queued kernels belong to the network's seconds
             t_net = (time.perf_counter() - t0) / len(items)
             for b, (name, image, camera, t_image) in enumerate(items):
                 maps = (
