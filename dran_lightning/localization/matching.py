@@ -15,15 +15,19 @@ points: 3.9 TFLOP in float32). A bfloat16 product runs about 5x faster on CPUs w
 units, and a rigorous bound on its error (:func:`screen_error_bound`) tells, per row, whether
 the float32 ratio test surely passes, surely fails, or cannot be decided from it; undecided rows
 (a few percent) are recomputed in float32, and the best cell of a passing row is picked in
-float32 among the cells the bound cannot rule out: those of the row's top 32 in bf16, unless
-more cells can reach the float32 value at the bf16 peak (then the whole row is scanned). The
+float32 among the cells the bound cannot rule out (the torch passes look for them in the row's
+top 32 in bf16 and scan the whole row only when more cells can reach the float32 value at the
+bf16 peak; the compiled passes scan every row as they count). The
 decisions are those of the float32 product (up to float32 rounding, like any other summation
-order). At 1024x768 this takes about 5 s where the float32 product takes 16 s.
+order). At 1024x768 this takes about 3 s where the float32 product takes 16 s.
 
 Memory and speed on the CPU: every product goes into a preallocated block (fresh pages for each
-block cost as much as a bf16 product); comparisons and sums run on float32 (on bf16 they are
-several times slower), through a cache-sized scratch; the query cells are read as rows of a
-channels-last hypercolumn (`models.hypercolumn`), which the product takes transposed for free.
+block cost as much as a bf16 product); the query cells are read as rows of a channels-last
+hypercolumn (`models.hypercolumn`), which the product takes transposed for free. The passes over
+a bf16 block (maximum, counts, the screen's candidates) are compiled C where a C compiler exists
+(:mod:`.native`: row by row in the cache, 3-5x faster); otherwise they run in torch, on float32
+copies of cache-sized slices (comparisons and sums of bf16 are several times slower), with the
+same decisions.
 
 Centering (option, off in the reference): post-ReLU hypercolumns share a large positive mean, so
 the cosine similarity of a point to most cells is close to its best one and the ratio test rejects
@@ -42,6 +46,8 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor
+
+from . import native
 
 
 @dataclass(frozen=True)
@@ -107,6 +113,8 @@ def _exact_rows(
     if sim.dtype == torch.float32:  # strictly above ratio^2 * best, counted in place
         best, cell = sim.max(dim=-1)
         return best, cell, sim.gt_(ratio2 * best.unsqueeze(-1)).sum(dim=-1) < k
+    if native.usable(sim):  # the compiled passes, row by row in the cache
+        return native.bf16_rows(sim, k, ratio2)
     # reduced precision: comparisons and sums of bf16 are slow on the CPU, so the maximum and
     # the count run on float32 copies of cache-sized slices (exact: bf16 values are float32s)
     step = max(1, PASS_BLOCK_BYTES // (sim.shape[1] * 4))
@@ -142,7 +150,7 @@ def _bf16_product(a: Tensor, b: Tensor, out: Tensor) -> Tensor:
 
 
 def _screened_rows(
-    r: Tensor, sim: Tensor, q_t: Tensor, q_norm: float, k: int, ratio2: float, buffer: Tensor
+    r: Tensor, sim: Tensor, q_t: Tensor, err: Tensor, k: int, ratio2: float, buffer: Tensor
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """:func:`_exact_rows` decided from a bfloat16 product, except where it cannot decide.
 
@@ -159,15 +167,14 @@ def _screened_rows(
 
     Args:
         r: ``(n, C)`` float32 rows; sim: ``(n, hw)`` their bf16 product with the query cells
-            ``q_t``: ``(hw, C)`` float32; q_norm: the largest cell norm; buffer: float32 scratch
-            of at least ``(n, hw)``.
+            ``q_t``: ``(hw, C)`` float32; err: ``(n,)`` the bound ``e`` of each row; buffer:
+            float32 scratch of at least ``(n, hw)``.
     """
     # the SCREEN_TOP_K largest entries: the peak, and usually every cell that can reach it
     top_values, top_cells = sim.topk(min(SCREEN_TOP_K, sim.shape[1]), dim=-1, sorted=False)
     best = top_values.amax(dim=-1, keepdim=True)
     cell = torch.where(top_values == best, top_cells, sim.shape[1]).amin(dim=-1)  # first peak
     best = best.squeeze(-1).float()
-    err = screen_error_bound(r.shape[1]) * r.norm(dim=-1) * q_norm
     at_peak = (r * q_t[cell]).sum(dim=-1)
     low, high = torch.maximum(at_peak, best - err), best + err
     passed = _count_above(sim, ratio2 * low - err, buffer) < k
@@ -278,16 +285,19 @@ def match_sparse_to_dense(
             q_norm = 1.0 if center else float(q_rows.norm(dim=1).max())
             q_bf16, qmap = q_rows.to(torch.bfloat16).T, q_rows
             out = q_bf16.new_empty(min(rows, len(ref)), h * w)
-            buffer = qmap.new_empty(min(sub, len(ref)), h * w)
+            compiled = native.usable(out)  # else the torch passes, through a float32 scratch
+            buffer = None if compiled else qmap.new_empty(min(sub, len(ref)), h * w)
             outputs = []
             for i in range(0, len(ref), rows):
                 block = ref[i : i + rows]
                 sim = _bf16_product(block.to(torch.bfloat16), q_bf16, out[: len(block)])
+                err = screen_error_bound(C) * block.norm(dim=-1) * q_norm
+                if compiled:
+                    outputs.append(native.screen_rows(block, sim, qmap, err, k, ratio2))
+                    continue
                 outputs += [
-                    _screened_rows(
-                        block[j : j + sub], sim[j : j + sub], qmap, q_norm, k, ratio2, buffer
-                    )
-                    for j in range(0, len(block), sub)
+                    _screened_rows(block[s], sim[s], qmap, err[s], k, ratio2, buffer)
+                    for s in (slice(j, j + sub) for j in range(0, len(block), sub))
                 ]
             del out, buffer, sim
         else:

@@ -3,8 +3,19 @@ import pytest
 import torch
 
 from dran_lightning.geometry import Camera, Pose
+from dran_lightning.localization import native
 from dran_lightning.localization.matching import match_sparse_to_dense, ratio_test_k
 from dran_lightning.localization.pnp import estimate_pose_pnp
+
+
+@pytest.fixture(params=["compiled", "torch"])
+def row_passes(request, monkeypatch):
+    """The bf16 row passes: compiled (`native`, skipped without a C compiler) or torch's."""
+    if request.param == "torch":
+        monkeypatch.setattr(native, "usable", lambda sim: False)
+    elif native.library() is None:
+        pytest.skip("no C compiler: the compiled row passes are unavailable")
+    return request.param
 
 
 def brute_force(ref, q, factor, ratio=0.9):
@@ -22,7 +33,7 @@ def brute_force(ref, q, factor, ratio=0.9):
 
 @pytest.mark.parametrize("screen", [False, True])
 @pytest.mark.parametrize("factor", [0.006, 0.12, 0.5])
-def test_ratio_test_matches_brute_force(factor, screen):
+def test_ratio_test_matches_brute_force(factor, screen, row_passes):
     g = torch.Generator().manual_seed(0)
     C, h, w, N = 32, 24, 40, 300
     q = torch.nn.functional.normalize(torch.randn(C, h, w, generator=g), dim=0)
@@ -47,7 +58,7 @@ def test_ratio_test_matches_brute_force(factor, screen):
     torch.testing.assert_close(m.p2d[0], torch.stack([4 * a_x + 1.5, 4 * a_y + 1.5], -1).float())
 
 
-def test_bfloat16_matching_decides_on_the_bfloat16_product(monkeypatch):
+def test_bfloat16_matching_decides_on_the_bfloat16_product(monkeypatch, row_passes):
     import dran_lightning.localization.matching as matching
 
     # product blocks of 150 rows, counted in float32 slices of 64 rows
@@ -71,7 +82,7 @@ def test_bfloat16_matching_decides_on_the_bfloat16_product(monkeypatch):
 
 
 @pytest.mark.parametrize("screen", [False, True])
-def test_centering_equals_centred_brute_force(screen):
+def test_centering_equals_centred_brute_force(screen, row_passes):
     g = torch.Generator().manual_seed(2)
     C, h, w = 16, 10, 12
     q = torch.nn.functional.normalize(torch.rand(C, h, w, generator=g) + 1.0, dim=0)  # all > 0
@@ -91,7 +102,7 @@ def test_centering_equals_centred_brute_force(screen):
 
 
 @pytest.mark.parametrize("screen", [False, True])
-def test_ratio_test_boundary_and_ties(screen):
+def test_ratio_test_boundary_and_ties(screen, row_passes):
     # With an identity query (C = h*w) the similarity rows are the reference rows themselves.
     h, w = 4, 5
     q = torch.eye(h * w).reshape(h * w, h, w)
@@ -142,7 +153,7 @@ def test_screen_error_bound_holds():
 
 
 @pytest.mark.parametrize("top_k", [1, 32])  # 1: every passing row scans its whole row
-def test_screened_matching_takes_the_float32_decisions(monkeypatch, top_k):
+def test_screened_matching_takes_the_float32_decisions(monkeypatch, top_k, row_passes):
     import dran_lightning.localization.matching as matching
 
     monkeypatch.setattr(matching, "SCREEN_TOP_K", top_k)
