@@ -210,6 +210,23 @@ def _screened_rows(
     return best, cell, passed, undecided
 
 
+def _as_rows(x: Tensor, mean: Tensor | None, dtypes: tuple[torch.dtype, ...]) -> list[Tensor]:
+    """Rows ``x`` ``(n, C)`` in each of ``dtypes``: with ``mean``, centred and re-normalised (then
+    contiguous), one cache-sized float32 slice at a time, written straight into each output (no
+    full-size float32 temporaries: fresh pages and memory passes cost as much as the work)."""
+    if mean is None:
+        return [x.to(dtype) for dtype in dtypes]
+    outputs = [x.new_empty(x.shape, dtype=dtype) for dtype in dtypes]
+    step = max(1, PASS_BLOCK_BYTES // (x.shape[1] * 4))
+    scratch = x.new_empty((min(step, len(x)), x.shape[1]), dtype=torch.float32)
+    for i in range(0, len(x), step):
+        part = torch.sub(x[i : i + step], mean, out=scratch[: len(x) - i])
+        part.div_(part.norm(dim=1, keepdim=True).clamp_min(1e-12))
+        for out in outputs:
+            out[i : i + step].copy_(part)
+    return outputs
+
+
 def match_sparse_to_dense(
     ref_desc: Tensor,
     query_hypercolumn: Tensor,
@@ -271,26 +288,21 @@ def match_sparse_to_dense(
     for qmap, ref in zip(query_hypercolumn, refs if N else []):
         # the cells as rows (h*w, C): a view, contiguous for a channels-last map
         q_rows = qmap.permute(1, 2, 0).flatten(0, 1)
-        if center:
-            mean = q_rows.mean(dim=0)
-            q_rows = torch.sub(q_rows, mean, out=q_rows.new_empty(q_rows.shape))  # contiguous
-            q_rows = q_rows.div_(q_rows.norm(dim=1, keepdim=True).clamp_min(1e-12))
-            ref = torch.nn.functional.normalize(ref - mean, dim=-1)
-        elif screen:  # the gathers of _screened_rows read rows
-            q_rows = q_rows.contiguous()
-        qmap = q_rows.T  # (C, h*w)
-        qmap, ref = qmap.to(dtype), ref.to(dtype)
+        mean = q_rows.mean(dim=0) if center else None
         if screen:  # float32 cells as rows (the gathers of _screened_rows), bf16 as columns
+            both = (torch.float32, torch.bfloat16)
+            q_rows, q_bf16 = (t.contiguous() for t in _as_rows(q_rows, mean, both))
+            ref, ref_bf16 = (t.contiguous() for t in _as_rows(ref, mean, both))
             # centred cells were just normalised: norm 1 up to rounding (within the bound's slack)
             q_norm = 1.0 if center else float(q_rows.norm(dim=1).max())
-            q_bf16, qmap = q_rows.to(torch.bfloat16).T, q_rows
+            q_bf16, qmap = q_bf16.T, q_rows
             out = q_bf16.new_empty(min(rows, len(ref)), h * w)
             compiled = native.usable(out)  # else the torch passes, through a float32 scratch
             buffer = None if compiled else qmap.new_empty(min(sub, len(ref)), h * w)
             outputs = []
             for i in range(0, len(ref), rows):
                 block = ref[i : i + rows]
-                sim = _bf16_product(block.to(torch.bfloat16), q_bf16, out[: len(block)])
+                sim = _bf16_product(ref_bf16[i : i + rows], q_bf16, out[: len(block)])
                 err = screen_error_bound(C) * block.norm(dim=-1) * q_norm
                 if compiled:
                     outputs.append(native.screen_rows(block, sim, qmap, err, k, ratio2))
@@ -301,6 +313,8 @@ def match_sparse_to_dense(
                 ]
             del out, buffer, sim
         else:
+            (q_rows,), (ref,) = _as_rows(q_rows, mean, (dtype,)), _as_rows(ref, mean, (dtype,))
+            qmap = q_rows.T  # (C, h*w)
             out = qmap.new_empty(min(rows, len(ref)), h * w)
             outputs = [
                 _exact_rows(ref[i : i + rows], qmap, k, ratio2, out)
