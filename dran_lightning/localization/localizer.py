@@ -24,6 +24,7 @@ from __future__ import annotations
 import copy
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -336,26 +337,34 @@ class Localizer:
         timings["matching"] = time.perf_counter() - tic
         tic = time.perf_counter()
         max_error = opts.pnp_max_error * float(camera.size.max()) / PNP_REFERENCE_SIZE
-        out, start = {}, 0
-        for index, kf, subset in zip(candidates, keyframes, subsets):
+        problems, start = [], 0
+        for kf, subset in zip(keyframes, subsets):
             stop = start + len(subset)
             valid = valid_all[start:stop].clone()
             if opts.unique_cells:
                 index_valid = valid.nonzero().squeeze(1)
                 keep = best_per_cell(cells_all[start:stop][valid], scores_all[start:stop][valid])
                 valid[index_valid[~keep]] = False
-            p2d = p2d_all[start:stop][valid]
-            p3d = kf.p3d[subset].cpu()[valid]
-            result = estimate_pose_pnp(
-                p2d,
-                p3d,
+            problems.append((p2d_all[start:stop][valid], kf.p3d[subset].cpu()[valid]))
+            start = stop
+
+        def solve(problem):
+            return estimate_pose_pnp(
+                *problem,
                 camera,
                 max_error=max_error,
                 min_matches=opts.pnp_min_matches,
                 min_inliers=opts.pnp_min_inliers,
             )
-            out[index] = (result, p2d, p3d)
-            start = stop
+
+        # pycolmap releases the GIL: the candidates' RANSACs run side by side (seeded: the same
+        # results as one after the other)
+        with ThreadPoolExecutor(max(1, min(len(problems), torch.get_num_threads()))) as pool:
+            results = list(pool.map(solve, problems))
+        out = {
+            index: (result, *problem)
+            for index, result, problem in zip(candidates, results, problems)
+        }
         timings["pnp"] = time.perf_counter() - tic
         return out
 
