@@ -90,7 +90,11 @@ def library() -> ctypes.CDLL | None:
             _compile(compiler, target)
         lib = ctypes.CDLL(str(target))
     except (OSError, RuntimeError, subprocess.SubprocessError) as err:
-        logger.warning("compiled row passes unavailable, matching uses its torch passes: %s", err)
+        logger.warning(
+            "compiled row passes unavailable (%s); matching uses its torch passes. Set CC to a "
+            "C compiler or XDG_CACHE_HOME to a writable directory to build them",
+            err,
+        )
         return None
     lib.dran_bf16_rows.argtypes = [_ptr, _i64, _i64, _i64, ctypes.c_float, _i64]
     lib.dran_bf16_rows.argtypes += [_ptr, _ptr, _ptr, ctypes.c_int]
