@@ -4,8 +4,8 @@ After a bfloat16 correlation block, matching reduces every row: its first maximu
 the ratio test and, when screening, the float32 rescoring of the cells that can reach the peak
 (:mod:`.matching`). In torch each of these is a pass over the block of its own (and the screen
 needs a top-k); the compiled passes do them row by row while the row is in the cache, on
-``torch.get_num_threads()`` threads: about 3x faster for the bf16 correlation's ratio test and 5x
-for the screen, which is a second of a 1024x768 query.
+``torch.get_num_threads()`` threads: about 3x faster, a second less per 1024x768 query when
+screening (float32) and half a second with the bf16 correlation.
 
 The C source has no Python or torch headers: it is built once with the system C compiler
 (``$CC``, else ``cc``; ``-O3 -march=native``, no floating-point contraction, so every threshold
