@@ -3,11 +3,13 @@
 Both designs localize the same queries of a procedural benchmark with the same network, the same
 retrieved candidates, the same PnP and the same LM, so they must give the same poses (checked):
 
-- ours: the map database cache (built once, not timed per query), one forward pass per query,
-  all candidates matched in one batched product with the counting ratio test;
+- ours: the map database cache (built once, not timed per query), one channels-last forward pass
+  per query, all candidates matched in one batched product with the counting ratio test, the
+  candidates' PnP on parallel threads;
 - reference design (spec 9): no cache: the query and each of the N candidates go through the
-  network for every query, hypercolumns and features are sampled at the points on the fly, one
-  correlation per candidate, and the ratio test of every point in a Python loop (topk + item).
+  network (in PyTorch's default layout, as the reference) for every query, hypercolumns and
+  features are sampled at the points on the fly, one correlation per candidate, and the ratio
+  test of every point in a Python loop (topk + item).
 
 Each (design, setting, size) runs in its own process so that the peak memory (ru_maxrss) is its
 own. Usage::
@@ -62,6 +64,7 @@ def reference_query(loc, model, image_root, entry, candidates):
     db_options, device = loc.database_options(), loc.device
     tic = time.perf_counter()
     image, camera = prepare_image(read_image(image_root / entry.name), entry.camera(), 1024)
+    # the reference runs PyTorch's default layout (channels-last is part of our design)
     out = net(image[None].to(device), hypercolumn=opts.hypercolumn)
     synchronize(device)
     t["network"] += time.perf_counter() - tic
@@ -71,7 +74,7 @@ def reference_query(loc, model, image_root, entry, candidates):
     results = {}
     for index in candidates:
         tic = time.perf_counter()
-        record = process_keyframe(model, index, image_root, net, db_options, device, None)
+        record = process_keyframe(model, index, image_root, net, db_options, device, None, False)
         kf = Keyframe(
             *(torch.from_numpy(x).to(device) for x in (record.p3d, record.hypercolumn)),
             tuple(torch.from_numpy(f).to(device) for f in record.features),

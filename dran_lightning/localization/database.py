@@ -217,8 +217,11 @@ class MapDatabase:
 
 
 @torch.no_grad()
-def process_keyframe(model, index, images, net, options, device, compute_dtype) -> KeyframeRecord:
-    """Run the network on keyframe ``index`` of an ``SfMModel`` and sample it at its points."""
+def process_keyframe(
+    model, index, images, net, options, device, compute_dtype, channels_last: bool = True
+) -> KeyframeRecord:
+    """Run the network on keyframe ``index`` of an ``SfMModel`` and sample it at its points
+    (on a channels-last image by default, as the queries: see ``DRANNet.forward``)."""
     name = model.image_names[index]
     try:
         image = read_image(images / name)
@@ -226,8 +229,9 @@ def process_keyframe(model, index, images, net, options, device, compute_dtype) 
         tensor, camera = prepare_image(image, camera, options.resize_max)
     except (FileNotFoundError, ValueError) as err:
         raise type(err)(f"keyframe {name!r} of the model {model.path}: {err}") from err
+    layout = torch.channels_last if channels_last else torch.contiguous_format
     out = net(
-        tensor[None].to(device),
+        tensor[None].to(device).contiguous(memory_format=layout),
         outputs=("global", "hypercolumn", "features"),
         hypercolumn=options.hypercolumn,
         compute_dtype=compute_dtype,

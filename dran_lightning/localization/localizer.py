@@ -207,6 +207,7 @@ class Localizer:
         for items in groups.values():
             t0 = time.perf_counter()
             images = torch.stack([it[1] for it in items]).to(self.device)
+            images = images.contiguous(memory_format=torch.channels_last)  # see DRANNet.forward
             out = self.model.extractor(
                 images,
                 outputs=("global", "hypercolumn", "features"),

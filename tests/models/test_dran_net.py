@@ -250,6 +250,25 @@ def test_bfloat16_channels_last_matches_float32(net):
         assert cosine > 0.99, cosine
 
 
+def test_float32_keeps_a_channels_last_layout(net, monkeypatch):
+    x = image(64, 80, seed=5)
+    layouts = []
+    convolve = torch.nn.Conv2d._conv_forward
+    monkeypatch.setattr(
+        torch.nn.Conv2d,
+        "_conv_forward",
+        lambda self, x, *a: layouts.append(x.is_contiguous()) or convolve(self, x, *a),
+    )
+    with torch.no_grad():
+        ref = net(x)
+        default_layout, layouts[:] = list(layouts), []
+        fast = net(x.contiguous(memory_format=torch.channels_last))
+    assert all(default_layout) and not any(layouts)  # every convolution ran channels-last
+    pairs = [(ref.global_descriptor, fast.global_descriptor), (ref.hypercolumn, fast.hypercolumn)]
+    for a, b in pairs + list(zip(ref.features + ref.confidences, fast.features + fast.confidences)):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
+
+
 def test_head_init_conv5_copies_encoder_block_4():
     model = DRANNet(width=WIDTH, head_init="conv5")
     for k in (1, 3, 5):
