@@ -124,13 +124,13 @@ static void screen_row(const Pass *p, int64_t i) {
         return;
     }
     /* the best in float32 of the cells that can reach at_peak: S' >= at_peak - e */
-    float floor = at_peak - e, top = at_peak;
+    float reach = at_peak - e, top = at_peak;
     int64_t first = c, full = p->cols - p->cols % BLOCK;
     for (int64_t b = 0; b < p->cols; b += BLOCK) {
         int64_t end = b < full ? b + BLOCK : p->cols, any = 0;
-        for (int64_t j = b; j < end; ++j) any += bf16_to_float(x[j]) >= floor;
+        for (int64_t j = b; j < end; ++j) any += bf16_to_float(x[j]) >= reach;
         for (int64_t j = b; any && j < end; ++j) {
-            if (bf16_to_float(x[j]) < floor || j == c) continue;
+            if (bf16_to_float(x[j]) < reach || j == c) continue;
             float v = dot(r, p->q + j * p->ldq, p->channels);
             if (v > top || (v == top && j < first)) {
                 top = v;
