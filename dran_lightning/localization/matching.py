@@ -17,15 +17,15 @@ the float32 ratio test surely passes, surely fails, or cannot be decided from it
 (a few percent) are recomputed in float32, and the best cell of a passing row is picked in
 float32 among the cells the bound cannot rule out (the torch passes look for them in the row's
 top 32 in bf16 and scan the whole row only when more cells can reach the float32 value at the
-bf16 peak; the compiled passes scan every row as they count). The
-decisions are those of the float32 product (up to float32 rounding, like any other summation
-order). At 1024x768 this takes about 3 s where the float32 product takes 16 s.
+bf16 peak; the compiled passes scan every row as they count). The decisions are those of the
+float32 product (up to float32 rounding, like any other summation order). At 1024x768 this
+takes about 3 s where the float32 product takes 16 s.
 
 Memory and speed on the CPU: every product goes into a preallocated block (fresh pages for each
 block cost as much as a bf16 product); the query cells are read as rows of a channels-last
 hypercolumn (`models.hypercolumn`), which the product takes transposed for free. The passes over
 a bf16 block (maximum, counts, the screen's candidates) are compiled C where a C compiler exists
-(:mod:`.native`: row by row in the cache, 3-5x faster); otherwise they run in torch, on float32
+(:mod:`.native`: row by row in the cache, about 3x faster); otherwise they run in torch, on float32
 copies of cache-sized slices (comparisons and sums of bf16 are several times slower), with the
 same decisions.
 
