@@ -54,8 +54,9 @@ def _cache_dir() -> Path:
 
 
 def _compile(compiler: str, target: Path) -> None:
-    """Build into a temporary file beside ``target``, then rename (atomic for other processes);
-    without ``-march=native`` when the compiler refuses it."""
+    """Build into a temporary file beside ``target``, then rename: atomic for other processes,
+    and a new file for those that have the old one loaded (rewriting a loaded library in place
+    crashes them); without ``-march=native`` when the compiler refuses it."""
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
     os.close(fd)
@@ -72,6 +73,14 @@ def _compile(compiler: str, target: Path) -> None:
             os.unlink(tmp)
 
 
+def built_path(compiler: str) -> Path:
+    """Where the library built by ``compiler`` for this source, these flags and this CPU lives."""
+    key = hashlib.sha256(
+        "\n".join([SOURCE.read_text(), compiler, *FLAGS, _cpu_signature()]).encode()
+    ).hexdigest()[:16]
+    return _cache_dir() / f"rowpass-{key}.so"
+
+
 @functools.cache
 def library() -> ctypes.CDLL | None:
     """The compiled passes (built at the first call), or None where they are unavailable."""
@@ -81,14 +90,15 @@ def library() -> ctypes.CDLL | None:
     if compiler is None:
         logger.warning("no C compiler found: matching uses its torch passes (slower on the CPU)")
         return None
-    key = hashlib.sha256(
-        "\n".join([SOURCE.read_text(), compiler, *FLAGS, _cpu_signature()]).encode()
-    ).hexdigest()[:16]
-    target = _cache_dir() / f"rowpass-{key}.so"
+    target = built_path(compiler)
     try:
         if not target.exists():
             _compile(compiler, target)
-        lib = ctypes.CDLL(str(target))
+        try:
+            lib = ctypes.CDLL(str(target))
+        except OSError:  # a damaged cache file: build it again, once
+            _compile(compiler, target)
+            lib = ctypes.CDLL(str(target))
     except (OSError, RuntimeError, subprocess.SubprocessError) as err:
         logger.warning(
             "compiled row passes unavailable (%s); matching uses its torch passes. Set CC to a "

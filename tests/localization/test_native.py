@@ -103,6 +103,13 @@ def test_library_is_built_once_per_cache_and_optional(fresh_library, tmp_path, m
     assert not native.usable(torch.zeros(2, 3))  # float32: matching's own passes
     assert not native.usable(torch.zeros(3, 2, dtype=torch.bfloat16).T)  # strided rows
 
+    fresh_library.cache_clear()  # a damaged cache file (never loaded: see _compile) is rebuilt
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "damaged"))
+    damaged = native.built_path(native.shutil.which("cc") or native.shutil.which("gcc"))
+    damaged.parent.mkdir(parents=True)
+    damaged.write_bytes(b"not a shared library")
+    assert fresh_library() is not None and damaged.read_bytes().startswith(b"\x7fELF")
+
     fresh_library.cache_clear()
     monkeypatch.setenv("DRAN_NATIVE", "0")
     assert fresh_library() is None
