@@ -83,6 +83,12 @@ def ratio_test_k(h: int, w: int, factor: float) -> int:
 #: (fastest of 1, 4, 6, 8, 12, 16 and 32 MB on a 2-core Xeon with 2 MB of L2 per core).
 PASS_BLOCK_BYTES = 8 * 2**20
 
+
+def _pass_rows(width: int) -> int:
+    """Rows of ``width`` float32 values in one ``PASS_BLOCK_BYTES`` slice (at least one)."""
+    return max(1, PASS_BLOCK_BYTES // (width * 4))
+
+
 #: Entries per row of the screened product kept as candidates for its maximum (rows with more
 #: candidates fall back to a scan of the whole row).
 SCREEN_TOP_K = 32
@@ -117,7 +123,7 @@ def _exact_rows(
         return native.bf16_rows(sim, k, ratio2)
     # reduced precision: comparisons and sums of bf16 are slow on the CPU, so the maximum and
     # the count run on float32 copies of cache-sized slices (exact: bf16 values are float32s)
-    step = max(1, PASS_BLOCK_BYTES // (sim.shape[1] * 4))
+    step = _pass_rows(sim.shape[1])
     scratch = sim.new_empty((min(len(sim), step), sim.shape[1]), dtype=torch.float32)
     parts = []
     for i in range(0, len(sim), step):
@@ -217,7 +223,7 @@ def _as_rows(x: Tensor, mean: Tensor | None, dtypes: tuple[torch.dtype, ...]) ->
     if mean is None:
         return [x.to(dtype) for dtype in dtypes]
     outputs = [x.new_empty(x.shape, dtype=dtype) for dtype in dtypes]
-    step = max(1, PASS_BLOCK_BYTES // (x.shape[1] * 4))
+    step = _pass_rows(x.shape[1])
     scratch = x.new_empty((min(step, len(x)), x.shape[1]), dtype=torch.float32)
     for i in range(0, len(x), step):
         part = torch.sub(x[i : i + step], mean, out=scratch[: len(x) - i])
@@ -282,7 +288,7 @@ def match_sparse_to_dense(
     # product blocks of max_chunk_bytes (large: an efficient product); the screen's passes go
     # PASS_BLOCK_BYTES of float32 at a time, its undecided rows in float32 blocks
     rows = max(1, max_chunk_bytes // (h * w * (2 if screen else dtype.itemsize)))
-    sub = max(1, PASS_BLOCK_BYTES // (h * w * 4))
+    sub = _pass_rows(h * w)
     exact_rows = max(1, max_chunk_bytes // (h * w * 4))
     scores, cells, passed = [], [], []
     for qmap, ref in zip(query_hypercolumn, refs if N else []):
