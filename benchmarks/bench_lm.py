@@ -30,6 +30,7 @@ import subprocess
 import sys
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import torch
 
@@ -41,7 +42,10 @@ from dran_lightning.optim import (
     autograd_jacobian,
     coarse_to_fine,
 )
-from dran_lightning.optim.synthetic import make_levels, perturb
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # the synthetic problems of tests/optim
+from tests.optim.problems import make_levels, perturb  # noqa: E402
 
 STRIDES = (1, 4, 16)
 VARIANTS = {"analytic": analytic_jacobian, "autograd": autograd_jacobian}

@@ -266,7 +266,7 @@ def main() -> None:
     if args.worker:
         print(json.dumps(worker(args)))
         return
-    from datamodules.synthetic import export_benchmark
+    from dran_lightning.datamodules.synthetic import export_benchmark
 
     if args.quick:
         args.num_queries = 1

@@ -17,8 +17,8 @@ import argparse
 from pathlib import Path
 
 import torch
+from dran_lightning.datamodules import SyntheticPairsDataModule, SyntheticRetrievalDataModule
 
-from datamodules import SyntheticPairsDataModule, SyntheticRetrievalDataModule
 from dran_lightning.io.checkpoint import load_dran
 from dran_lightning.lit import DRANLocalizationModule, DRANRetrievalModule
 from dran_lightning.lit.losses import recall_at_k

@@ -13,9 +13,14 @@ import tempfile
 import time
 
 import numpy as np
-
-from datamodules.synthetic import export_benchmark, make_scene, pinhole_K, raycast, render
-from datamodules.synthetic.trajectory import db_arc_positions, db_pose
+from dran_lightning.datamodules.synthetic import (
+    export_benchmark,
+    make_scene,
+    pinhole_K,
+    raycast,
+    render,
+)
+from dran_lightning.datamodules.synthetic.trajectory import db_arc_positions, db_pose
 
 
 def raycast_brute_force(scene, cam_from_world, K, size):

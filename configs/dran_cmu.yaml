@@ -27,7 +27,7 @@ trainer:
     - class_path: pytorch_lightning.callbacks.ModelCheckpoint
       init_args: {monitor: val/loss, mode: min, save_last: true, filename: "best-{step}"}
     - class_path: pytorch_lightning.callbacks.LearningRateMonitor
-    - class_path: callbacks.LocalizationImageLogger
+    - class_path: dran_lightning.callbacks.LocalizationImageLogger
       init_args: {every_n_steps: 500, num_val_batches: 2}
 model:
   class_path: dran_lightning.lit.DRANLocalizationModule
@@ -44,7 +44,7 @@ model:
     clamp_error: 50.0
     init_from: weights/msls_dran.ckpt
 data:
-  class_path: datamodules.CMUDataModule
+  class_path: dran_lightning.datamodules.CMUDataModule
   init_args:
     root: datasets/CMU
     batch_size: 3

@@ -33,7 +33,7 @@ trainer:
     - class_path: pytorch_lightning.callbacks.ModelCheckpoint
       init_args: {monitor: val/loss, mode: min, save_last: true, filename: "best-{step}"}
     - class_path: pytorch_lightning.callbacks.LearningRateMonitor
-    - class_path: callbacks.LocalizationImageLogger
+    - class_path: dran_lightning.callbacks.LocalizationImageLogger
       init_args: {every_n_steps: 500, num_val_batches: 2}
 model:
   class_path: dran_lightning.lit.DRANLocalizationModule
@@ -50,7 +50,7 @@ model:
     clamp_error: 50.0
     init_from: weights/sfm120k_dran.ckpt
 data:
-  class_path: datamodules.MegaDepthDataModule
+  class_path: dran_lightning.datamodules.MegaDepthDataModule
   init_args:
     root: datasets/megadepth
     batch_size: 6

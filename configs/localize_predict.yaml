@@ -8,11 +8,11 @@ trainer:
   logger: false
   default_root_dir: outputs/predict  # where LightningCLI saves the resolved config.yaml
   callbacks:
-    - class_path: callbacks.pose_writer.PoseWriter
+    - class_path: dran_lightning.callbacks.pose_writer.PoseWriter
       init_args:
         output: outputs/predict/poses.txt
 model:
-  class_path: dran_lightning.lit.predict.LocalizationPredictModule
+  class_path: dran_lightning.lit.LocalizationPredictModule
   init_args:
     sfm: outputs/demo/benchmark/sfm
     images: outputs/demo/benchmark/images
@@ -21,7 +21,7 @@ model:
     mode: full
     num_candidates: 5
 data:
-  class_path: datamodules.queries.QueryListDataModule
+  class_path: dran_lightning.datamodules.queries.QueryListDataModule
   init_args:
     queries: outputs/demo/benchmark/queries_with_intrinsics.txt
     images: outputs/demo/benchmark/images

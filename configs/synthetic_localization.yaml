@@ -31,7 +31,7 @@ trainer:
   callbacks:
     - class_path: pytorch_lightning.callbacks.ModelCheckpoint
       init_args: {dirpath: outputs/training/synthetic_localization/checkpoints, save_last: true, save_top_k: 0, enable_version_counter: false}
-    - class_path: callbacks.LocalizationImageLogger
+    - class_path: dran_lightning.callbacks.LocalizationImageLogger
       init_args: {every_n_steps: 300, num_val_batches: 1}
 model:
   class_path: dran_lightning.lit.DRANLocalizationModule
@@ -46,7 +46,7 @@ model:
     match_weight: 1.0
     match_temperature: 0.05
 data:
-  class_path: datamodules.SyntheticPairsDataModule
+  class_path: dran_lightning.datamodules.SyntheticPairsDataModule
   init_args:
     batch_size: 2
     num_workers: 1

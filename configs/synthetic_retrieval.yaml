@@ -38,7 +38,7 @@ model:
     trainable: ^extractor\.(encoder\.4|embedding)\.
     init_from: outputs/training/synthetic_localization/checkpoints/last.ckpt
 data:
-  class_path: datamodules.SyntheticRetrievalDataModule
+  class_path: dran_lightning.datamodules.SyntheticRetrievalDataModule
   init_args:
     batch_size: 2
     num_workers: 1

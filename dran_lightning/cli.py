@@ -1,8 +1,9 @@
 """The ``dran`` command.
 
-``dran fit|validate|test|predict --config FILE`` go to LightningCLI (``dran_lightning.lit.cli``);
-every other sub-command is an argparse command registered by a module of
-``dran_lightning.commands`` (each exposes ``register(subparsers)`` and sets ``func`` on its parser).
+``dran fit|validate|test|predict --config FILE`` go to LightningCLI
+(``dran_lightning.commands.lightning``); every other sub-command is an argparse command registered
+by a module of ``dran_lightning.commands`` (each exposes ``register(subparsers)`` and sets
+``func`` on its parser).
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in LIGHTNING_SUBCOMMANDS:
-        from dran_lightning.lit.cli import run_lightning_cli
+        from dran_lightning.commands.lightning import run_lightning_cli
 
         run_lightning_cli(argv)
         return 0

@@ -4,7 +4,7 @@
 #   1. localization training: encoder blocks 0-3 + head + decoder + damping, through the
 #      unrolled LM plus a dense hypercolumn matching loss (configs/synthetic_localization.yaml);
 #   2. retrieval training of conv5 + GeM on the frozen blocks (configs/synthetic_retrieval.yaml);
-#   3. export as a float16 DRAN checkpoint (python -m dran_lightning.lit.export).
+#   3. export as a float16 DRAN checkpoint (python -m dran_lightning.commands.export).
 # The configs explain why the order differs from the paper (no ImageNet/SfM-120k encoder here).
 # Runs and TensorBoard logs go to outputs/training/ (set in the configs).
 # Usage: bash scripts/train_default_weights.sh
@@ -18,7 +18,7 @@ OUT=outputs/training
 "$PYTHON" -m dran_lightning.cli fit --config configs/synthetic_localization.yaml
 "$PYTHON" -m dran_lightning.cli fit --config configs/synthetic_retrieval.yaml \
   --model.init_args.init_from "$OUT/synthetic_localization/checkpoints/last.ckpt"
-"$PYTHON" -m dran_lightning.lit.export --half \
-  --source "scripts/train_default_weights.sh (configs/synthetic_*.yaml)" \
+"$PYTHON" -m dran_lightning.commands.export --half \
+  --description "scripts/train_default_weights.sh (configs/synthetic_*.yaml)" \
   "$OUT/synthetic_retrieval/checkpoints/last.ckpt" dran_lightning/weights/dran_synthetic.ckpt
 echo "wrote dran_lightning/weights/dran_synthetic.ckpt"

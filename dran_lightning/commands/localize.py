@@ -183,7 +183,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    from datamodules.synthetic import export_benchmark
+    from dran_lightning.datamodules.synthetic import export_benchmark
     from dran_lightning.io.lists import read_poses, read_query_list
     from dran_lightning.localization import evaluate_poses
 
@@ -230,7 +230,7 @@ def write_pictures(folder: Path, localizer, results) -> list[Path]:
     import cv2
     import torch
 
-    from callbacks.drawing import (
+    from dran_lightning.callbacks.drawing import (
         confidence_to_heatmap,
         draw_matches,
         features_to_rgb,

@@ -1,6 +1,8 @@
-"""LightningModules: localization training (through the unrolled LM) and retrieval training."""
+"""LightningModules: localization training (through the unrolled LM), retrieval training, and the
+localization pipeline for ``dran predict``."""
 
-from .localization import DRANLocalizationModule
-from .retrieval import DRANRetrievalModule
+from .localization_module import DRANLocalizationModule
+from .predict_module import LocalizationPredictModule
+from .retrieval_module import DRANRetrievalModule
 
-__all__ = ["DRANLocalizationModule", "DRANRetrievalModule"]
+__all__ = ["DRANLocalizationModule", "DRANRetrievalModule", "LocalizationPredictModule"]

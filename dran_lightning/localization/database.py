@@ -4,8 +4,8 @@ For every registered image ("keyframe") :meth:`MapDatabase.build` runs the netwo
 its global descriptor and, for the 3D points it observes (track length >= ``min_track_length``,
 3 as the reference), the hypercolumn samples used for sparse-to-dense matching and the alignment
 features and confidences of the 3 levels used by the LM refinement (``features.sample_at_points``).
-The cache file (``io.database``) is resumable, written atomically and fingerprinted: it is rebuilt
-when the model files, the image files (size and mtime) or the options change, and rejected
+The cache file (``io.database_file``) is resumable, written atomically and fingerprinted: it is
+rebuilt when the model files, the image files (size and mtime) or the options change, and rejected
 (``ValueError``) when it was built with other network weights unless ``rebuild=True``.
 """
 
@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from dran_lightning.geometry import Camera, Pose
 from dran_lightning.io.colmap import model_files, read_model
-from dran_lightning.io.database import (
+from dran_lightning.io.database_file import (
     FORMAT_VERSION,
     DatabaseFile,
     DatabaseWriter,

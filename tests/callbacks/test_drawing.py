@@ -1,8 +1,7 @@
 import numpy as np
 import pytest
 import torch
-
-from callbacks.drawing import (
+from dran_lightning.callbacks.drawing import (
     INLIER_RGB,
     LEVEL_RGB,
     OUTLIER_RGB,

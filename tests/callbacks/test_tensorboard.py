@@ -1,10 +1,14 @@
 import pytest
 import pytorch_lightning as pl
 import torch
+from dran_lightning.callbacks.tensorboard import (
+    LocalizationImageLogger,
+    lm_trace,
+    localization_pictures,
+)
 from pytorch_lightning.loggers import TensorBoardLogger
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from callbacks.tensorboard import LocalizationImageLogger, lm_trace, localization_pictures
 from dran_lightning.geometry import Camera, Pose
 from dran_lightning.lit import DRANLocalizationModule
 from tests.lit.stub_data import StubPairsDataModule

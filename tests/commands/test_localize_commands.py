@@ -11,7 +11,7 @@ from dran_lightning.models import DRAN
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
-    from datamodules.synthetic import export_benchmark
+    from dran_lightning.datamodules.synthetic import export_benchmark
 
     root = tmp_path_factory.mktemp("bench")
     paths = export_benchmark(root / "b", seed=1, num_db=4, queries_per_condition=1,

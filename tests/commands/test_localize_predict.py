@@ -2,9 +2,9 @@ from pathlib import Path
 
 import torch
 
+from dran_lightning.commands.lightning import run_lightning_cli
 from dran_lightning.io.checkpoint import save_dran
 from dran_lightning.io.lists import read_poses
-from dran_lightning.lit.cli import run_lightning_cli
 from dran_lightning.models import DRAN
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "localize_predict.yaml"
@@ -20,7 +20,7 @@ def test_config_parses(tmp_path):
 
 
 def test_predict_writes_poses(tmp_path):
-    from datamodules.synthetic import export_benchmark
+    from dran_lightning.datamodules.synthetic import export_benchmark
 
     paths = export_benchmark(tmp_path / "b", seed=2, num_db=4, queries_per_condition=1,
                              image_size=(160, 120))  # fmt: skip

@@ -7,8 +7,8 @@ import torch
 from pytorch_lightning.cli import LightningCLI
 
 from dran_lightning.cli import main as dran_main
+from dran_lightning.commands.lightning import CLI_KWARGS, run_lightning_cli
 from dran_lightning.lit import DRANLocalizationModule, DRANRetrievalModule
-from dran_lightning.lit.cli import CLI_KWARGS, run_lightning_cli
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 OURS = {
@@ -92,7 +92,7 @@ def test_print_config_through_the_dran_command(capsys):
     assert exit_info.value.code in (0, None)
     printed = capsys.readouterr().out
     assert "class_path: dran_lightning.lit.DRANRetrievalModule" in printed
-    assert "class_path: datamodules.SyntheticRetrievalDataModule" in printed
+    assert "class_path: dran_lightning.datamodules.SyntheticRetrievalDataModule" in printed
 
 
 @pytest.mark.parametrize("name", sorted(TINY))

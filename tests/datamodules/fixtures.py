@@ -8,10 +8,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pycolmap
+from dran_lightning.datamodules.synthetic import (
+    build_reconstruction,
+    camera_pose,
+    make_scene,
+    pinhole_K,
+    render,
+)
+from dran_lightning.datamodules.synthetic.render import render_distorted
+from dran_lightning.datamodules.synthetic.sfm import MapOptions
 
-from datamodules.synthetic import build_reconstruction, camera_pose, make_scene, pinhole_K, render
-from datamodules.synthetic.render import render_distorted
-from datamodules.synthetic.sfm import MapOptions
 from dran_lightning.io.images import write_image
 
 SCENE_SEED = 5
@@ -44,7 +50,7 @@ def write_megadepth_scene(root: Path, scene: str, size=(96, 72), num_views=5, ro
 
 def _cmu_render(scene, T, sensor, seed):
     """A 1024x768 image of the sensor's OPENCV camera: rendered at 1/8 size, upsampled."""
-    from datamodules.cmu import CAMERAS
+    from dran_lightning.datamodules.cmu import CAMERAS
 
     fx, fy, cx, cy, *dist = CAMERAS[sensor]
     s = 0.125

@@ -1,9 +1,9 @@
 import numpy as np
 import pycolmap
 import pytest
+from dran_lightning.datamodules.synthetic import export_benchmark, make_scene, raycast
+from dran_lightning.datamodules.synthetic.benchmark import rotation_to_quaternion
 
-from datamodules.synthetic import export_benchmark, make_scene, raycast
-from datamodules.synthetic.benchmark import rotation_to_quaternion
 from dran_lightning.io.images import read_image
 
 
@@ -86,7 +86,8 @@ def test_queries_are_off_the_db_trajectory(bench):
 
 def test_query_images_are_seen_from_their_gt_poses(bench):
     """A re-render from the GT pose correlates with the written day query, other poses less."""
-    from datamodules.synthetic import pinhole_K, render
+    from dran_lightning.datamodules.synthetic import pinhole_K, render
+
     from dran_lightning.io.lists import read_poses
 
     world, K = make_scene("street", 2), pinhole_K(160, 120)
@@ -127,8 +128,8 @@ def test_distorted_queries_match_their_camera(tmp_path, model):
     """Pixels of a distorted query lifted with the listed camera and the GT pose lie on the
     surface rendered there; ignoring the distortion puts them far off it."""
     import torch
+    from dran_lightning.datamodules.synthetic.render import render_distorted
 
-    from datamodules.synthetic.render import render_distorted
     from dran_lightning.geometry import Camera, Pose
     from dran_lightning.io.lists import read_poses, read_query_list
 

@@ -1,10 +1,9 @@
 import numpy as np
 import pytest
 import torch
-
-from datamodules import CMUDataModule, preprocess_cmu
-from datamodules.cmu import read_query_poses, sensor_camera
-from datamodules.scene_info import load_scene_info
+from dran_lightning.datamodules import CMUDataModule, preprocess_cmu
+from dran_lightning.datamodules.cmu import read_query_poses, sensor_camera
+from dran_lightning.datamodules.scene_info import load_scene_info
 
 from .consistency import photometric_errors
 from .fixtures import write_cmu_slice

@@ -1,10 +1,9 @@
 import numpy as np
 import pytest
 import torch
-
-from datamodules import MegaDepthDataModule, preprocess_megadepth
-from datamodules.megadepth import rotate_camera, upright_rotations
-from datamodules.scene_info import load_scene_info, save_scene_info
+from dran_lightning.datamodules import MegaDepthDataModule, preprocess_megadepth
+from dran_lightning.datamodules.megadepth import rotate_camera, upright_rotations
+from dran_lightning.datamodules.scene_info import load_scene_info, save_scene_info
 
 from .consistency import photometric_errors
 from .fixtures import write_megadepth_scene

@@ -7,9 +7,8 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
-
-from datamodules import MegaDepthDataModule, preprocess_megadepth
-from datamodules.scene_info import load_scene_info
+from dran_lightning.datamodules import MegaDepthDataModule, preprocess_megadepth
+from dran_lightning.datamodules.scene_info import load_scene_info
 
 from .consistency import photometric_errors
 

@@ -5,11 +5,8 @@ import numpy as np
 import pytest
 import pytorch_lightning as pl
 import torch
-from pytorch_lightning.callbacks import ModelCheckpoint
-from torch.utils.data import Dataset, SequentialSampler
-
-from datamodules.base import EpochDataModule
-from datamodules.sampling import (
+from dran_lightning.datamodules.base import EpochDataModule
+from dran_lightning.datamodules.sampling import (
     EpochSampler,
     ResumableDataLoader,
     initial_pose,
@@ -19,6 +16,9 @@ from datamodules.sampling import (
     resize_scale,
     sample_points3D,
 )
+from pytorch_lightning.callbacks import ModelCheckpoint
+from torch.utils.data import Dataset, SequentialSampler
+
 from dran_lightning.geometry import Camera
 
 from ..lit.stub_data import quiet_trainer

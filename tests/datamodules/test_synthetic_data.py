@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 import torch
+from dran_lightning.datamodules import SyntheticPairsDataModule, SyntheticRetrievalDataModule
+from dran_lightning.datamodules.sampling import EpochSampler
+from dran_lightning.datamodules.synthetic import make_scene, raycast
 from torch.utils.data import DataLoader
 
-from datamodules import SyntheticPairsDataModule, SyntheticRetrievalDataModule
-from datamodules.sampling import EpochSampler
-from datamodules.synthetic import make_scene, raycast
 from dran_lightning.geometry import Camera
 
 from .consistency import photometric_errors
@@ -98,7 +98,7 @@ def test_retrieval_tuples():
 
 
 def test_retrieval_positives_overlap_and_negatives_do_not():
-    from datamodules.synthetic.datasets import SyntheticTuples, WorldConfig, overlap
+    from dran_lightning.datamodules.synthetic.datasets import SyntheticTuples, WorldConfig, overlap
 
     dataset = SyntheticTuples(WorldConfig(image_size=(48, 48), num_scenes=2), 6, num_negatives=4)
     same_scene_negatives = 0

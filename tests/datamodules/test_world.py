@@ -1,8 +1,7 @@
 import cv2
 import numpy as np
 import pytest
-
-from datamodules.synthetic import (
+from dran_lightning.datamodules.synthetic import (
     CONDITIONS,
     appearance,
     camera_pose,
@@ -11,7 +10,7 @@ from datamodules.synthetic import (
     raycast,
     render,
 )
-from datamodules.synthetic.trajectory import db_pose, path_frame
+from dran_lightning.datamodules.synthetic.trajectory import db_pose, path_frame
 
 SIZE = (96, 72)
 

@@ -68,7 +68,7 @@ def test_retrieval_checkpoint_initialises_the_localization_stage(tmp_path):
 
 
 def test_export_half_precision_loads_back_as_float32(tmp_path):
-    from dran_lightning.lit.export import export_checkpoint
+    from dran_lightning.commands.export import export_checkpoint
 
     torch.manual_seed(0)
     module = DRANRetrievalModule(width=0.125, head_init="conv5")

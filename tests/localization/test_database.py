@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import dran_lightning.localization.database as database_module
-from dran_lightning.io.database import DatabaseFile, read_fingerprint
+from dran_lightning.io.database_file import DatabaseFile, read_fingerprint
 from dran_lightning.localization import DatabaseOptions, MapDatabase
 from tests.localization.helpers import TextureNet, smooth_texture
 

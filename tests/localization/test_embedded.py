@@ -14,7 +14,7 @@ pytestmark = pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no emb
 
 
 def test_embedded_weights_pose_per_query_and_refinement(tmp_path):
-    from datamodules.synthetic import export_benchmark
+    from dran_lightning.datamodules.synthetic import export_benchmark
 
     bench = export_benchmark(tmp_path / "b", seed=0, num_db=6, queries_per_condition=1,
                              image_size=(320, 240))  # fmt: skip

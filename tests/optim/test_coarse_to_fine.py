@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from dran_lightning.optim import FeatureMetricLM, LMStatus, coarse_to_fine
-from dran_lightning.optim.synthetic import make_levels, perturb, reprojection_error
+from tests.optim.problems import make_levels, perturb, reprojection_error
 
 
 def three_levels(batch=8, seed=0):

@@ -12,7 +12,7 @@ from dran_lightning.optim import (
     normal_equations,
     scaled_cauchy,
 )
-from dran_lightning.optim.synthetic import make_problem, perturb, reprojection_error
+from tests.optim.problems import make_problem, perturb, reprojection_error
 
 
 def solve(optimizer, problem, T_init, **kwargs):

@@ -8,7 +8,7 @@ the prediction module and any datamodule are all selectable without registering 
       class_path: dran_lightning.lit.DRANLocalizationModule
       init_args: {width: 0.25, num_iters: 5}
     data:
-      class_path: datamodules.SyntheticPairsDataModule
+      class_path: dran_lightning.datamodules.SyntheticPairsDataModule
 """
 
 from __future__ import annotations

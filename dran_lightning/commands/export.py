@@ -1,6 +1,6 @@
 """Write a training checkpoint as a compact DRAN checkpoint (e.g. the embedded default weights).
 
-python -m dran_lightning.lit.export SOURCE.ckpt OUTPUT.ckpt [--half] [--source TEXT]
+python -m dran_lightning.commands.export SOURCE.ckpt OUTPUT.ckpt [--half] [--description TEXT]
 """
 
 from __future__ import annotations
@@ -35,9 +35,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("source")
     parser.add_argument("output")
     parser.add_argument("--half", action="store_true", help="store float16 tensors")
-    parser.add_argument("--source", default="", help="description recorded in the file")
+    parser.add_argument("--description", default="", help="recorded as the checkpoint's source")
     args = parser.parse_args(argv)
-    export_checkpoint(args.source, args.output, args.half, args.source)
+    export_checkpoint(args.source, args.output, args.half, args.description)
 
 
 if __name__ == "__main__":

@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 
-from ..geometry import Camera, Pose, sample_map
-from .coarse_to_fine import LMLevel
+from dran_lightning.geometry import Camera, Pose, sample_map
+from dran_lightning.optim import LMLevel
 
 __all__ = ["SyntheticProblem", "make_levels", "make_problem", "perturb", "reprojection_error"]
 
