@@ -131,7 +131,7 @@ def reference_query(loc, model, image_root, entry, candidates):
             torch.from_numpy(model.t_cam_from_world[top1]),
         )
         kfs = [results[c][1] for c in candidates]
-    refined, _ = refine_pose(
+    refined = refine_pose(
         loc.optimizers,
         kfs,
         [f[0] for f in out.features],
@@ -139,7 +139,7 @@ def reference_query(loc, model, image_root, entry, candidates):
         camera,
         init,
         opts.levels,
-    )
+    ).pose
     t["refinement"] = time.perf_counter() - tic
     t["total"] = sum(t[s] for s in STAGES[:-1])
     return (refined if refined is not None else init), t

@@ -16,7 +16,7 @@ import numpy as np
 from pytorch_lightning.callbacks import BasePredictionWriter
 
 from dran_lightning.io.lists import write_poses
-from dran_lightning.localization import STATUSES
+from dran_lightning.localization import summarize
 
 logger = logging.getLogger(__name__)
 
@@ -71,11 +71,5 @@ class PoseWriter(BasePredictionWriter):
         self.output.with_name(self.output.name + ".status.tsv").write_text(
             "".join(line + "\n" for line in lines), encoding="utf-8"
         )
-        counts = {s: sum(r["status"] == s for r in ordered) for s in STATUSES}
-        located = len(ordered) - counts["failed"]
-        self.summary = (
-            f"localized {located} / {len(ordered)} queries ("
-            + ", ".join(f"{s} {counts[s]}" for s in STATUSES)
-            + ")"
-        )
+        self.summary = summarize(ordered)
         logger.info("%s; wrote %d poses to %s", self.summary, len(poses), self.output)

@@ -21,7 +21,6 @@ from pathlib import Path
 
 import numpy as np
 
-STATUS_ORDER = ("refined", "pnp_only", "retrieval_only", "failed")
 TIMING_STAGES = ("image", "network", "retrieval", "matching", "pnp", "refinement", "total")
 
 
@@ -131,19 +130,6 @@ def write_results(path: Path, results) -> int:
     return len(poses)
 
 
-def summarize(results) -> str:
-    """``localized k / n (refined a, pnp_only b, ...)`` plus one line per failure."""
-    counts = {s: sum(r.status == s for r in results) for s in STATUS_ORDER}
-    located = len(results) - counts["failed"]
-    lines = [
-        f"localized {located} / {len(results)} queries ("
-        + ", ".join(f"{s} {counts[s]}" for s in STATUS_ORDER)
-        + ")"
-    ]
-    lines += [f"  failed {r.name}: {r.message}" for r in results if r.status == "failed"]
-    return "\n".join(lines)
-
-
 def timing_table(results) -> str:
     """Median seconds per stage over the localized queries."""
     rows = [r.timings for r in results if r.status != "failed"]
@@ -155,6 +141,7 @@ def timing_table(results) -> str:
 
 def run_localize(args: argparse.Namespace) -> int:
     from dran_lightning.io.lists import read_query_list
+    from dran_lightning.localization import summarize
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     entries = read_query_list(args.queries)
@@ -185,7 +172,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
 def run_demo(args: argparse.Namespace) -> int:
     from dran_lightning.datamodules.synthetic import export_benchmark
     from dran_lightning.io.lists import read_poses, read_query_list
-    from dran_lightning.localization import evaluate_poses
+    from dran_lightning.localization import evaluate_poses, summarize
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     out = Path(args.output)

@@ -79,12 +79,12 @@ class LocalizationPredictModule(pl.LightningModule):
         out = []
         for item in batch:
             if item["image"] is None:
-                result = QueryResult(item["name"], "failed", None, message=item["error"])
+                result = QueryResult.failure(item["name"], item["error"])
             else:
                 try:
                     camera = QueryEntry(item["name"], **item["camera"]).camera()
                     result = self.localizer.localize(item["image"], camera, item["name"])
                 except ValueError as err:  # e.g. image size different from the listed camera
-                    result = QueryResult(item["name"], "failed", None, message=str(err))
+                    result = QueryResult.failure(item["name"], str(err))
             out.append({"index": item["index"], **result.to_record()})
         return out

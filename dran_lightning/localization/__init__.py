@@ -10,13 +10,12 @@ from .localizer import Localizer
 from .matching import SparseToDenseMatches, match_sparse_to_dense
 from .options import MODES, LocalizerOptions
 from .pnp import PnPResult, estimate_pose_pnp
-from .refine import refine_pose
-from .results import STATUSES, QueryDetails, QueryResult
+from .refine import Refinement, refine_pose
+from .results import QueryDetails, QueryResult, QueryStatus, summarize
 
 __all__ = [
     "DEFAULT_THRESHOLDS",
     "MODES",
-    "STATUSES",
     "DatabaseOptions",
     "Evaluation",
     "Localizer",
@@ -25,10 +24,13 @@ __all__ = [
     "PnPResult",
     "QueryDetails",
     "QueryResult",
+    "QueryStatus",
+    "Refinement",
     "SparseToDenseMatches",
     "estimate_pose_pnp",
     "evaluate_poses",
     "match_sparse_to_dense",
     "pose_errors",
     "refine_pose",
+    "summarize",
 ]

@@ -25,26 +25,26 @@ import copy
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dran_lightning.geometry import Camera
+from dran_lightning.geometry import Camera, Pose
 from dran_lightning.io.checkpoint import load_dran
 from dran_lightning.io.images import read_image
 from dran_lightning.io.lists import QueryEntry
 from dran_lightning.optim import FixedDamping
 
-from .database import DatabaseOptions, MapDatabase
+from .database import DatabaseOptions, Keyframe, MapDatabase
 from .features import prepare_image
-from .matching import best_per_cell, match_sparse_to_dense
+from .matching import SparseToDenseMatches, best_per_cell, match_sparse_to_dense
 from .options import LocalizerOptions
 from .pnp import PnPResult, estimate_pose_pnp
-from .refine import refine_pose
-from .results import QueryDetails, QueryResult
+from .refine import Refinement, refine_pose
+from .results import QueryDetails, QueryResult, QueryStatus
 
 logger = logging.getLogger(__name__)
 
@@ -56,6 +56,63 @@ def synchronize(device: torch.device) -> None:
 
 
 PNP_REFERENCE_SIZE = 1024
+
+
+@dataclass(frozen=True)
+class PreparedQuery:
+    """A query ready for the network: name, ``(3, H, W)`` image, its camera, preparation seconds."""
+
+    name: str
+    image: torch.Tensor
+    camera: Camera
+    seconds: float
+
+
+@dataclass(frozen=True)
+class QueryMaps:
+    """The network outputs of one query: global descriptor ``(D,)``, hypercolumn ``(C, h, w)``,
+    features ``(C_l, H_l, W_l)`` and confidences ``(1, H_l, W_l)`` per level, fine to coarse."""
+
+    global_descriptor: torch.Tensor
+    hypercolumn: torch.Tensor
+    features: tuple[torch.Tensor, ...]
+    confidences: tuple[torch.Tensor, ...]
+
+
+@dataclass(frozen=True)
+class Retrieval:
+    """The top-K keyframe indices with their similarities (best first) and the first N of them,
+    the candidates re-ranked by matching and PnP."""
+
+    keyframes: tuple[int, ...]
+    scores: tuple[float, ...]
+    candidates: tuple[int, ...]
+    seconds: float
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One re-ranked keyframe: its matches, query pixels ``p2d (M, 2)`` and world points
+    ``p3d (M, 3)`` (CPU), and the PnP on them."""
+
+    keyframe: int
+    p2d: torch.Tensor
+    p3d: torch.Tensor
+    pnp: PnPResult
+
+
+@dataclass(frozen=True)
+class Reranking:
+    """The candidates in retrieval order and the seconds of their matching and PnP."""
+
+    candidates: tuple[Candidate, ...]
+    seconds_matching: float
+    seconds_pnp: float
+
+    def ranked(self) -> list[Candidate]:
+        """The candidates that passed PnP, most inliers first (retrieval order on ties)."""
+        successes = [c for c in self.candidates if c.pnp.success]
+        return sorted(successes, key=lambda c: -c.pnp.num_inliers)
 
 
 class Localizer:
@@ -153,6 +210,22 @@ class Localizer:
         weight, bias = self._whitening
         return F.normalize(x @ weight.T + bias, dim=-1)
 
+    def _require_map(self) -> MapDatabase:
+        if self.database is None:
+            raise RuntimeError("no map loaded: call Localizer.load_map(sfm, images) first")
+        return self.database
+
+    def _prepare(self, entry: QueryEntry, image_root: Path) -> PreparedQuery | QueryResult:
+        """Read and prepare one query of a list; a failure result when it cannot be."""
+        tic = time.perf_counter()
+        try:
+            image = read_image(image_root / entry.name)
+            tensor, camera = prepare_image(image, entry.camera(), self.database.options.resize_max)
+        except (FileNotFoundError, ValueError) as err:
+            logger.warning("query %s failed: %s", entry.name, err)
+            return QueryResult.failure(entry.name, str(err))
+        return PreparedQuery(entry.name, tensor, camera, time.perf_counter() - tic)
+
     def localize_list(
         self,
         entries: list[QueryEntry],
@@ -164,144 +237,162 @@ class Localizer:
         """Localize every entry of a query list; unreadable images are reported failed."""
         from tqdm import tqdm
 
+        self._require_map()
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         image_root = Path(image_root)
         results: list[QueryResult] = []
         for start in tqdm(
             range(0, len(entries), batch_size), disable=not progress, desc="localize"
         ):
-            batch = entries[start : start + batch_size]
-            prepared, failed = [], {}
-            for entry in batch:
-                t0 = time.perf_counter()
-                try:
-                    tensor, camera = prepare_image(
-                        read_image(image_root / entry.name),
-                        entry.camera(),
-                        self.database.options.resize_max,
-                    )
-                    prepared.append((entry.name, tensor, camera, time.perf_counter() - t0))
-                except (FileNotFoundError, ValueError) as err:
-                    logger.warning("query %s failed: %s", entry.name, err)
-                    failed[entry.name] = QueryResult(entry.name, "failed", None, message=str(err))
-            done = {r.name: r for r in self._localize_prepared(prepared, return_details)}
-            results += [failed.get(e.name) or done[e.name] for e in batch]
+            batch = [self._prepare(e, image_root) for e in entries[start : start + batch_size]]
+            prepared = [item for item in batch if isinstance(item, PreparedQuery)]
+            done = iter(self._localize_prepared(prepared, return_details))
+            results += [next(done) if isinstance(item, PreparedQuery) else item for item in batch]
         return results
 
     def localize(
         self, image: np.ndarray, camera: Camera, name: str = "query", return_details: bool = False
     ) -> QueryResult:
         """Localize one ``(H, W, 3)`` RGB float image with its (native-resolution) camera."""
-        t0 = time.perf_counter()
-        tensor, camera = prepare_image(image, camera, self.database.options.resize_max)
-        prepared = [(name, tensor, camera, time.perf_counter() - t0)]
-        return self._localize_prepared(prepared, return_details)[0]
+        db = self._require_map()
+        tic = time.perf_counter()
+        tensor, camera = prepare_image(image, camera, db.options.resize_max)
+        query = PreparedQuery(name, tensor, camera, time.perf_counter() - tic)
+        return self._localize_prepared([query], return_details)[0]
 
     @torch.no_grad()
-    def _localize_prepared(self, prepared, return_details: bool) -> list[QueryResult]:
-        if self.database is None:
-            raise RuntimeError("no map loaded: call Localizer.load_map(sfm, images) first")
-        results = []
-        groups: dict[tuple[int, int], list] = {}
-        for item in prepared:
-            groups.setdefault(tuple(item[1].shape[-2:]), []).append(item)
-        for items in groups.values():
-            t0 = time.perf_counter()
-            images = torch.stack([it[1] for it in items]).to(self.device)
-            images = images.contiguous(memory_format=torch.channels_last)  # see DRANNet.forward
-            out = self.model.extractor(
-                images,
-                outputs=("global", "hypercolumn", "features"),
-                hypercolumn=self.options.hypercolumn,
-                compute_dtype=self.options.torch_dtype,
+    def _network(self, images: torch.Tensor) -> list[QueryMaps]:
+        """One forward pass for a batch of same-size ``(B, 3, H, W)`` images."""
+        images = images.to(self.device).contiguous(memory_format=torch.channels_last)
+        out = self.model.extractor(
+            images,  # channels-last: see DRANNet.forward
+            outputs=("global", "hypercolumn", "features"),
+            hypercolumn=self.options.hypercolumn,
+            compute_dtype=self.options.torch_dtype,
+        )
+        synchronize(self.device)  # queued kernels belong to the network's seconds
+        return [
+            QueryMaps(
+                out.global_descriptor[b],
+                out.hypercolumn[b],
+                tuple(f[b] for f in out.features),
+                tuple(c[b] for c in out.confidences),
             )
-            synchronize(self.device)  # queued kernels belong to the network's seconds
-            t_net = (time.perf_counter() - t0) / len(items)
-            for b, (name, image, camera, t_image) in enumerate(items):
-                maps = (
-                    out.global_descriptor[b],
-                    out.hypercolumn[b],
-                    [f[b] for f in out.features],
-                    [c[b] for c in out.confidences],
-                )
-                timings = {"image": t_image, "network": t_net}
+            for b in range(len(images))
+        ]
+
+    @torch.no_grad()
+    def _localize_prepared(
+        self, prepared: list[PreparedQuery], return_details: bool
+    ) -> list[QueryResult]:
+        """Queries of the same size share a forward pass; results in the order given."""
+        self._require_map()
+        groups: dict[tuple[int, ...], list[int]] = {}
+        for i, query in enumerate(prepared):
+            groups.setdefault(tuple(query.image.shape), []).append(i)
+        results: list[QueryResult | None] = [None] * len(prepared)
+        for indices in groups.values():
+            tic = time.perf_counter()
+            maps = self._network(torch.stack([prepared[i].image for i in indices]))
+            seconds = (time.perf_counter() - tic) / len(indices)
+            for i, query_maps in zip(indices, maps):
+                query = prepared[i]
                 try:
-                    result = self._localize_one(name, image, camera, maps, timings, return_details)
+                    results[i] = self._localize_one(query, query_maps, seconds, return_details)
                 except (RuntimeError, ValueError) as err:  # per-query failure is data
-                    logger.exception("query %s failed", name)
-                    result = QueryResult(
-                        name, "failed", None, message=f"{type(err).__name__}: {err}"
-                    )
-                results.append(result)
-        order = {it[0]: i for i, it in enumerate(prepared)}
-        return sorted(results, key=lambda r: order[r.name])
+                    logger.exception("query %s failed", query.name)
+                    results[i] = QueryResult.failure(query.name, f"{type(err).__name__}: {err}")
+        return results
 
-    def _localize_one(self, name, image, camera, maps, timings, return_details) -> QueryResult:
+    def _retrieve(self, maps: QueryMaps) -> Retrieval:
+        """The top keyframes by global-descriptor similarity."""
+        opts, tic = self.options, time.perf_counter()
+        scores = self._db_descriptors @ self._whiten(maps.global_descriptor[None].float())[0]
+        k = min(max(opts.retrieval_top_k, opts.num_candidates), len(scores))
+        top = torch.topk(scores, k)
+        keyframes, values = top.indices.tolist(), top.values.tolist()
+        return Retrieval(
+            keyframes=tuple(keyframes[: opts.retrieval_top_k]),
+            scores=tuple(values[: opts.retrieval_top_k]),
+            candidates=tuple(keyframes[: opts.num_candidates]),
+            seconds=time.perf_counter() - tic,
+        )
+
+    def _localize_one(
+        self, query: PreparedQuery, maps: QueryMaps, network_seconds: float, return_details: bool
+    ) -> QueryResult:
         opts, db = self.options, self.database
-        descriptor, hypercolumn, features, confidences = maps
-        tic = time.perf_counter()
-        scores = self._db_descriptors @ self._whiten(descriptor[None].float())[0]
-        k = min(max(opts.retrieval_top_k, opts.num_candidates), len(db))
-        retrieved = torch.topk(scores, k).indices.tolist()
-        candidates = retrieved[: min(opts.num_candidates, k)]
-        timings["retrieval"] = time.perf_counter() - tic
-        names = tuple(db.names[i] for i in retrieved[: opts.retrieval_top_k])
-        top1 = candidates[0]
-
-        pnp: dict[int, tuple[PnPResult, torch.Tensor, torch.Tensor]] = {}
-        if opts.mode != "R+A":
-            pnp = self._rerank(candidates, hypercolumn, camera, timings)
-        else:
-            timings["matching"] = timings["pnp"] = 0.0
-        successes = [c for c in candidates if c in pnp and pnp[c][0].success]
-        ranked = sorted(successes, key=lambda c: -pnp[c][0].num_inliers)  # stable: retrieval order
-        winner = ranked[0] if ranked else top1
+        retrieval = self._retrieve(maps)
+        top1 = retrieval.candidates[0]
+        rerank = None if opts.mode == "R+A" else self._rerank(retrieval.candidates, maps, query)
+        ranked = rerank.ranked() if rerank else []
         if ranked:
-            T_init, status = pnp[winner][0].q_from_world, "pnp_only"
-            observers = ranked[: opts.refine_candidates]
-            message = ""
+            T_init, status, message = ranked[0].pnp.q_from_world, QueryStatus.PNP_ONLY, ""
+            observers = [c.keyframe for c in ranked[: opts.refine_candidates]]
         else:
-            T_init, status = db.poses[top1], "retrieval_only"
-            observers = [top1] if opts.mode == "R+A" else candidates
+            T_init, status = db.poses[top1], QueryStatus.RETRIEVAL_ONLY
+            observers = [top1] if opts.mode == "R+A" else list(retrieval.candidates)
             message = "" if opts.mode == "R+A" else "no candidate passed PnP"
-        pose = T_init
-        tic = time.perf_counter()
+        pose, tic = T_init, time.perf_counter()
         if opts.mode != "R+P":
-            refined, lm_message = refine_pose(
-                self.optimizers,
-                [db.keyframe(i) for i in observers],
-                features,
-                confidences,
-                camera,
-                T_init,
-                opts.levels,
-                self.light_subset if opts.mode == "light" else None,
-            )
-            if refined is not None:
-                pose, status = refined, "refined"
+            refinement = self._refine(observers, maps, query.camera, T_init)
+            if refinement.pose is not None:
+                pose, status = refinement.pose, QueryStatus.REFINED
             else:
-                message = "; ".join(m for m in (message, lm_message) if m)
-        timings["refinement"] = time.perf_counter() - tic
+                message = "; ".join(m for m in (message, refinement.message) if m)
+        timings = {
+            "image": query.seconds,
+            "network": network_seconds,
+            "retrieval": retrieval.seconds,
+            "matching": rerank.seconds_matching if rerank else 0.0,
+            "pnp": rerank.seconds_pnp if rerank else 0.0,
+            "refinement": time.perf_counter() - tic,
+        }
         timings["total"] = sum(timings.values())
-        details = None
-        if return_details:
-            p2d, p3d, inl = (
-                (pnp[winner][1].numpy(), pnp[winner][2].numpy(), pnp[winner][0].inlier_mask)
-                if winner in pnp
-                else (np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, bool))
-            )
-            details = QueryDetails(image, camera, features, confidences, winner, p2d, p3d, inl)
-        best = pnp.get(winner)
+        winner = ranked[0] if ranked else None
         return QueryResult(
-            name=name,
+            name=query.name,
             status=status,
             q_from_world=pose.to("cpu", torch.float64),
-            num_inliers=best[0].num_inliers if best and best[0].success else 0,
-            num_matches=best[0].num_matches if best else 0,
-            keyframe=db.names[winner],
-            retrieved=names,
+            q_from_world_init=T_init.to("cpu", torch.float64),
+            num_inliers=winner.pnp.num_inliers if winner else 0,
+            num_matches=winner.pnp.num_matches if winner else 0,
+            keyframe=db.names[winner.keyframe if winner else top1],
+            retrieved=tuple(db.names[i] for i in retrieval.keyframes),
+            retrieval_scores=retrieval.scores,
             timings=timings,
             message=message,
-            details=details,
+            details=self._details(query, maps, winner, top1) if return_details else None,
+        )
+
+    @staticmethod
+    def _details(
+        query: PreparedQuery, maps: QueryMaps, winner: Candidate | None, top1: int
+    ) -> QueryDetails:
+        if winner is None:
+            p2d, p3d, inliers = np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, bool)
+        else:
+            p2d, p3d, inliers = winner.p2d.numpy(), winner.p3d.numpy(), winner.pnp.inlier_mask
+        keyframe = winner.keyframe if winner else top1
+        return QueryDetails(
+            query.image, query.camera, list(maps.features), list(maps.confidences), keyframe,
+            p2d, p3d, inliers,
+        )  # fmt: skip
+
+    def _refine(
+        self, observers: list[int], maps: QueryMaps, camera: Camera, T_init: Pose
+    ) -> Refinement:
+        """Coarse-to-fine LM from ``T_init`` against the observers' cached features."""
+        return refine_pose(
+            self.optimizers,
+            [self.database.keyframe(i) for i in observers],
+            maps.features,
+            maps.confidences,
+            camera,
+            T_init,
+            self.options.levels,
+            self.light_subset if self.options.mode == "light" else None,
         )
 
     def light_subset(self, n: int) -> np.ndarray:
@@ -310,20 +401,18 @@ class Localizer:
             return np.arange(n)
         return np.sort(np.random.RandomState(0).choice(n, self.options.light_points, replace=False))
 
-    def _rerank(self, candidates, hypercolumn, camera, timings):
-        """Match all candidates' points at once, then PnP per candidate."""
-        opts, db = self.options, self.database
-        tic = time.perf_counter()
-        keyframes = [db.keyframe(i) for i in candidates]
+    def _match(
+        self, keyframes: list[Keyframe], subsets: list[np.ndarray], hypercolumn: torch.Tensor
+    ) -> SparseToDenseMatches:
+        """All candidates' points (concatenated: batch 1) against the ``(C, h, w)`` query
+        hypercolumn in one batched product."""
+        opts = self.options
         light = opts.mode == "light"
-        subsets = [
-            self.light_subset(len(kf.p3d)) if light else np.arange(len(kf.p3d)) for kf in keyframes
-        ]
         # the full mode takes every point: no indexed copy of the hypercolumns
         ref = torch.cat(
             [kf.hypercolumn[s] if light else kf.hypercolumn for kf, s in zip(keyframes, subsets)]
         )
-        matches = match_sparse_to_dense(
+        return match_sparse_to_dense(
             ref[None],
             hypercolumn,
             factor=opts.ratio_factor,
@@ -333,26 +422,40 @@ class Localizer:
             compute_dtype=opts.torch_dtype,
             screen=opts.match_screen and opts.torch_dtype is None,
         )
-        p2d_all, valid_all = matches.p2d[0].cpu(), matches.valid[0].cpu()
-        cells_all, scores_all = matches.cell[0].cpu(), matches.score[0].cpu()
-        timings["matching"] = time.perf_counter() - tic
+
+    def _rerank(
+        self, candidates: tuple[int, ...], maps: QueryMaps, query: PreparedQuery
+    ) -> Reranking:
+        """Match all candidates' points at once, then PnP per candidate."""
+        opts, db = self.options, self.database
         tic = time.perf_counter()
-        max_error = opts.pnp_max_error * float(camera.size.max()) / PNP_REFERENCE_SIZE
+        keyframes = [db.keyframe(i) for i in candidates]
+        subsets = [
+            self.light_subset(len(kf.p3d)) if opts.mode == "light" else np.arange(len(kf.p3d))
+            for kf in keyframes
+        ]
+        matches = self._match(keyframes, subsets, maps.hypercolumn)
+        p2d_all, valid_all, cells_all, scores_all = (
+            x[0].cpu() for x in (matches.p2d, matches.valid, matches.cell, matches.score)
+        )
+        seconds_matching = time.perf_counter() - tic
+        tic = time.perf_counter()
         problems, start = [], 0
         for kf, subset in zip(keyframes, subsets):
-            stop = start + len(subset)
-            valid = valid_all[start:stop].clone()
+            part = slice(start, start + len(subset))
+            valid = valid_all[part].clone()
             if opts.unique_cells:
                 index_valid = valid.nonzero().squeeze(1)
-                keep = best_per_cell(cells_all[start:stop][valid], scores_all[start:stop][valid])
+                keep = best_per_cell(cells_all[part][valid], scores_all[part][valid])
                 valid[index_valid[~keep]] = False
-            problems.append((p2d_all[start:stop][valid], kf.p3d[subset].cpu()[valid]))
-            start = stop
+            problems.append((p2d_all[part][valid], kf.p3d[subset].cpu()[valid]))
+            start = part.stop
+        max_error = opts.pnp_max_error * float(query.camera.size.max()) / PNP_REFERENCE_SIZE
 
         def solve(problem):
             return estimate_pose_pnp(
                 *problem,
-                camera,
+                query.camera,
                 max_error=max_error,
                 min_matches=opts.pnp_min_matches,
                 min_inliers=opts.pnp_min_inliers,
@@ -362,12 +465,13 @@ class Localizer:
         # results as one after the other)
         with ThreadPoolExecutor(max(1, min(len(problems), torch.get_num_threads()))) as pool:
             results = list(pool.map(solve, problems))
-        out = {
-            index: (result, *problem)
-            for index, result, problem in zip(candidates, results, problems)
-        }
-        timings["pnp"] = time.perf_counter() - tic
-        return out
+        return Reranking(
+            tuple(
+                Candidate(i, *problem, r) for i, problem, r in zip(candidates, problems, results)
+            ),
+            seconds_matching,
+            time.perf_counter() - tic,
+        )
 
     def with_options(self, **changes) -> Localizer:
         """A localizer sharing this model and map with some options changed (e.g. the mode)."""

@@ -10,6 +10,7 @@ optimizing ``q_from_world`` directly, without float32 cancellation on large worl
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -22,6 +23,29 @@ from .database import Keyframe
 from .features import STRIDES
 
 
+@dataclass(frozen=True)
+class Refinement:
+    """Outcome of the coarse-to-fine refinement of one query pose.
+
+    Attributes:
+        pose: the refined world-to-query pose (float64), None when a level failed.
+        message: why it failed ("" on success).
+        levels: the levels run, coarse to fine; statuses: their :class:`LMStatus`.
+        costs: per level run, the mean robust cost over its valid points at the pose it
+            started from and at its final pose.
+        num_points: the points given to the LM; num_valid: those valid at the final pose of
+            the last level run.
+    """
+
+    pose: Pose | None
+    message: str
+    levels: tuple[int, ...]
+    statuses: tuple[LMStatus, ...]
+    costs: tuple[tuple[float, float], ...]
+    num_points: int
+    num_valid: int
+
+
 @torch.no_grad()
 def refine_pose(
     optimizers: torch.nn.ModuleList,
@@ -32,7 +56,7 @@ def refine_pose(
     q_from_world_init: Pose,
     levels: Sequence[int] = (2, 1, 0),
     subset: Callable[[int], np.ndarray] | None = None,
-) -> tuple[Pose | None, str]:
+) -> Refinement:
     """Refine one query pose with the observations of ``keyframes`` (concatenated).
 
     Args:
@@ -46,7 +70,7 @@ def refine_pose(
         subset: optional ``n -> indices`` selecting points of each keyframe (light mode).
 
     Returns:
-        ``(pose, "")`` with the refined float64 pose, or ``(None, reason)`` when a level failed.
+        :class:`Refinement` (``pose`` None when a level failed).
     """
     device, dtype = features[0].device, features[0].dtype
     picks = [subset(len(kf.p3d)) if subset else slice(None) for kf in keyframes]
@@ -69,9 +93,20 @@ def refine_pose(
         )
     identity = Pose.identity(1, device=device, dtype=dtype)
     results = coarse_to_fine(optimizers, inputs, identity, levels_to_run=tuple(levels))
-    for level, result in zip(levels, results):
+    statuses = tuple(LMStatus(int(r.status[0])) for r in results)
+    pose, message = None, ""
+    for level, result, status in zip(levels, results, statuses):
         if bool(result.failed[0]):
-            status = LMStatus(int(result.status[0])).name
-            return None, f"refinement failed at level {level} ({status}, {p3d.shape[1]} points)"
-    q_from_init = results[-1].pose[0].to(torch.float64)
-    return q_from_init @ init, ""
+            message = f"refinement failed at level {level} ({status.name}, {p3d.shape[1]} points)"
+            break
+    else:
+        pose = results[-1].pose[0].to(torch.float64) @ init
+    return Refinement(
+        pose=pose,
+        message=message,
+        levels=tuple(levels),
+        statuses=statuses,
+        costs=tuple((float(r.cost[0, 0]), float(r.cost[0, -1])) for r in results),
+        num_points=int(p3d.shape[1]),
+        num_valid=int(results[-1].num_valid[0]),
+    )

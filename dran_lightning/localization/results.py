@@ -2,14 +2,36 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
+from enum import Enum
 
 import numpy as np
 import torch
 
 from dran_lightning.geometry import Camera, Pose
 
-STATUSES = ("refined", "pnp_only", "retrieval_only", "failed")
+
+class QueryStatus(str, Enum):
+    """What a query's pose is (a ``str``: ``QueryStatus.REFINED == "refined"``).
+
+    - ``refined``: the feature-metric refinement ran at every level and succeeded;
+    - ``pnp_only``: the PnP pose of the best candidate (mode R+P, or a refinement that failed);
+    - ``retrieval_only``: no candidate passed PnP and the refinement did not succeed either: the
+      pose is the top-1 keyframe's (a coarse guess);
+    - ``failed``: no pose at all (unreadable image, bad camera, an error in a stage).
+    """
+
+    REFINED = "refined"
+    PNP_ONLY = "pnp_only"
+    RETRIEVAL_ONLY = "retrieval_only"
+    FAILED = "failed"
+
+    def __str__(self) -> str:
+        return self.value
+
+    def __format__(self, spec: str) -> str:
+        return format(self.value, spec)
 
 
 @dataclass(frozen=True)
@@ -39,44 +61,77 @@ class QueryResult:
 
     Attributes:
         name: the query name.
-        status: "refined", "pnp_only", "retrieval_only" or "failed" (no pose at all).
+        status: a :class:`QueryStatus`.
         q_from_world: the world-to-camera pose (float64, CPU), None iff failed.
+        q_from_world_init: the pose the refinement started from (the PnP pose, or the top-1
+            keyframe's), None iff failed.
         num_inliers: PnP inliers of the winning candidate (0 without a PnP success).
         num_matches: ratio-test matches of the winning candidate.
         keyframe: the winning keyframe's name (the top-1 retrieval without PnP).
-        retrieved: the top-K keyframe names.
+        retrieved: the top-K keyframe names; retrieval_scores: their descriptor similarities.
         timings: seconds per stage (image, network, retrieval, matching, pnp, refinement, total).
         message: why a stage failed or fell back ("" when all went well).
         details: :class:`QueryDetails` when asked for.
     """
 
     name: str
-    status: str
+    status: QueryStatus
     q_from_world: Pose | None
+    q_from_world_init: Pose | None = None
     num_inliers: int = 0
     num_matches: int = 0
     keyframe: str | None = None
     retrieved: tuple[str, ...] = ()
+    retrieval_scores: tuple[float, ...] = ()
     timings: dict[str, float] = field(default_factory=dict)
     message: str = ""
     details: QueryDetails | None = None
 
+    def __post_init__(self):
+        object.__setattr__(self, "status", QueryStatus(self.status))
+
+    @classmethod
+    def failure(cls, name: str, message: str) -> QueryResult:
+        """A query without a pose, with the reason."""
+        return cls(name, QueryStatus.FAILED, None, message=message)
+
     def to_record(self) -> dict:
         """Plain-data view (JSON-serialisable): name, status, qvec/tvec (wxyz, or None), counts,
-        keyframe, retrieved, timings, message."""
+        keyframe, retrieved with scores, timings, message."""
         qvec = tvec = None
         if self.q_from_world is not None:
             q, t = self.q_from_world.to_colmap()
             qvec, tvec = q.tolist(), t.tolist()
         return {
             "name": self.name,
-            "status": self.status,
+            "status": self.status.value,
             "qvec": qvec,
             "tvec": tvec,
             "num_inliers": self.num_inliers,
             "num_matches": self.num_matches,
             "keyframe": self.keyframe,
             "retrieved": list(self.retrieved),
+            "retrieval_scores": list(self.retrieval_scores),
             "timings": dict(self.timings),
             "message": self.message,
         }
+
+
+def summarize(records: Iterable[QueryResult | Mapping]) -> str:
+    """``localized k / n queries (refined a, pnp_only b, ...)`` plus one line per failure.
+
+    Args:
+        records: :class:`QueryResult` objects or their :meth:`QueryResult.to_record` dicts.
+    """
+    rows = [
+        (r["name"], r["status"], r["message"])
+        if isinstance(r, Mapping)
+        else (r.name, r.status, r.message)
+        for r in records
+    ]
+    counts = {s: sum(status == s for _, status, _ in rows) for s in QueryStatus}
+    located = len(rows) - counts[QueryStatus.FAILED]
+    by_status = ", ".join(f"{s} {counts[s]}" for s in QueryStatus)
+    lines = [f"localized {located} / {len(rows)} queries ({by_status})"]
+    lines += [f"  failed {name}: {msg}" for name, status, msg in rows if status == "failed"]
+    return "\n".join(lines)

@@ -41,9 +41,10 @@ def test_embedded_weights_pose_per_query_and_refinement(tmp_path):
     for _ in range(3):
         delta = torch.cat([0.3 * torch.randn(3, generator=g), 0.03 * torch.randn(3, generator=g)])
         init = T.retract(delta.double())
-        pose, message = refine_pose(loc.optimizers, [keyframe], [f[0] for f in out.features],
-                                    [c[0] for c in out.confidences], camera, init)  # fmt: skip
-        assert pose is not None, message
+        refinement = refine_pose(loc.optimizers, [keyframe], [f[0] for f in out.features],
+                                 [c[0] for c in out.confidences], camera, init)  # fmt: skip
+        pose = refinement.pose
+        assert pose is not None, refinement.message
         before.append(float((init.inv() @ T).magnitude()[1]))
         after.append(float((pose.inv() @ T).magnitude()[1]))
     assert sum(after) < 0.6 * sum(before), (before, after)

@@ -87,7 +87,7 @@ def test_refinement_reduces_error_from_perturbed_pose(localizer, small_map):
     for _ in range(5):
         delta = torch.cat([0.15 * torch.randn(3, generator=g), 0.03 * torch.randn(3, generator=g)])
         init = gt.retract(delta.double())
-        pose, message = refine_pose(
+        refinement = refine_pose(
             localizer.optimizers,
             [db.keyframe(i)],
             [f[0] for f in out.features],
@@ -95,7 +95,8 @@ def test_refinement_reduces_error_from_perturbed_pose(localizer, small_map):
             cam,
             init,
         )
-        assert pose is not None, message
+        pose = refinement.pose
+        assert pose is not None, refinement.message
         before.append(errors(init, gt))
         after.append(errors(pose, gt))
     before, after = np.array(before), np.array(after)
@@ -196,3 +197,32 @@ def test_distorted_camera_models(tmp_path, stub_model, model_name, params):
     assert res.status == "refined" and res.num_inliers > 100
     dR, dt = errors(res.q_from_world, gt_pose(sfm_model, 2))
     assert dR < 0.3 and dt < 0.03
+
+
+def test_localize_before_load_map_names_the_missing_step(stub_model):
+    loc = Localizer(stub_model)
+    camera = Camera.from_model("PINHOLE", 64, 48, [50.0, 50.0, 32.0, 24.0])
+    with pytest.raises(RuntimeError, match="no map loaded"):
+        loc.localize(np.zeros((48, 64, 3), np.float32), camera)
+    with pytest.raises(RuntimeError, match="no map loaded"):
+        loc.localize_list([QueryEntry("q.png", "PINHOLE", 64, 48, (50.0, 50.0, 32.0, 24.0))], ".")
+
+
+def test_statuses_are_strings_and_summaries_count_them():
+    from dran_lightning.localization import QueryResult, QueryStatus, summarize
+
+    results = [
+        QueryResult("a", "refined", Pose.identity()),
+        QueryResult("b", QueryStatus.PNP_ONLY, Pose.identity()),
+        QueryResult.failure("c", "unreadable"),
+    ]
+    assert results[0].status is QueryStatus.REFINED and results[0].status == "refined"
+    assert f"{results[1].status}" == "pnp_only" and results[1].to_record()["status"] == "pnp_only"
+    with pytest.raises(ValueError):
+        QueryResult("d", "converged", None)
+    expected = (
+        "localized 2 / 3 queries (refined 1, pnp_only 1, retrieval_only 0, failed 1)\n"
+        "  failed c: unreadable"
+    )
+    assert summarize(results) == expected
+    assert summarize([r.to_record() for r in results]) == expected
