@@ -18,8 +18,9 @@ model:
     images: outputs/demo/benchmark/images
     checkpoint: null  # the embedded default weights
     database: outputs/demo/database.h5
-    mode: full
-    num_candidates: 5
+    options:  # LocalizerOptions fields (dran localize --print_config lists them all)
+      mode: full
+      num_candidates: 5
 data:
   class_path: dran_lightning.datamodules.queries.QueryListDataModule
   init_args:

@@ -24,6 +24,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     subparsers.required = True
+    for name in LIGHTNING_SUBCOMMANDS:  # listed in the help; main() hands them to LightningCLI
+        subparsers.add_parser(name, help=f"LightningCLI {name} (see `dran {name} --help`)")
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(subparsers)
     return parser

@@ -22,25 +22,9 @@ from pathlib import Path
 import numpy as np
 
 TIMING_STAGES = ("image", "network", "retrieval", "matching", "pnp", "refinement", "total")
-
-
-def _localizer_arguments(
-    p: argparse.ArgumentParser, lm_damping: float | None = None, lm_iters: int = 100
-) -> None:
-    p.add_argument("--checkpoint", type=Path, default=None, help="default: the embedded weights")
-    p.add_argument("--retrieval-top-k", type=int, default=5, help="keyframes retrieved (K)")
-    p.add_argument("--num-candidates", type=int, default=5, help="keyframes re-ranked (N)")
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ...")
-    p.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default="float32")
-    p.add_argument("--resize-max", type=int, default=1024, help="longer image side (px)")
-    p.add_argument("--batch-size", type=int, default=1, help="queries per forward pass")
-    p.add_argument("--lm-iters", type=int, default=lm_iters, help="LM iterations per level")
-    p.add_argument(
-        "--lm-damping",
-        type=float,
-        default=lm_damping,
-        help=f"fixed LM damping (default: {lm_damping or 'the learned one'})",
-    )
+#: The embedded model's learned damping (trained with 5 LM iterations) stalls localization's 100:
+#: the demo uses a fixed one (and fewer iterations) unless told otherwise.
+DEMO_DEFAULTS = {"lm_damping": 1e-2, "lm_iters": 30}
 
 
 def _guard(func):
@@ -57,16 +41,59 @@ def _guard(func):
     return run
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def default_device() -> str:
+    """``cuda`` when a CUDA device is usable, else ``cpu`` (as Lightning's ``auto``)."""
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def _localizer_parser(
+    parser: argparse.ArgumentParser, exclude: tuple[str, ...] = (), defaults=None
+):
+    """The network, device and every Localizer/Database option of ``parser`` (a
+    :class:`~dran_lightning.commands.options.OptionsParser`)."""
+    from dran_lightning.localization.database import DatabaseOptions
+    from dran_lightning.localization.options import PRESETS, LocalizerOptions
+
+    from .options import OptionsParser
+
+    options = OptionsParser(parser, PRESETS)
+    options.add_argument(
+        "--checkpoint", type=Path, default=None, help="weights (default: the embedded model)"
+    )
+    options.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if any)")
+    options.add_argument(
+        "--batch-size", type=_positive_int, default=1, help="queries per forward pass"
+    )
+    options.add_options(LocalizerOptions, exclude, defaults, "localizer options")
+    options.add_options(DatabaseOptions, DatabaseOptions.DERIVED, None, "map database options")
+    parser.set_defaults(_options=options)
+    return options
+
+
 def register(subparsers) -> None:
     loc = subparsers.add_parser("localize", help="localize query images in a COLMAP map")
-    loc.add_argument("--sfm", type=Path, required=True, help="COLMAP model directory")
-    loc.add_argument("--images", type=Path, required=True, help="image root of model and queries")
-    loc.add_argument("--queries", type=Path, required=True, help="name MODEL W H params... list")
-    loc.add_argument("--output", type=Path, required=True, help="POSES.txt to write")
-    loc.add_argument("--database", type=Path, default=None, help="map cache (.h5)")
-    loc.add_argument("--rebuild-database", action="store_true", help="even if built elsewise")
-    loc.add_argument("--mode", choices=("full", "R+A", "R+P", "light"), default="full")
-    _localizer_arguments(loc)
+    options = _localizer_parser(loc)
+    options.add_argument("--sfm", type=Path, required=True, help="COLMAP model directory")
+    options.add_argument(
+        "--images", type=Path, required=True, help="image root of model and queries"
+    )
+    options.add_argument(
+        "--queries", type=Path, required=True, help="name MODEL W H params... list"
+    )
+    options.add_argument("--output", type=Path, required=True, help="POSES.txt to write")
+    options.add_argument("--database", type=Path, default=None, help="map cache (.h5)")
+    options.add_argument(
+        "--rebuild-database", action="store_true", help="even if built with other weights"
+    )
     loc.set_defaults(func=_guard(run_localize))
 
     ev = subparsers.add_parser("evaluate", help="recall of estimated poses against GT")
@@ -78,16 +105,21 @@ def register(subparsers) -> None:
     ev.set_defaults(func=_guard(run_evaluate))
 
     demo = subparsers.add_parser("demo", help="procedural street: map, localize, recall, pictures")
-    demo.add_argument("--output", type=Path, default=Path("outputs/demo"))
-    demo.add_argument("--quick", action="store_true", help="fewer, smaller images")
-    demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--num-db", type=int, default=None, help="default 40 (16 with --quick)")
-    demo.add_argument("--queries-per-condition", type=int, default=None, help="10 (4 quick)")
-    demo.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"))
-    # The embedded model's learned damping (trained with 5 LM iterations) stalls localization's
-    # 100: the demo uses a fixed one unless told otherwise.
-    _localizer_arguments(demo, lm_damping=1e-2, lm_iters=30)
+    options = _localizer_parser(demo, exclude=("mode",), defaults=DEMO_DEFAULTS)
+    options.add_argument("--output", type=Path, default=Path("outputs/demo"))
+    options.add_argument("--quick", action="store_true", help="fewer, smaller images")
+    options.add_argument("--seed", type=int, default=0)
+    options.add_argument("--num-db", type=int, default=None, help="default 40 (16 with --quick)")
+    options.add_argument("--queries-per-condition", type=int, default=None, help="10 (4 quick)")
+    options.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"))
     demo.set_defaults(func=_guard(run_demo))
+
+
+def _resolve(args: argparse.Namespace) -> argparse.Namespace:
+    """The command's arguments merged with its preset and config file (``OptionsParser``)."""
+    resolved = args._options.resolve(args)
+    resolved.device = resolved.device or default_device()
+    return resolved
 
 
 def _thresholds(values: list[str]) -> list[tuple[float, float]]:
@@ -101,19 +133,21 @@ def _thresholds(values: list[str]) -> list[tuple[float, float]]:
     return out
 
 
-def _make_localizer(args, **options):
-    from dran_lightning.localization import Localizer
+def _make_localizer(args: argparse.Namespace, **changes):
+    """The Localizer of resolved ``args`` (``changes``: LocalizerOptions fields, e.g. the mode)."""
+    from dran_lightning.io.checkpoint import load_dran
+    from dran_lightning.localization import Localizer, LocalizerOptions
 
-    return Localizer.from_checkpoint(
-        args.checkpoint,
-        device=args.device,
-        retrieval_top_k=args.retrieval_top_k,
-        num_candidates=args.num_candidates,
-        compute_dtype=args.compute_dtype,
-        lm_iters=args.lm_iters,
-        lm_damping=args.lm_damping,
-        **options,
-    )
+    options = args._options.build(LocalizerOptions, args, **changes)
+    return Localizer(load_dran(args.checkpoint), options, args.device)
+
+
+def _database_options(args: argparse.Namespace) -> dict:
+    """The DatabaseOptions fields set by resolved ``args`` (for ``Localizer.load_map``)."""
+    from dran_lightning.localization.database import DatabaseOptions
+
+    names = args._options.groups[DatabaseOptions]
+    return {name: getattr(args, name) for name in names}
 
 
 def write_results(path: Path, results) -> int:
@@ -143,12 +177,13 @@ def run_localize(args: argparse.Namespace) -> int:
     from dran_lightning.io.lists import read_query_list
     from dran_lightning.localization import summarize
 
+    args = _resolve(args)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     entries = read_query_list(args.queries)
-    localizer = _make_localizer(args, mode=args.mode)
+    localizer = _make_localizer(args)
     localizer.load_map(
         args.sfm, args.images, args.database, rebuild=args.rebuild_database,
-        resize_max=args.resize_max,
+        **_database_options(args),
     )  # fmt: skip
     results = localizer.localize_list(entries, args.images, args.batch_size, progress=True)
     written = write_results(args.output, results)
@@ -174,6 +209,7 @@ def run_demo(args: argparse.Namespace) -> int:
     from dran_lightning.io.lists import read_poses, read_query_list
     from dran_lightning.localization import evaluate_poses, summarize
 
+    args = _resolve(args)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     out = Path(args.output)
     size = tuple(args.image_size or ((320, 240) if args.quick else (640, 480)))
@@ -188,7 +224,7 @@ def run_demo(args: argparse.Namespace) -> int:
           f"{size[1]} in {time.perf_counter() - tic:.1f} s -> {bench.root}")  # fmt: skip
     localizer = _make_localizer(args, mode="full")
     tic = time.perf_counter()
-    localizer.load_map(bench.sfm, bench.images, out / "database.h5", resize_max=args.resize_max)
+    localizer.load_map(bench.sfm, bench.images, out / "database.h5", **_database_options(args))
     print(f"map database: {len(localizer.database)} keyframes in {time.perf_counter() - tic:.1f} s")
     entries, gt = read_query_list(bench.queries), read_poses(bench.gt_poses)
     for mode, title in (("full", "R+P+A"), ("R+A", "R+A"), ("R+P", "R+P")):

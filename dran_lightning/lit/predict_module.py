@@ -10,13 +10,13 @@ distributed strategies spread the queries over devices and nodes.
 
 from __future__ import annotations
 
-from typing import Literal
+from dataclasses import fields
 
 import pytorch_lightning as pl
 
 from dran_lightning.io.checkpoint import load_dran
 from dran_lightning.io.lists import QueryEntry
-from dran_lightning.localization import Localizer, LocalizerOptions, QueryResult
+from dran_lightning.localization import DatabaseOptions, Localizer, LocalizerOptions, QueryResult
 
 
 class LocalizationPredictModule(pl.LightningModule):
@@ -25,11 +25,13 @@ class LocalizationPredictModule(pl.LightningModule):
     Args:
         sfm: COLMAP model directory; images: its image root.
         checkpoint: dran_lightning checkpoint; None = the embedded default weights.
-        database: map cache file; None = ``<sfm>/dran-<hypercolumn>.h5``.
+        database: map cache file; None = the default of ``Localizer.load_map``.
         rebuild_database: rebuild a cache made with other weights.
-        mode, retrieval_top_k, num_candidates, lm_iters, compute_dtype, whitening: see
-            :class:`~dran_lightning.localization.LocalizerOptions`.
-        resize_max: longer image side before the network.
+        options: :class:`~dran_lightning.localization.LocalizerOptions` (in a config:
+            ``options: {mode: full, lm_iters: 100}``).
+        database_options: :class:`~dran_lightning.localization.DatabaseOptions` but its
+            ``DERIVED`` fields (the hypercolumn kind follows ``options.mode``, the pad the
+            checkpoint), e.g. ``database_options: {resize_max: 1024}``.
     """
 
     def __init__(
@@ -39,22 +41,28 @@ class LocalizationPredictModule(pl.LightningModule):
         checkpoint: str | None = None,
         database: str | None = None,
         rebuild_database: bool = False,
-        mode: Literal["full", "R+A", "R+P", "light"] = "full",
-        retrieval_top_k: int = 5,
-        num_candidates: int = 5,
-        lm_iters: int = 100,
-        compute_dtype: Literal["float32", "bfloat16"] = "float32",
-        whitening: bool = False,
-        resize_max: int | None = 1024,
+        options: LocalizerOptions = LocalizerOptions(),  # noqa: B008 (frozen: immutable)
+        database_options: DatabaseOptions = DatabaseOptions(),  # noqa: B008
     ):
         super().__init__()
-        self.save_hyperparameters()
-        options = LocalizerOptions(
-            mode=mode, retrieval_top_k=retrieval_top_k, num_candidates=num_candidates,
-            lm_iters=lm_iters, compute_dtype=compute_dtype, whitening=whitening,
-        )  # fmt: skip
+        derived = {
+            name: getattr(database_options, name)
+            for name in DatabaseOptions.DERIVED
+            if getattr(database_options, name) != getattr(DatabaseOptions(), name)
+        }
+        if derived:
+            raise ValueError(
+                f"database_options {derived} are set by the localizer (the mode and the "
+                "checkpoint): leave them out"
+            )
+        self.save_hyperparameters(ignore=["options", "database_options"])
         self.model = load_dran(checkpoint)
         self.options = options
+        self.database_options = {
+            f.name: getattr(database_options, f.name)
+            for f in fields(DatabaseOptions)
+            if f.name not in DatabaseOptions.DERIVED
+        }
         self.localizer: Localizer | None = None
 
     def _load_map(self, device, progress: bool) -> Localizer:
@@ -62,7 +70,7 @@ class LocalizationPredictModule(pl.LightningModule):
         localizer = Localizer(self.model, self.options, device)
         localizer.load_map(
             hp.sfm, hp.images, hp.database, rebuild=hp.rebuild_database, progress=progress,
-            resize_max=hp.resize_max,
+            **self.database_options,
         )  # fmt: skip
         return localizer
 

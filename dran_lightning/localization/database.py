@@ -15,7 +15,7 @@ import logging
 from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 import torch
@@ -50,6 +50,10 @@ class DatabaseOptions:
         pad: border in pixels at every level inside which samples are invalid.
         half: store hypercolumns and features as float16 (half the disk and memory).
     """
+
+    #: Fields a :class:`~dran_lightning.localization.Localizer` sets itself (the hypercolumn kind
+    #: of its mode, the border pad of its checkpoint's LM): not options of a command.
+    DERIVED: ClassVar[tuple[str, ...]] = ("hypercolumn", "pad")
 
     hypercolumn: Literal["full", "light"] = "full"
     min_track_length: int = 3

@@ -3,17 +3,23 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal, get_args
 
 import torch
 
 Mode = Literal["full", "R+A", "R+P", "light"]
-MODES = ("full", "R+A", "R+P", "light")
+MODES: tuple[str, ...] = get_args(Mode)
+ComputeDtype = Literal["float32", "bfloat16"]
 
 
 @dataclass(frozen=True)
 class LocalizerOptions:
-    """Knobs of the pipeline (defaults: the reference's Aachen/CMU settings).
+    """Knobs of the pipeline.
+
+    The defaults are the reference's Aachen/CMU settings (N = 5, ratio 0.9 at k = 0.12 h w, 12 px
+    RANSAC threshold, 100 LM iterations) except four choices of ours, each documented below:
+    ``center_hypercolumns``, ``unique_cells``, the PnP gates (``pnp_min_inliers`` 12, the
+    reference's 5) and the PnP threshold's scaling with the image size.
 
     Attributes:
         mode: "full" (R+P+A), "R+A", "R+P" or "light".
@@ -58,14 +64,14 @@ class LocalizerOptions:
     lm_damping: float | None = None
     light_points: int = 512
     whitening: bool = False
-    compute_dtype: Literal["float32", "bfloat16"] = "float32"
+    compute_dtype: ComputeDtype = "float32"
     match_screen: bool = True
     match_chunk_bytes: int = 128 * 2**20
 
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.compute_dtype not in ("float32", "bfloat16"):
+        if self.compute_dtype not in get_args(ComputeDtype):
             raise ValueError(f"compute_dtype must be float32 or bfloat16, got {self.compute_dtype}")
         for name in ("retrieval_top_k", "num_candidates", "refine_candidates", "lm_iters"):
             if getattr(self, name) < 1:
@@ -82,3 +88,17 @@ class LocalizerOptions:
     @property
     def torch_dtype(self) -> torch.dtype | None:
         return torch.bfloat16 if self.compute_dtype == "bfloat16" else None
+
+
+#: Named sets of option values (fields of :class:`LocalizerOptions` and of the database's
+#: ``DatabaseOptions``), for ``--preset`` and :func:`preset_options`. ``ours`` is the defaults.
+PRESETS: dict[str, dict[str, Any]] = {"ours": {}}
+
+
+def preset_options(name: str, **changes) -> LocalizerOptions:
+    """The :class:`LocalizerOptions` of preset ``name`` (its localizer fields), with ``changes``."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {tuple(PRESETS)}")
+    fields = LocalizerOptions.__dataclass_fields__
+    values = {k: v for k, v in PRESETS[name].items() if k in fields}
+    return LocalizerOptions(**{**values, **changes})

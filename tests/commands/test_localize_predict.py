@@ -14,7 +14,7 @@ def test_config_parses(tmp_path):
     ckpt = str(save_dran(DRAN(width=0.125), tmp_path / "tiny.ckpt"))
     cli = run_lightning_cli(["--config", str(CONFIG), "--model.init_args.checkpoint", ckpt],
                             run=False)  # fmt: skip
-    assert cli.model.hparams.mode == "full" and cli.model.hparams.num_candidates == 5
+    assert cli.model.options.mode == "full" and cli.model.options.num_candidates == 5
     assert cli.datamodule.batch_size == 4
     assert [type(c).__name__ for c in cli.trainer.callbacks].count("PoseWriter") == 1
 
@@ -37,7 +37,7 @@ def test_predict_writes_poses(tmp_path):
         "--model.init_args.images", str(paths.images),
         "--model.init_args.checkpoint", str(ckpt),
         "--model.init_args.database", str(tmp_path / "db.h5"),
-        "--model.init_args.lm_iters", "2",
+        "--model.init_args.options.lm_iters", "2",
         "--data.init_args.queries", str(paths.queries),
         "--data.init_args.images", str(paths.images),
     ])  # fmt: skip

@@ -1,0 +1,167 @@
+"""Every LocalizerOptions / DatabaseOptions field reaches the pipeline the same way from
+``dran localize`` flags, a ``--config`` file and the predict module, with the same defaults."""
+
+import dataclasses
+import typing
+from pathlib import Path
+
+import pytest
+import yaml
+
+from dran_lightning.cli import build_parser
+from dran_lightning.commands.lightning import run_lightning_cli
+from dran_lightning.commands.options import attribute_docs
+from dran_lightning.io.checkpoint import save_dran
+from dran_lightning.localization import DatabaseOptions, LocalizerOptions
+from dran_lightning.models import DRAN
+
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "localize_predict.yaml"
+REQUIRED = ["--sfm", "s", "--images", "i", "--queries", "q", "--output", "o"]
+USER_DATABASE_FIELDS = [
+    f for f in dataclasses.fields(DatabaseOptions) if f.name not in DatabaseOptions.DERIVED
+]
+
+
+def other_value(cls, field):
+    """A valid value different from the field's default."""
+    kind, default = typing.get_type_hints(cls)[field.name], field.default
+    if typing.get_origin(kind) is typing.Literal:
+        return next(c for c in typing.get_args(kind) if c != default)
+    if default is None:
+        return 0.05
+    if isinstance(default, bool):
+        return not default
+    if isinstance(default, int):
+        return default + 1
+    return default * 0.5
+
+
+def changed(cls, fields, skip=("mode",)):
+    # the mode decides the database's hypercolumn kind, checked separately
+    return {f.name: other_value(cls, f) for f in fields if f.name not in skip}
+
+
+def flag_args(values):
+    args = []
+    for name, value in values.items():
+        flag = "--" + name.replace("_", "-")
+        if isinstance(value, bool):
+            args.append(flag if value else "--no-" + flag[2:])
+        else:
+            args += [flag, str(value)]
+    return args
+
+
+def resolved(argv):
+    args = build_parser().parse_args(["localize", *REQUIRED, *argv])
+    return args._options.resolve(args)
+
+
+def build(args, cls):
+    return args._options.build(cls, args)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return str(save_dran(DRAN(width=0.125), tmp_path_factory.mktemp("ckpt") / "tiny.ckpt"))
+
+
+def predict_model(tmp_path, checkpoint, init_args):
+    config = tmp_path / "model.yaml"
+    config.write_text(yaml.safe_dump({"model": {"init_args": init_args}}))
+    cli = run_lightning_cli(
+        ["--config", str(CONFIG), "--config", str(config), "--model.init_args.checkpoint",
+         checkpoint],
+        run=False,
+    )  # fmt: skip
+    return cli.model
+
+
+def test_defaults_agree_everywhere(tmp_path, checkpoint):
+    args = resolved([])
+    assert build(args, LocalizerOptions) == LocalizerOptions()
+    model = predict_model(tmp_path, checkpoint, {"options": {}})
+    assert model.options == LocalizerOptions()
+    database = {f.name: getattr(DatabaseOptions(), f.name) for f in USER_DATABASE_FIELDS}
+    assert model.database_options == database
+    assert {f.name: getattr(args, f.name) for f in USER_DATABASE_FIELDS} == database
+
+
+def test_every_option_from_flags_config_and_predict(tmp_path, checkpoint):
+    options = changed(LocalizerOptions, dataclasses.fields(LocalizerOptions))
+    database = changed(DatabaseOptions, USER_DATABASE_FIELDS)
+    expected = dataclasses.replace(LocalizerOptions(), **options)
+    assert len(options) == len(dataclasses.fields(LocalizerOptions)) - 1
+
+    from_flags = resolved(flag_args({**options, **database}))
+    assert build(from_flags, LocalizerOptions) == expected
+    assert {k: getattr(from_flags, k) for k in database} == database
+
+    config = tmp_path / "localize.yaml"
+    config.write_text(yaml.safe_dump({**options, **database, "sfm": "s2"}))
+    from_config = resolved(["--config", str(config)])
+    assert build(from_config, LocalizerOptions) == expected
+    assert {k: getattr(from_config, k) for k in database} == database
+    assert str(from_config.sfm) == "s" and str(resolved_config_only(config).sfm) == "s2"
+
+    model = predict_model(tmp_path, checkpoint, {"options": options, "database_options": database})
+    assert model.options == expected and model.database_options == database
+
+
+def resolved_config_only(config):
+    """A config file alone may supply the required arguments too."""
+    args = build_parser().parse_args(
+        ["localize", "--config", str(config), "--images", "i", "--queries", "q", "--output", "o"]
+    )
+    return args._options.resolve(args)
+
+
+def test_mode_and_precedence_flags_over_config(tmp_path):
+    config = tmp_path / "c.yaml"
+    config.write_text("mode: R+A\nlm-iters: 7\nlm_damping: null\n")
+    args = resolved(["--config", str(config), "--lm-iters", "9"])
+    options = build(args, LocalizerOptions)
+    assert (options.mode, options.lm_iters, options.lm_damping) == ("R+A", 9, None)
+
+
+def test_print_config_is_a_valid_config(tmp_path, capsys):
+    with pytest.raises(SystemExit) as stop:
+        resolved(["--lm-iters", "11", "--no-unique-cells", "--print_config"])
+    assert stop.value.code == 0
+    printed = tmp_path / "printed.yaml"
+    printed.write_text(capsys.readouterr().out)
+    values = yaml.safe_load(printed.read_text())
+    assert values["lm_iters"] == 11 and values["unique_cells"] is False and values["sfm"] == "s"
+    again = resolved(["--config", str(printed)])
+    assert build(again, LocalizerOptions) == LocalizerOptions(lm_iters=11, unique_cells=False)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("lm_itres: 3\n", "unknown option 'lm_itres'"),
+        ("lm_iters: many\n", "lm_iters: invalid value 'many'"),
+        ("unique_cells: 1\n", "expected true or false"),
+        ("mode: fast\n", "'fast' is not one of"),
+        ("- a\n- b\n", "expected a mapping"),
+        ("a: [\n", "not readable YAML"),
+    ],
+)
+def test_bad_config_files_name_the_file_and_key(tmp_path, text, message):
+    config = tmp_path / "bad.yaml"
+    config.write_text(text)
+    with pytest.raises(ValueError, match=r"bad\.yaml") as err:
+        resolved(["--config", str(config)])
+    assert message in str(err.value)
+
+
+def test_every_field_has_help_text():
+    for cls in (LocalizerOptions, DatabaseOptions):
+        docs = attribute_docs(cls)
+        assert {f.name for f in dataclasses.fields(cls)} <= set(docs), cls
+        assert all(len(text) > 10 for text in docs.values())
+
+
+def test_predict_refuses_derived_database_options(tmp_path, checkpoint):
+    with pytest.raises(ValueError, match="set by the localizer"):
+        predict_model(tmp_path, checkpoint, {"database_options": {"hypercolumn": "light"}})
