@@ -20,6 +20,7 @@ from typing import Literal
 import numpy as np
 import pycolmap
 
+from dran_lightning.geometry import Camera
 from dran_lightning.io.images import write_image
 from dran_lightning.io.lists import QueryEntry, write_poses, write_query_list
 
@@ -133,11 +134,7 @@ def export_benchmark(
     query_names, entries, poses = [], [], {}
     span = min(arc[-1], path_length(world))
     dist = QUERY_DISTORTION[query_model]
-    params = {  # COLMAP pixel convention
-        "PINHOLE": (K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5),
-        "SIMPLE_RADIAL": (K[0, 0], K[0, 2] + 0.5, K[1, 2] + 0.5, dist[0]),
-        "OPENCV": (K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, *dist),
-    }[query_model]
+    *_, params = Camera.from_K(K, width, height, dist, query_model).colmap_params()
     for condition in conditions:
         for k in range(queries_per_condition):
             name = f"query/{condition}/{k:04d}.png"
@@ -152,7 +149,7 @@ def export_benchmark(
                 )
             write_image(images / name, view.image)
             query_names.append(name)
-            entries.append(QueryEntry(name, query_model, width, height, tuple(map(float, params))))
+            entries.append(QueryEntry(name, query_model, width, height, tuple(params)))
             poses[name] = (rotation_to_quaternion(T[:3, :3]), T[:3, 3])
     queries, gt_poses = root / "queries_with_intrinsics.txt", root / "gt_poses.txt"
     write_query_list(queries, entries)

@@ -19,6 +19,7 @@ from dran_lightning.geometry import Camera
 
 from ..sampling import PreparedView, initial_pose, pair_sample
 from .appearance import appearance
+from .pinhole import lift, project
 from .render import RenderedView, camera_pose, pinhole_K, raycast, render
 from .scene import Scene, make_scene
 from .trajectory import QueryPerturbation, path_frame, path_length, query_pose
@@ -64,9 +65,7 @@ class _WorldDataset(Dataset):
             appearance(name)
         self.config, self.length, self.split, self.seed = config, length, split, seed
         self.K = pinhole_K(*config.image_size, config.fov_deg)
-        width, height = config.image_size
-        params = [self.K[0, 0], self.K[1, 1], self.K[0, 2] + 0.5, self.K[1, 2] + 0.5]
-        self.camera = Camera.from_model("PINHOLE", width, height, params)
+        self.camera = Camera.from_K(self.K, *config.image_size, model="PINHOLE")
 
     def __len__(self) -> int:
         return self.length
@@ -118,14 +117,11 @@ def overlap(
     ok = z > 0
     if not ok.any():
         return 0.0
-    K = ref.K
-    p = np.stack(
-        [(xs[ok] - K[0, 2]) / K[0, 0] * z[ok], (ys[ok] - K[1, 2]) / K[1, 1] * z[ok], z[ok]], 1
-    )
+    p = lift(ref.K, np.stack([xs[ok], ys[ok]], 1), z[ok])
     T = query.cam_from_world @ np.linalg.inv(ref.cam_from_world)
     p = p @ T[:3, :3].T + T[:3, 3]
     with np.errstate(divide="ignore", invalid="ignore"):
-        uv = p[:, :2] / p[:, 2:] @ query.K[:2, :2].T + query.K[:2, 2]
+        uv = project(query.K, p)
     height, width = query.depth.shape
     r = np.round(np.nan_to_num(uv, nan=-1.0, posinf=-1.0, neginf=-1.0)).astype(int)
     inside = (
@@ -149,8 +145,7 @@ def textured_points(view: RenderedView, num: int, rng: np.random.Generator) -> n
     pick = rng.choice(len(ys), num, replace=len(ys) < num)
     ys, xs = ys[pick], xs[pick]
     z = view.depth[ys, xs]
-    K = view.K
-    return np.stack([(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], 1)
+    return lift(view.K, np.stack([xs, ys], 1), z)
 
 
 class SyntheticPairs(_WorldDataset):

@@ -19,6 +19,9 @@ import cv2
 import numpy as np
 import pycolmap
 
+from dran_lightning.geometry import Camera
+
+from .pinhole import lift, project
 from .render import RenderedView
 
 
@@ -69,7 +72,7 @@ def _detect_and_lift(view: RenderedView, options: MapOptions) -> _Keypoints:
     w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
     z = 1.0 / (inv * w).sum(1)
     K, T = view.K, view.cam_from_world
-    p_cam = np.stack([(xy[:, 0] - K[0, 2]) / K[0, 0] * z, (xy[:, 1] - K[1, 2]) / K[1, 1] * z, z], 1)
+    p_cam = lift(K, xy, z)
     xyz = (p_cam - T[:3, 3]) @ T[:3, :3]
     xyz[~valid] = np.nan
     index_map = np.full((height, width), -1, np.int32)
@@ -90,7 +93,7 @@ def _project_into(kp_i: _Keypoints, kp_j: _Keypoints, view_j: RenderedView, opti
     p = kp_i.xyz[src] @ T[:3, :3].T + T[:3, 3]
     z = p[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        uv = np.stack([K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2]], 1)
+        uv = project(K, p)
     height, width = view_j.depth.shape
     ok = (
         (z > 0.05)
@@ -210,7 +213,7 @@ def _reprojection_error(views, xyz, view_index, xy) -> np.ndarray:
     T = np.stack([v.cam_from_world for v in views])[view_index]
     K = np.stack([v.K for v in views])[view_index]
     p = np.einsum("nij,nj->ni", T[:, :3, :3], xyz) + T[:, :3, 3]
-    uv = np.einsum("nij,nj->ni", K[:, :2, :2], p[:, :2] / p[:, 2:]) + K[:, :2, 2]
+    uv = project(K, p)
     return np.linalg.norm(uv - xy, axis=1)
 
 
@@ -219,8 +222,7 @@ def _to_colmap(views, names, points, view_of, track, obs_view, obs_xy, options, 
     point of a track, coloured from its root corner's view."""
     height, width = views[0].depth.shape
     K = views[0].K
-    camera = pycolmap.Camera.create_from_model_name(1, "PINHOLE", float(K[0, 0]), width, height)
-    camera.params = np.array([K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5])
+    camera = Camera.from_K(K, width, height, model="PINHOLE").to_colmap(camera_id=1)
     rec = pycolmap.Reconstruction()
     rec.add_camera_with_trivial_rig(camera)
     rng = np.random.default_rng(seed)
@@ -229,7 +231,8 @@ def _to_colmap(views, names, points, view_of, track, obs_view, obs_xy, options, 
         rows = np.flatnonzero(obs_view == i)
         point2d_index[rows] = np.arange(len(rows))
         xy = obs_xy[rows] + rng.normal(0.0, options.keypoint_noise_px, (len(rows), 2))
-        image = pycolmap.Image(name=names[i], keypoints=xy + 0.5, camera_id=1, image_id=i + 1)
+        keypoints = Camera.pixels_to_colmap(xy)
+        image = pycolmap.Image(name=names[i], keypoints=keypoints, camera_id=1, image_id=i + 1)
         T = view.cam_from_world
         rec.add_image_with_trivial_frame(
             image, pycolmap.Rigid3d(pycolmap.Rotation3d(T[:3, :3]), T[:3, 3])
@@ -250,7 +253,7 @@ def _to_colmap(views, names, points, view_of, track, obs_view, obs_xy, options, 
 def _color(view: RenderedView, xyz: np.ndarray) -> np.ndarray:
     """uint8 RGB (3,) of ``view`` at the projection of the world point ``xyz (3,)``."""
     p = view.cam_from_world[:3, :3] @ xyz + view.cam_from_world[:3, 3]
-    uv = view.K[:2, :2] @ (p[:2] / p[2]) + view.K[:2, 2]
+    uv = project(view.K, p)
     height, width = view.depth.shape
     x, y = np.clip(np.round(uv).astype(int), 0, [width - 1, height - 1])
     return (view.image[y, x] * 255).astype(np.uint8)

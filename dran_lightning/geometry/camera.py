@@ -3,7 +3,8 @@
 A :class:`Camera` wraps ``data (..., 10) = [w, h, fx, fy, cx, cy, k1, k2, p1, p2]``. Pixel
 coordinates put (0, 0) at the centre of the top-left pixel, so ``cx, cy`` are COLMAP's minus 0.5;
 the shift happens in :meth:`Camera.from_model` / :meth:`Camera.from_colmap` and is undone in
-:meth:`Camera.to_colmap`, nowhere else.
+:meth:`Camera.to_colmap` / :meth:`Camera.colmap_params`; points cross the boundary through
+:meth:`Camera.pixels_to_colmap` / :meth:`Camera.pixels_from_colmap`. Nowhere else.
 
 Projection follows the reference (PixLoc as modified by DRAN): visible iff ``z > eps`` with
 ``eps = 1e-2``, ``z`` clamped to ``eps``; forward distortion
@@ -129,13 +130,37 @@ class Camera(TensorValue):
             f, c = p[0:2], p[2:4]
             k = p[4:6] if model == "OPENCV" else (zero, zero)
             tangential = p[6:8] if model == "OPENCV" else (zero, zero)
-        data = torch.stack([w, h, *f, c[0] - 0.5, c[1] - 0.5, *k, *tangential], -1)
+        c = cls.pixels_from_colmap(torch.stack(c, -1)).unbind(-1)
+        data = torch.stack([w, h, *f, *c, *k, *tangential], -1)
         return cls(data, model)
 
     @classmethod
     def from_colmap(cls, camera, dtype=torch.float64) -> Camera:
         """From a ``pycolmap.Camera``."""
         return cls.from_model(camera.model.name, camera.width, camera.height, camera.params, dtype)
+
+    @classmethod
+    def from_K(
+        cls, K, width, height, dist=(0.0, 0.0, 0.0, 0.0), model: str | None = None
+    ) -> Camera:
+        """From an intrinsic matrix ``K (..., 3, 3)`` in our pixel convention (no shift), the
+        image size and ``dist = (k1, k2, p1, p2)``; ``model`` as in :class:`Camera`."""
+        K = torch.as_tensor(K, dtype=torch.float64)
+        batch = K.shape[:-2]
+        size = [torch.as_tensor(v, dtype=torch.float64).expand(batch) for v in (width, height)]
+        intrinsics = [K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]]
+        dist = torch.as_tensor(dist, dtype=torch.float64).expand(*batch, 4)
+        return cls(torch.cat([torch.stack(size + intrinsics, -1), dist], -1), model)
+
+    @staticmethod
+    def pixels_to_colmap(p2d):
+        """Pixel coordinates ``(..., 2)`` in COLMAP's convention (top-left corner at (0, 0))."""
+        return p2d + 0.5
+
+    @staticmethod
+    def pixels_from_colmap(p2d):
+        """COLMAP pixel coordinates ``(..., 2)`` in ours (centre of the top-left pixel at 0)."""
+        return p2d - 0.5
 
     # ----------------------------------------------------------------- COLMAP
     @property
@@ -154,14 +179,13 @@ class Camera(TensorValue):
             return "SIMPLE_RADIAL" if same_f else "OPENCV"
         return "SIMPLE_PINHOLE" if same_f else "PINHOLE"
 
-    def to_colmap(self, camera_id: int = 1):
-        """A ``pycolmap.Camera`` (unbatched cameras only), principal point shifted back by +0.5."""
-        import pycolmap
-
+    def colmap_params(self) -> tuple[str, int, int, list[float]]:
+        """``(model, width, height, params)`` of an unbatched camera in COLMAP's convention
+        (principal point shifted back by +0.5), as in a query list line."""
         if self.shape != ():
-            raise ValueError(f"Camera.to_colmap needs an unbatched camera; got shape {self.shape}")
+            raise ValueError(f"needs an unbatched camera; got shape {self.shape}")
         w, h, fx, fy, cx, cy, k1, k2, p1, p2 = self.data.detach().cpu().double().tolist()
-        cx, cy = cx + 0.5, cy + 0.5
+        cx, cy = self.pixels_to_colmap(cx), self.pixels_to_colmap(cy)
         model = self.model
         params = {
             "SIMPLE_PINHOLE": [fx, cx, cy],
@@ -170,8 +194,15 @@ class Camera(TensorValue):
             "RADIAL": [fx, cx, cy, k1, k2],
             "OPENCV": [fx, fy, cx, cy, k1, k2, p1, p2],
         }[model]
+        return model, round(w), round(h), params
+
+    def to_colmap(self, camera_id: int = 1):
+        """A ``pycolmap.Camera`` (unbatched cameras only), principal point shifted back by +0.5."""
+        import pycolmap
+
+        model, width, height, params = self.colmap_params()
         return pycolmap.Camera(
-            model=model, width=round(w), height=round(h), params=params, camera_id=camera_id
+            model=model, width=width, height=height, params=params, camera_id=camera_id
         )
 
     # ----------------------------------------------------------------- fields

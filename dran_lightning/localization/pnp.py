@@ -6,8 +6,8 @@ at least ``min_inliers`` inliers after. The reference (OpenCV P3P RANSAC, spec 4
 more than 12 matches and at least 5 inliers; with pycolmap a gate of 5 would never fail, so the
 default inlier gate is 12.
 
-Pixels are in our convention ((0, 0) = centre of the top-left pixel); the +0.5 of COLMAP is added
-here, at the boundary, and the camera goes through ``Camera.to_colmap``.
+Pixels are in our convention ((0, 0) = centre of the top-left pixel); they cross into COLMAP's
+through ``Camera.pixels_to_colmap`` and the camera through ``Camera.to_colmap``.
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def estimate_pose_pnp(
     estimation.ransac.random_seed = int(seed)
     refinement = pycolmap.AbsolutePoseRefinementOptions()
     ret = pycolmap.estimate_and_refine_absolute_pose(
-        p2d + 0.5, p3d, camera.to_colmap(), estimation, refinement
+        Camera.pixels_to_colmap(p2d), p3d, camera.to_colmap(), estimation, refinement
     )
     if ret is None:
         return PnPResult(False, None, num, 0, none)

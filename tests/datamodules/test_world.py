@@ -140,3 +140,17 @@ def test_supersampling_antialiases(street):
     assert errors[1] < 0.85 * errors[0], errors
     with pytest.raises(ValueError, match="supersample"):
         render(street, T_a, K, SIZE, supersample=0)
+
+
+def test_pinhole_lift_and_project_are_inverse():
+    from dran_lightning.datamodules.synthetic.pinhole import lift, project
+
+    K = np.array([[300.0, 0, 159.5], [0, 310.0, 119.5], [0, 0, 1]])
+    xy = np.array([[0.0, 0.0], [159.5, 119.5], [300.2, 17.9]])
+    depth = np.array([1.0, 2.5, 40.0])
+    p = lift(K, xy, depth)
+    assert np.allclose(p[1], [0.0, 0.0, 2.5]) and np.allclose(p[:, 2], depth)
+    assert np.allclose(project(K, p), xy, atol=1e-9)
+    per_point = np.stack([K, 2 * K, K])
+    per_point[:, 2, 2] = 1
+    assert np.allclose(project(per_point, lift(per_point, xy, depth)), xy, atol=1e-9)

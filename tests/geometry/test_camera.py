@@ -160,3 +160,23 @@ def test_bad_input_raises_clear_errors():
     colmap = pycolmap.Camera(model="FOV", width=640, height=480, params=[500, 500, 320, 240, 0.9])
     with pytest.raises(ValueError, match="'FOV'"):
         Camera.from_colmap(colmap)
+
+
+def test_from_K_keeps_our_convention_and_colmap_params_shift_back():
+    K = torch.tensor([[500.0, 0, 319.5], [0, 480.0, 239.5], [0, 0, 1]])
+    cam = Camera.from_K(K, 640, 480, (-0.1, 0.02, 1e-3, -2e-3), model="OPENCV")
+    assert cam.c.tolist() == [319.5, 239.5] and cam.f.tolist() == [500.0, 480.0]
+    model, w, h, params = cam.colmap_params()
+    assert (model, w, h) == ("OPENCV", 640, 480)
+    assert params == pytest.approx([500.0, 480.0, 320.0, 240.0, -0.1, 0.02, 1e-3, -2e-3])
+    back = Camera.from_model(model, w, h, params)
+    assert torch.allclose(back.data, cam.data)
+    batched = Camera.from_K(K.expand(3, 3, 3), 640, 480)
+    assert batched.shape == (3,) and torch.equal(batched.data[1], Camera.from_K(K, 640, 480).data)
+
+
+def test_pixel_conventions_are_inverse():
+    p2d = torch.tensor([[0.0, 0.0], [10.25, 3.5]])
+    colmap = Camera.pixels_to_colmap(p2d)
+    assert colmap.tolist() == [[0.5, 0.5], [10.75, 4.0]]  # the top-left pixel's centre
+    assert torch.equal(Camera.pixels_from_colmap(colmap), p2d)
