@@ -38,10 +38,11 @@ def hypercolumn_channels(kind: HypercolumnKind, width: float = 1.0) -> int:
 def build_hypercolumn(taps: list[torch.Tensor]) -> torch.Tensor:
     """taps: maps (B, C_i, H_i, W_i), the first at stride 4 -> (B, sum C_i, H_0, W_0) float32.
 
-    Each tap is resized straight into its slice of one preallocated tensor. Without gradients
-    that tensor is channels-last (each cell's hypercolumn contiguous, the rows the correlation
-    reads), the taps are made channels-last before they are upsampled (fewer elements to
-    reorder) and the map is normalised in place. With gradients it is a plain contiguous tensor.
+    Each tap is resized straight into its slice of one preallocated tensor, then every cell is
+    divided by its norm. Without gradients the tensor is channels-last (each cell's hypercolumn
+    contiguous, the rows the correlation reads; the taps are reordered before they are upsampled,
+    fewer elements to move) and divided in place; with gradients it is in the default layout,
+    which the backward passes of training run faster on. The arithmetic is the same.
     """
     batch, _, height, width = taps[0].shape
     channels = sum(t.shape[1] for t in taps)
@@ -53,17 +54,13 @@ def build_hypercolumn(taps: list[torch.Tensor]) -> torch.Tensor:
         device=taps[0].device,
         memory_format=layout,
     )
-    start, square_sum = 0, 0.0
+    start = 0
     for tap in taps:
         end = start + tap.shape[1]
         value = tap.float().contiguous(memory_format=layout)
         if value.shape[-2:] != (height, width):
             value = F.interpolate(value, size=(height, width), mode="bilinear", align_corners=True)
         hypercolumn[:, start:end] = value
-        if grad:  # per tap, without a full-size temporary (the training's arithmetic, unchanged)
-            square_sum = square_sum + value.square().sum(dim=1, keepdim=True)
         start = end
-    if grad:
-        return hypercolumn / square_sum.sqrt().clamp_min(HYPERCOLUMN_EPS)
-    cells = hypercolumn.permute(0, 2, 3, 1)  # contiguous (B, H, W, C)
-    return hypercolumn.div_(cells.norm(dim=-1).clamp_min(HYPERCOLUMN_EPS)[:, None])
+    norm = torch.linalg.vector_norm(hypercolumn, dim=1, keepdim=True).clamp_min(HYPERCOLUMN_EPS)
+    return hypercolumn / norm if grad else hypercolumn.div_(norm)

@@ -106,3 +106,27 @@ def test_synthetic_config_fast_dev_run_through_the_cli(name, tmp_path):
     assert cli.trainer.state.finished
     assert cli.trainer.global_step == 1
     assert torch.isfinite(cli.trainer.callback_metrics["train/loss"])
+
+
+def test_a_short_synthetic_fit_is_reproducible(tmp_path):
+    """The training script's claim on a short run: the same config gives the same weights, bit
+    for bit (seed_everything, a seeded procedural dataset, one thread)."""
+
+    def fit(folder):
+        cli = run_lightning_cli(
+            ["fit", "--config", str(CONFIGS / "synthetic_localization.yaml"),
+             "--trainer.max_steps=3", "--trainer.limit_val_batches=0",
+             "--model.init_args.width=0.125", f"--trainer.default_root_dir={folder}",
+             f"--trainer.logger.init_args.save_dir={folder}",
+             "--trainer.callbacks=[]", "--trainer.enable_checkpointing=false",
+             *TINY["synthetic_localization.yaml"]],
+        )  # fmt: skip
+        assert cli.trainer.global_step == 3
+        return cli.model.state_dict()
+
+    first, second = fit(tmp_path / "a"), fit(tmp_path / "b")
+    assert first.keys() == second.keys()
+    changed = [k for k in first if not torch.equal(first[k], second[k])]
+    assert not changed, changed[:5]
+    initial = DRANLocalizationModule(width=0.125).state_dict()
+    assert any(not torch.equal(first[k], initial[k]) for k in first if "decoder" in k)
