@@ -14,7 +14,6 @@ Gradient clipping: set ``trainer.gradient_clip_val`` (e.g. 1.0) and
 from __future__ import annotations
 
 import logging
-from collections import defaultdict
 from collections.abc import Sequence
 from typing import Literal
 
@@ -23,13 +22,8 @@ import torch
 
 from ..geometry import Camera, Pose
 from ..models import NetOutput
-from .losses import (
-    PoseErrors,
-    ReprojectionLoss,
-    pose_recall,
-    relative_pose_error,
-    reprojection_loss,
-)
+from .losses import ReprojectionLoss, relative_pose_error, reprojection_loss
+from .metrics import PoseErrorSummary
 from .two_view import LEVELS, matching_loss, refine_two_view
 from .weights import build_dran, load_model_weights
 
@@ -96,7 +90,7 @@ class DRANLocalizationModule(pl.LightningModule):
             num_iters=num_iters,
             pad=pad,
         )
-        self._val_records: dict[str, list[torch.Tensor]] = defaultdict(list)
+        self.val_summary = PoseErrorSummary(MEDIAN_KEYS, pose_recall_thresholds)
 
     def setup(self, stage: str) -> None:
         if stage == "fit" and self.hparams.init_from:
@@ -195,9 +189,10 @@ class DRANLocalizationModule(pl.LightningModule):
 
     def _eval_step(self, batch: dict, stage: str) -> None:
         results, loss, frames = self(batch)
-        for key, value in self._metrics(results, loss, frames).items():
-            self.log(f"{stage}/{key}", value.mean(), batch_size=len(value))
-            self._val_records[key].append(value.detach())
+        metrics = self._metrics(results, loss, frames)
+        for key, value in metrics.items():
+            self.log(f"{stage}/{key}", value.mean(), batch_size=len(value), sync_dist=True)
+        self.val_summary.update(metrics)
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         self._eval_step(batch, "val")
@@ -206,17 +201,11 @@ class DRANLocalizationModule(pl.LightningModule):
         self._eval_step(batch, "test")
 
     def _eval_epoch_end(self, stage: str) -> None:
-        if not self._val_records:
+        if self.val_summary.update_count == 0:
             return
-        records = {k: torch.cat(v) for k, v in self._val_records.items()}
-        self._val_records.clear()
-        for key in MEDIAN_KEYS:
-            self.log(f"{stage}/median/{key}", records[key].median())
-        recall = pose_recall(
-            PoseErrors(records["R_error"], records["t_error"]), self.hparams.pose_recall_thresholds
-        )
-        for (deg, t), value in recall.items():
-            self.log(f"{stage}/recall/{deg:g}deg_{t:g}", value)
+        for key, value in self.val_summary.compute().items():  # over every rank's samples
+            self.log(f"{stage}/{key}", value)
+        self.val_summary.reset()
 
     def on_validation_epoch_end(self) -> None:
         self._eval_epoch_end("val")

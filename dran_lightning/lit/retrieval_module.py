@@ -10,14 +10,14 @@ localization branch untouched), so the checkpoint initialises ``DRANLocalization
 
 from __future__ import annotations
 
-from collections import defaultdict
 from collections.abc import Sequence
 from typing import Literal
 
 import pytorch_lightning as pl
 import torch
 
-from .losses import contrastive_loss, hardest_negatives, recall_at_k
+from .losses import contrastive_loss, hardest_negatives
+from .metrics import PlaceRecall
 from .weights import build_dran, load_model_weights
 
 TRAINABLE = r"^extractor\.(encoder|embedding)\."
@@ -74,7 +74,7 @@ class DRANRetrievalModule(pl.LightningModule):
             num_iters=num_iters,
             pad=pad,
         )
-        self._val_records: dict[str, list[torch.Tensor]] = defaultdict(list)
+        self.val_recall = PlaceRecall(recall_ks)
 
     def setup(self, stage: str) -> None:
         if stage == "fit" and self.hparams.init_from:
@@ -128,19 +128,16 @@ class DRANRetrievalModule(pl.LightningModule):
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         images, place = self._check_batch(batch)
         descriptors = self(images)
-        self._val_records["query"].append(descriptors[:, 0])
-        self._val_records["query_place"].append(place[:, 0])
-        self._val_records["db"].append(descriptors[:, 1:].flatten(0, 1))
-        self._val_records["db_place"].append(place[:, 1:].flatten())
+        self.val_recall.update(
+            descriptors[:, 0], place[:, 0], descriptors[:, 1:].flatten(0, 1), place[:, 1:].flatten()
+        )
 
     def on_validation_epoch_end(self) -> None:
-        if not self._val_records:
+        if self.val_recall.update_count == 0:
             return
-        r = {k: torch.cat(v) for k, v in self._val_records.items()}
-        self._val_records.clear()
-        for k in self.hparams.recall_ks:
-            recall = recall_at_k(r["query"], r["db"], r["query_place"], r["db_place"], k)
+        for k, recall in self.val_recall.compute().items():  # over every rank's tuples
             self.log(f"val/recall@{k}", recall, prog_bar=k == 1)
+        self.val_recall.reset()
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
         pool, others = [], []
