@@ -46,6 +46,22 @@ class Refinement:
     num_valid: int
 
 
+def _level_inputs(level, p3d, keyframes, picks, features, confidences, camera) -> LMLevel:
+    """The LM inputs of one level: the picked points (in the initial camera frame, ``(1, N, 3)``)
+    with the keyframes' cached samples, the query's maps and the camera at that level."""
+    device, dtype = p3d.device, p3d.dtype
+    return LMLevel(
+        p3d=p3d,
+        F_ref=torch.cat([kf.features[level][s] for kf, s in zip(keyframes, picks)])[None],
+        W_ref=torch.cat([kf.confidences[level][s] for kf, s in zip(keyframes, picks)])[None],
+        # channels-last (as bf16 compute gives them): the norm and grid_sample then read each
+        # point's channels contiguously, several times faster on the CPU
+        F_q=F.normalize(features[level][None].contiguous(memory_format=torch.channels_last), dim=1),
+        C_q=confidences[level][None],
+        camera=camera.scale(1.0 / STRIDES[level]).to(device, dtype).unsqueeze(0),
+    )
+
+
 @torch.no_grad()
 def refine_pose(
     optimizers: torch.nn.ModuleList,
@@ -79,18 +95,7 @@ def refine_pose(
     p3d = init.transform(p3d_world).to(dtype)[None]
     inputs: list[LMLevel | None] = [None] * len(STRIDES)
     for level in levels:
-        inputs[level] = LMLevel(
-            p3d=p3d,
-            F_ref=torch.cat([kf.features[level][s] for kf, s in zip(keyframes, picks)])[None],
-            W_ref=torch.cat([kf.confidences[level][s] for kf, s in zip(keyframes, picks)])[None],
-            # channels-last (as bf16 compute gives them): the norm and grid_sample then read
-            # each point's channels contiguously, several times faster on the CPU
-            F_q=F.normalize(
-                features[level][None].contiguous(memory_format=torch.channels_last), dim=1
-            ),
-            C_q=confidences[level][None],
-            camera=camera.scale(1.0 / STRIDES[level]).to(device, dtype).unsqueeze(0),
-        )
+        inputs[level] = _level_inputs(level, p3d, keyframes, picks, features, confidences, camera)
     identity = Pose.identity(1, device=device, dtype=dtype)
     results = coarse_to_fine(optimizers, inputs, identity, levels_to_run=tuple(levels))
     statuses = tuple(LMStatus(int(r.status[0])) for r in results)
