@@ -58,7 +58,9 @@ def register(subparsers) -> None:
         default=None,
         help=f"dran_lightning checkpoint (default: {DEFAULT_CHECKPOINT.name}, embedded)",
     )
-    ext.add_argument("--resize", type=int, default=None, help="resize the longer side to N px")
+    ext.add_argument(
+        "--resize-max", type=int, default=None, help="shrink so that the longer side is <= N px"
+    )
     ext.add_argument("--hypercolumn", choices=("full", "light"), default="full")
     ext.add_argument("--output", type=Path, required=True, help="output .npz")
     ext.set_defaults(func=run_extract)  # fmt: skip
@@ -137,11 +139,11 @@ def run_extract(args: argparse.Namespace) -> int:
 
     net = load_dran(args.checkpoint).extractor
     image = read_image(args.image)
-    if args.resize is not None:
-        if args.resize < 16:
-            raise ValueError(f"--resize must be >= 16 pixels, got {args.resize}")
-        h, w = image.shape[:2]
-        scale = args.resize / max(h, w)
+    h, w = image.shape[:2]
+    if args.resize_max is not None and args.resize_max < 16:
+        raise ValueError(f"--resize-max must be >= 16 pixels, got {args.resize_max}")
+    if args.resize_max is not None and max(h, w) > args.resize_max:
+        scale = args.resize_max / max(h, w)
         image = resize_image(
             image, size=(round(w * scale), round(h * scale)), interpolation="linear"
         )

@@ -199,8 +199,11 @@ def test_extract_writes_network_outputs(tmp_path):
     np.testing.assert_allclose(data["features_1"], expected.features[1][0].numpy(), atol=1e-5)
     np.testing.assert_allclose(data["global_descriptor"], expected.global_descriptor[0], atol=1e-5)
     run("extract", "--image", tmp_path / "img.png", "--checkpoint", tmp_path / "s.ckpt",
-        "--resize", 28, "--hypercolumn", "light", "--output", tmp_path / "r.npz")  # fmt: skip
+        "--resize-max", 28, "--hypercolumn", "light", "--output", tmp_path / "r.npz")  # fmt: skip
     assert np.load(tmp_path / "r.npz")["hypercolumn"].shape == (160, 5, 7)
+    run("extract", "--image", tmp_path / "img.png", "--checkpoint", tmp_path / "s.ckpt",
+        "--resize-max", 64, "--output", tmp_path / "n.npz")  # fmt: skip
+    assert np.load(tmp_path / "n.npz")["hypercolumn"].shape == (256, 10, 14)  # not enlarged
 
 
 def test_extract_without_default_checkpoint(tmp_path, monkeypatch):
