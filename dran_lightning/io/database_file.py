@@ -228,6 +228,10 @@ class DatabaseFile:
             global_descriptor=g["global_descriptor"][()],
         )
 
+    def keyframe_points(self, index: int) -> np.ndarray:
+        """``(N, 3)`` float64 world points of keyframe ``index`` (its other arrays unread)."""
+        return self.file["keyframes"][str(index)]["p3d"][()]
+
     def close(self) -> None:
         if self.file.id.valid:
             self.file.close()

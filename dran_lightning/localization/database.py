@@ -121,6 +121,7 @@ class MapDatabase:
         )
         self.global_descriptors = torch.from_numpy(self.file.global_descriptors).float().to(device)
         self._cache: OrderedDict[int, Keyframe] = OrderedDict()
+        self._points: dict[int, torch.Tensor] = {}
         self.cache_size = cache_size
 
     def __len__(self) -> int:
@@ -146,6 +147,13 @@ class MapDatabase:
         if len(self._cache) > self.cache_size:
             self._cache.popitem(last=False)
         return keyframe
+
+    def keyframe_points(self, index: int) -> torch.Tensor:
+        """The world points ``(N, 3)`` (float64, CPU) of keyframe ``index``, without its features
+        (cached: cheap to read for many keyframes)."""
+        if index not in self._points:
+            self._points[index] = torch.from_numpy(self.file.keyframe_points(index))
+        return self._points[index]
 
     def close(self) -> None:
         self.file.close()

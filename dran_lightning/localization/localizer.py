@@ -23,7 +23,10 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
+import re
 import time
+from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -56,16 +59,26 @@ def synchronize(device: torch.device) -> None:
 
 
 PNP_REFERENCE_SIZE = 1024
+#: From a prior pose: keyframes searched (nearest first), the largest angle between their optical
+#: axis and the prior's (degrees), the fewest map points they must show inside the query image
+#: (the reference's ``min_points_opt``).
+PRIOR_SEARCH_KEYFRAMES = 32
+PRIOR_MAX_ANGLE = 45.0
+MIN_PRIOR_POINTS = 10
 
 
 @dataclass(frozen=True)
 class PreparedQuery:
-    """A query ready for the network: name, ``(3, H, W)`` image, its camera, preparation seconds."""
+    """A query ready for the network: name, ``(3, H, W)`` image, its camera, preparation seconds,
+    and what the caller knows: keyframe ``candidates`` (indices, best first: retrieval skipped)
+    or a ``prior`` world-to-query pose (retrieval and PnP skipped)."""
 
     name: str
     image: torch.Tensor
     camera: Camera
     seconds: float
+    candidates: tuple[int, ...] | None = None
+    prior: Pose | None = None
 
 
 @dataclass(frozen=True)
@@ -144,7 +157,6 @@ class Localizer:
         self.database: MapDatabase | None = None
         self.images_root: Path | None = None
         self._whitening: tuple[torch.Tensor, torch.Tensor] | None = None
-        self._db_descriptors: torch.Tensor | None = None
 
     @classmethod
     def from_checkpoint(cls, path: str | Path | None = None, device="cpu", **options) -> Localizer:
@@ -194,15 +206,33 @@ class Localizer:
                 f"mode {self.options.mode!r} needs a {self.options.hypercolumn} hypercolumn "
                 f"database, {path} has {self.database.options.hypercolumn}"
             )
-        self.images_root = Path(images)
-        descriptors = self.database.global_descriptors
-        self._whitening = None
+        descriptors, whitening = self.database.global_descriptors, None
         if self.options.whitening and len(descriptors) > 2:
             from dran_lightning.models import fit_pca_whitening
 
-            self._whitening = tuple(t.to(self.device) for t in fit_pca_whitening(descriptors))
-        self._db_descriptors = self._whiten(descriptors)
+            whitening = tuple(t.to(self.device) for t in fit_pca_whitening(descriptors))
+        self._attach(self.database, images, whitening)
         return self.database
+
+    def _attach(self, database: MapDatabase, images: str | Path, whitening) -> None:
+        """Use ``database`` (its image root, a fitted whitening or None) and derive what queries
+        read of it: the whitened descriptors, name -> index, keyframe centres, the retrieval mask
+        of ``options.retrieval_filter``."""
+        self.database, self.images_root, self._whitening = database, Path(images), whitening
+        self._db_descriptors = self._whiten(database.global_descriptors)
+        self._keyframe_index = {name: i for i, name in enumerate(database.names)}
+        world_from_keyframe = database.poses.inv().to("cpu", torch.float64)
+        self._keyframe_centres = world_from_keyframe.t
+        self._keyframe_axes = database.poses.R[..., 2, :].to("cpu", torch.float64)  # z in world
+        self._retrieval_mask, self._num_allowed = None, len(database)
+        pattern = self.options.retrieval_filter
+        if pattern is not None:
+            regex = re.compile(pattern)
+            allowed = [bool(regex.search(name)) for name in database.names]
+            if not any(allowed):
+                raise ValueError(f"retrieval filter {pattern!r} matches no keyframe of the map")
+            self._retrieval_mask = torch.tensor(allowed, device=self.device)
+            self._num_allowed = sum(allowed)
 
     def _whiten(self, x: torch.Tensor) -> torch.Tensor:
         if self._whitening is None:
@@ -215,50 +245,108 @@ class Localizer:
             raise RuntimeError("no map loaded: call Localizer.load_map(sfm, images) first")
         return self.database
 
-    def _prepare(self, entry: QueryEntry, image_root: Path) -> PreparedQuery | QueryResult:
+    def _prepare(
+        self,
+        entry: QueryEntry,
+        image_root: Path,
+        candidates: Mapping[str, Sequence[str]] | None,
+        priors: Mapping[str, Pose] | None,
+    ) -> PreparedQuery | QueryResult:
         """Read and prepare one query of a list; a failure result when it cannot be."""
         tic = time.perf_counter()
         try:
+            hints = self._hints(
+                entry.name,
+                None if candidates is None else candidates.get(entry.name, ()),
+                None if priors is None else priors.get(entry.name, False),
+            )
             image = read_image(image_root / entry.name)
             tensor, camera = prepare_image(image, entry.camera(), self.database.options.resize_max)
         except (FileNotFoundError, ValueError) as err:
             logger.warning("query %s failed: %s", entry.name, err)
             return QueryResult.failure(entry.name, str(err))
-        return PreparedQuery(entry.name, tensor, camera, time.perf_counter() - tic)
+        return PreparedQuery(entry.name, tensor, camera, time.perf_counter() - tic, *hints)
 
-    def localize_list(
+    def _hints(self, name: str, candidates, prior) -> tuple[tuple[int, ...] | None, Pose | None]:
+        """Keyframe indices of candidate names, and the prior (``False``: asked for, absent)."""
+        if prior is False:
+            raise ValueError("no prior pose given for this query")
+        if candidates is None:
+            return None, prior
+        if not candidates:
+            raise ValueError("no candidate keyframes given for this query")
+        unknown = [c for c in candidates if c not in self._keyframe_index]
+        if unknown:
+            raise ValueError(f"candidate keyframes not in the map: {', '.join(unknown[:5])}")
+        return tuple(self._keyframe_index[c] for c in candidates), prior
+
+    def iter_localize(
         self,
-        entries: list[QueryEntry],
+        entries: Sequence[QueryEntry],
         image_root: str | Path,
         batch_size: int = 1,
         progress: bool = False,
         return_details: bool = False,
-    ) -> list[QueryResult]:
-        """Localize every entry of a query list; unreadable images are reported failed."""
+        candidates: Mapping[str, Sequence[str]] | None = None,
+        priors: Mapping[str, Pose] | None = None,
+    ) -> Iterator[QueryResult]:
+        """Localize every entry of a query list, yielding each result as soon as it exists (in
+        list order); unreadable images and bad cameras are reported failed.
+
+        Args:
+            entries: the queries; image_root: the root their names are relative to.
+            batch_size: queries per forward pass.
+            progress: show a tqdm bar.
+            return_details: attach :class:`QueryDetails` to every result.
+            candidates: per query name, keyframe names to re-rank instead of our retrieval
+                (e.g. an hloc pairs file); a query missing from it is failed.
+            priors: per query name, a world-to-query pose to refine instead of retrieving and
+                running PnP; a query missing from it is failed.
+        """
         from tqdm import tqdm
 
         self._require_map()
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         image_root = Path(image_root)
-        results: list[QueryResult] = []
-        for start in tqdm(
-            range(0, len(entries), batch_size), disable=not progress, desc="localize"
-        ):
-            batch = [self._prepare(e, image_root) for e in entries[start : start + batch_size]]
-            prepared = [item for item in batch if isinstance(item, PreparedQuery)]
-            done = iter(self._localize_prepared(prepared, return_details))
-            results += [next(done) if isinstance(item, PreparedQuery) else item for item in batch]
-        return results
+        with tqdm(total=len(entries), disable=not progress, desc="localize", unit="query") as bar:
+            for start in range(0, len(entries), batch_size):
+                batch = [
+                    self._prepare(e, image_root, candidates, priors)
+                    for e in entries[start : start + batch_size]
+                ]
+                prepared = [item for item in batch if isinstance(item, PreparedQuery)]
+                done = iter(self._localize_prepared(prepared, return_details))
+                for item in batch:
+                    bar.update()
+                    yield next(done) if isinstance(item, PreparedQuery) else item
+
+    def localize_list(self, entries: Sequence[QueryEntry], *args, **kwargs) -> list[QueryResult]:
+        """:meth:`iter_localize` (same arguments) as a list."""
+        return list(self.iter_localize(entries, *args, **kwargs))
 
     def localize(
-        self, image: np.ndarray, camera: Camera, name: str = "query", return_details: bool = False
+        self,
+        image: np.ndarray,
+        camera: Camera,
+        name: str = "query",
+        candidates: Sequence[str] | None = None,
+        prior: Pose | None = None,
+        return_details: bool = False,
     ) -> QueryResult:
-        """Localize one ``(H, W, 3)`` RGB float image with its (native-resolution) camera."""
+        """Localize one ``(H, W, 3)`` RGB float image with its (native-resolution) camera.
+
+        Args:
+            candidates: keyframe names to re-rank (best first) instead of our retrieval.
+            prior: a world-to-query pose to refine (tracking: the previous frame's pose);
+                retrieval and PnP are skipped. The status is ``refined`` when the refinement
+                passes its checks, else ``prior_only`` with the prior pose.
+        """
         db = self._require_map()
         tic = time.perf_counter()
+        hints = self._hints(name, candidates, prior)
         tensor, camera = prepare_image(image, camera, db.options.resize_max)
-        query = PreparedQuery(name, tensor, camera, time.perf_counter() - tic)
+        query = PreparedQuery(name, tensor, camera, time.perf_counter() - tic, *hints)
         return self._localize_prepared([query], return_details)[0]
 
     @torch.no_grad()
@@ -305,25 +393,60 @@ class Localizer:
                     results[i] = QueryResult.failure(query.name, f"{type(err).__name__}: {err}")
         return results
 
-    def _retrieve(self, maps: QueryMaps) -> Retrieval:
-        """The top keyframes by global-descriptor similarity."""
+    def _retrieve(self, maps: QueryMaps, given: tuple[int, ...] | None = None) -> Retrieval:
+        """The top keyframes by global-descriptor similarity (among those the retrieval filter
+        allows), or the ``given`` ones in their order with their similarities."""
         opts, tic = self.options, time.perf_counter()
         scores = self._db_descriptors @ self._whiten(maps.global_descriptor[None].float())[0]
-        k = min(max(opts.retrieval_top_k, opts.num_candidates), len(scores))
-        top = torch.topk(scores, k)
-        keyframes, values = top.indices.tolist(), top.values.tolist()
+        if given is not None:
+            keyframes, values = list(given), scores[list(given)].tolist()
+        else:
+            if self._retrieval_mask is not None:
+                scores = scores.masked_fill(~self._retrieval_mask, -torch.inf)
+            allowed = len(scores) if self._retrieval_mask is None else self._num_allowed
+            top = torch.topk(scores, min(max(opts.retrieval_top_k, opts.num_candidates), allowed))
+            keyframes, values = top.indices.tolist(), top.values.tolist()
         return Retrieval(
-            keyframes=tuple(keyframes[: opts.retrieval_top_k]),
-            scores=tuple(values[: opts.retrieval_top_k]),
+            keyframes=tuple(keyframes[: max(opts.retrieval_top_k, len(given or ()))]),
+            scores=tuple(values[: max(opts.retrieval_top_k, len(given or ()))]),
             candidates=tuple(keyframes[: opts.num_candidates]),
             seconds=time.perf_counter() - tic,
         )
 
+    def _prior_observers(self, prior: Pose, camera: Camera) -> tuple[list[int], str]:
+        """The keyframes whose features the LM uses from a prior pose: the nearest ones (by camera
+        centre; ``refine_candidates`` of them) that look the same way (optical axes within
+        ``PRIOR_MAX_ANGLE``: the features are not viewpoint invariant) and see at least
+        ``MIN_PRIOR_POINTS`` of their points inside the query image from the prior; and a
+        reason when there are none."""
+        prior = prior.to("cpu", torch.float64)
+        distance = torch.linalg.vector_norm(self._keyframe_centres - prior.inv().t, dim=-1)
+        cosine = self._keyframe_axes @ prior.R[2]
+        observers, best = [], 0
+        for index in torch.argsort(distance)[:PRIOR_SEARCH_KEYFRAMES].tolist():
+            if cosine[index] < math.cos(math.radians(PRIOR_MAX_ANGLE)):
+                continue
+            _, visible = camera.project(prior.transform(self.database.keyframe_points(index)))
+            count = int(visible.sum())
+            best = max(best, count)
+            if count >= MIN_PRIOR_POINTS:
+                observers.append(index)
+            if len(observers) == self.options.refine_candidates:
+                break
+        if not observers:
+            return [], (
+                f"from the prior, no keyframe looking the same way sees {MIN_PRIOR_POINTS} map "
+                f"points (at most {best})"
+            )
+        return observers, ""
+
     def _localize_one(
         self, query: PreparedQuery, maps: QueryMaps, network_seconds: float, return_details: bool
     ) -> QueryResult:
+        if query.prior is not None:
+            return self._localize_from_prior(query, maps, network_seconds, return_details)
         opts, db = self.options, self.database
-        retrieval = self._retrieve(maps)
+        retrieval = self._retrieve(maps, query.candidates)
         top1 = retrieval.candidates[0]
         rerank = None if opts.mode == "R+A" else self._rerank(retrieval.candidates, maps, query)
         ranked = rerank.ranked() if rerank else []
@@ -334,23 +457,52 @@ class Localizer:
             T_init, status = db.poses[top1], QueryStatus.RETRIEVAL_ONLY
             observers = [top1] if opts.mode == "R+A" else list(retrieval.candidates)
             message = "" if opts.mode == "R+A" else "no candidate passed PnP"
-        pose, tic = T_init, time.perf_counter()
+        tic, refinement = time.perf_counter(), None
         if opts.mode != "R+P":
             refinement = self._refine(observers, maps, query.camera, T_init)
-            if refinement.pose is not None:
-                pose, status = refinement.pose, QueryStatus.REFINED
-            else:
-                message = "; ".join(m for m in (message, refinement.message) if m)
+        winner = ranked[0] if ranked else None
+        return self._result(
+            query, maps, T_init, status, message, refinement,
+            retrieval, rerank, winner.keyframe if winner else top1, winner,
+            {"network": network_seconds, "refinement": time.perf_counter() - tic},
+            return_details,
+        )  # fmt: skip
+
+    def _localize_from_prior(
+        self, query: PreparedQuery, maps: QueryMaps, network_seconds: float, return_details: bool
+    ) -> QueryResult:
+        """Refine the caller's prior pose against the keyframes that see most of the map from it."""
+        tic = time.perf_counter()
+        observers, message = self._prior_observers(query.prior, query.camera)
+        refinement = self._refine(observers, maps, query.camera, query.prior) if observers else None
+        return self._result(
+            query, maps, query.prior, QueryStatus.PRIOR_ONLY, message, refinement,
+            Retrieval((), (), (), 0.0), None, observers[0] if observers else None, None,
+            {"network": network_seconds, "refinement": time.perf_counter() - tic},
+            return_details,
+        )  # fmt: skip
+
+    def _result(
+        self, query, maps, T_init, status, message, refinement, retrieval, rerank, keyframe,
+        winner, seconds, return_details,
+    ) -> QueryResult:  # fmt: skip
+        """The :class:`QueryResult` of the stages' outcomes: refined when the refinement gave a
+        pose, else ``status`` with the initial pose."""
+        pose = T_init
+        if refinement is not None and refinement.pose is not None:
+            pose, status = refinement.pose, QueryStatus.REFINED
+        elif refinement is not None:
+            message = "; ".join(m for m in (message, refinement.message) if m)
         timings = {
             "image": query.seconds,
-            "network": network_seconds,
+            "network": seconds["network"],
             "retrieval": retrieval.seconds,
             "matching": rerank.seconds_matching if rerank else 0.0,
             "pnp": rerank.seconds_pnp if rerank else 0.0,
-            "refinement": time.perf_counter() - tic,
+            "refinement": seconds["refinement"],
         }
         timings["total"] = sum(timings.values())
-        winner = ranked[0] if ranked else None
+        db = self.database
         return QueryResult(
             name=query.name,
             status=status,
@@ -358,23 +510,23 @@ class Localizer:
             q_from_world_init=T_init.to("cpu", torch.float64),
             num_inliers=winner.pnp.num_inliers if winner else 0,
             num_matches=winner.pnp.num_matches if winner else 0,
-            keyframe=db.names[winner.keyframe if winner else top1],
+            keyframe=None if keyframe is None else db.names[keyframe],
             retrieved=tuple(db.names[i] for i in retrieval.keyframes),
             retrieval_scores=retrieval.scores,
             timings=timings,
             message=message,
-            details=self._details(query, maps, winner, top1) if return_details else None,
+            refinement=refinement,
+            details=self._details(query, maps, winner, keyframe) if return_details else None,
         )
 
     @staticmethod
     def _details(
-        query: PreparedQuery, maps: QueryMaps, winner: Candidate | None, top1: int
+        query: PreparedQuery, maps: QueryMaps, winner: Candidate | None, keyframe: int | None
     ) -> QueryDetails:
         if winner is None:
             p2d, p3d, inliers = np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, bool)
         else:
             p2d, p3d, inliers = winner.p2d.numpy(), winner.p3d.numpy(), winner.pnp.inlier_mask
-        keyframe = winner.keyframe if winner else top1
         return QueryDetails(
             query.image, query.camera, list(maps.features), list(maps.confidences), keyframe,
             p2d, p3d, inliers,
@@ -482,6 +634,6 @@ class Localizer:
                 "hypercolumns): build a new Localizer and call load_map"
             )
         other = Localizer(self.model, options, self.device)
-        other.database, other.images_root = self.database, self.images_root
-        other._whitening, other._db_descriptors = self._whitening, self._db_descriptors
+        if self.database is not None:
+            other._attach(self.database, self.images_root, self._whitening)
         return other

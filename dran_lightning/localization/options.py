@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Any, Literal, get_args
 
@@ -24,6 +25,8 @@ class LocalizerOptions:
     Attributes:
         mode: "full" (R+P+A), "R+A", "R+P" or "light".
         retrieval_top_k: keyframes retrieved (reported); the first ``num_candidates`` are matched.
+        retrieval_filter: a regular expression (``re.search``) that a keyframe name must match to
+            be retrieved, e.g. ``/rear/`` for one camera of a multi-camera map; None = all.
         num_candidates: keyframes re-ranked by matching + PnP (the reference's ``num_dbs`` = 5).
         ratio_factor, ratio: the ratio test (``k = int(factor * h * w)``, accept ``ratio**2 *
             best >= k-th best``).
@@ -51,6 +54,7 @@ class LocalizerOptions:
 
     mode: Mode = "full"
     retrieval_top_k: int = 5
+    retrieval_filter: str | None = None
     num_candidates: int = 5
     ratio_factor: float = 0.12
     ratio: float = 0.9
@@ -73,6 +77,11 @@ class LocalizerOptions:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.compute_dtype not in get_args(ComputeDtype):
             raise ValueError(f"compute_dtype must be float32 or bfloat16, got {self.compute_dtype}")
+        if self.retrieval_filter is not None:
+            try:
+                re.compile(self.retrieval_filter)
+            except re.error as err:
+                raise ValueError(f"retrieval_filter {self.retrieval_filter!r}: {err}") from None
         for name in ("retrieval_top_k", "num_candidates", "refine_candidates", "lm_iters"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

@@ -5,11 +5,15 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from dran_lightning.geometry import Camera, Pose
+
+if TYPE_CHECKING:
+    from .refine import Refinement
 
 
 class QueryStatus(str, Enum):
@@ -19,12 +23,14 @@ class QueryStatus(str, Enum):
     - ``pnp_only``: the PnP pose of the best candidate (mode R+P, or a refinement that failed);
     - ``retrieval_only``: no candidate passed PnP and the refinement did not succeed either: the
       pose is the top-1 keyframe's (a coarse guess);
+    - ``prior_only``: the caller's prior pose, returned unrefined (the refinement from it failed);
     - ``failed``: no pose at all (unreadable image, bad camera, an error in a stage).
     """
 
     REFINED = "refined"
     PNP_ONLY = "pnp_only"
     RETRIEVAL_ONLY = "retrieval_only"
+    PRIOR_ONLY = "prior_only"
     FAILED = "failed"
 
     def __str__(self) -> str:
@@ -71,6 +77,8 @@ class QueryResult:
         retrieved: the top-K keyframe names; retrieval_scores: their descriptor similarities.
         timings: seconds per stage (image, network, retrieval, matching, pnp, refinement, total).
         message: why a stage failed or fell back ("" when all went well).
+        refinement: the LM's :class:`~dran_lightning.localization.refine.Refinement` (per-level
+            statuses and costs, valid points), None when it did not run.
         details: :class:`QueryDetails` when asked for.
     """
 
@@ -85,6 +93,7 @@ class QueryResult:
     retrieval_scores: tuple[float, ...] = ()
     timings: dict[str, float] = field(default_factory=dict)
     message: str = ""
+    refinement: Refinement | None = None
     details: QueryDetails | None = None
 
     def __post_init__(self):

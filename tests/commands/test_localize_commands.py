@@ -40,7 +40,7 @@ def test_localize_then_evaluate(bench, tmp_path, capsys):
         (tmp_path / "moved.png").rename(paths.images / missing)
     text = capsys.readouterr().out
     assert re.search(r"localized 1 / 2 queries \(refined \d, pnp_only \d, retrieval_only \d, "
-                     r"failed 1\)", text)  # fmt: skip
+                     r"prior_only 0, failed 1\)", text)  # fmt: skip
     assert f"failed {missing}: image file not found" in text
     poses = read_poses(out)
     assert list(poses) == [q.split()[0] for q in queries[1:]]

@@ -27,8 +27,9 @@ def other_value(cls, field):
     kind, default = typing.get_type_hints(cls)[field.name], field.default
     if typing.get_origin(kind) is typing.Literal:
         return next(c for c in typing.get_args(kind) if c != default)
-    if default is None:
-        return 0.05
+    if default is None:  # X | None
+        inner = next(a for a in typing.get_args(kind) if a is not type(None))
+        return {str: "db/", float: 0.05, int: 7}[inner]
     if isinstance(default, bool):
         return not default
     if isinstance(default, int):

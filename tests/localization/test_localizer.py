@@ -221,8 +221,59 @@ def test_statuses_are_strings_and_summaries_count_them():
     with pytest.raises(ValueError):
         QueryResult("d", "converged", None)
     expected = (
-        "localized 2 / 3 queries (refined 1, pnp_only 1, retrieval_only 0, failed 1)\n"
+        "localized 2 / 3 queries (refined 1, pnp_only 1, retrieval_only 0, prior_only 0, "
+        "failed 1)\n"
         "  failed c: unreadable"
     )
     assert summarize(results) == expected
     assert summarize([r.to_record() for r in results]) == expected
+
+
+def test_given_candidates_replace_the_retrieval(localizer, small_map):
+    _, images, model = small_map
+    name, other = model.image_names[1], model.image_names[3]
+    given = [other, name]  # not the retrieval's order
+    res = localizer.localize(read_image(images / name), camera(model, 1), name, candidates=given)
+    assert res.retrieved == tuple(given) and res.keyframe == name  # most inliers wins
+    assert res.status == "refined" and res.num_inliers > 100
+    dR, dt = errors(res.q_from_world, gt_pose(model, 1))
+    assert dR < 0.5 and dt < 0.05
+    with pytest.raises(ValueError, match=r"not in the map: db/999\.png"):
+        localizer.localize(read_image(images / name), camera(model, 1), candidates=["db/999.png"])
+    entries = [
+        QueryEntry(n, "PINHOLE", 320, 240, (200.0, 200.0, 160.0, 120.0))
+        for n in model.image_names[:2]
+    ]
+    results = localizer.localize_list(entries, images, candidates={entries[0].name: [other]})
+    assert results[0].retrieved == (other,)
+    assert results[1].status == "failed" and "no candidate keyframes" in results[1].message
+
+
+def test_prior_poses_are_refined_without_retrieval(localizer, small_map):
+    _, images, model = small_map
+    name, gt = model.image_names[2], gt_pose(model, 2)
+    prior = gt.retract(torch.tensor([0.08, -0.05, 0.1, 0.01, -0.02, 0.015], dtype=torch.float64))
+    res = localizer.localize(read_image(images / name), camera(model, 2), name, prior=prior)
+    assert res.status == "refined" and res.retrieved == () and res.timings["matching"] == 0
+    assert torch.allclose(res.q_from_world_init.matrix(), prior.matrix())
+    assert errors(res.q_from_world, gt)[1] < 0.3 * errors(prior, gt)[1]
+    # from a pose looking away from the whole map: nothing to refine against
+    away = Pose.from_aa(torch.tensor([0.0, np.pi, 0.0]).double(), torch.zeros(3).double()) @ gt
+    res = localizer.localize(read_image(images / name), camera(model, 2), name, prior=away)
+    assert res.status == "prior_only" and "looking the same way" in res.message
+    assert torch.allclose(res.q_from_world.matrix(), away.matrix())
+    entry = QueryEntry(name, "PINHOLE", 320, 240, (200.0, 200.0, 160.0, 120.0))
+    (missing,) = localizer.localize_list([entry], images, priors={})
+    assert missing.status == "failed" and "no prior pose" in missing.message
+
+
+def test_retrieval_filter_restricts_the_keyframes(localizer, small_map):
+    _, images, model = small_map
+    name = model.image_names[0]
+    only = localizer.with_options(retrieval_filter=r"00[23]\.png$", num_candidates=2)
+    res = only.localize(read_image(images / name), camera(model, 0), name)
+    assert set(res.retrieved) <= {"db/002.png", "db/003.png"} and len(res.retrieved) == 2
+    with pytest.raises(ValueError, match="matches no keyframe"):
+        localizer.with_options(retrieval_filter="^query/")
+    with pytest.raises(ValueError, match="retrieval_filter"):
+        LocalizerOptions(retrieval_filter="(")
