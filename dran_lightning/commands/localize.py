@@ -83,13 +83,32 @@ def register(subparsers) -> None:
     loc = subparsers.add_parser("localize", help="localize query images in a COLMAP map")
     options = _localizer_parser(loc)
     options.add_argument("--sfm", type=Path, required=True, help="COLMAP model directory")
+    options.add_argument("--images", type=Path, required=True, help="image root of the map")
     options.add_argument(
-        "--images", type=Path, required=True, help="image root of model and queries"
+        "--query-images", type=Path, default=None, help="image root of the queries (--images)"
     )
     options.add_argument(
-        "--queries", type=Path, required=True, help="name MODEL W H params... list"
-    )
+        "--queries", type=Path, nargs="+", required=True,
+        help="query lists 'name MODEL W H params...' (paths or glob patterns)",
+    )  # fmt: skip
     options.add_argument("--output", type=Path, required=True, help="POSES.txt to write")
+    options.add_argument(
+        "--log", type=Path, default=None, help="JSONL record per query, written as it finishes"
+    )
+    options.add_argument(
+        "--resume", action="store_true", help="keep the outputs, skip the queries done"
+    )
+    options.add_argument(
+        "--pairs", type=Path, default=None,
+        help="hloc pairs 'query db' per line: re-rank these instead of our retrieval",
+    )  # fmt: skip
+    options.add_argument(
+        "--export-pairs", type=Path, default=None, help="write our retrieval as hloc pairs"
+    )
+    options.add_argument(
+        "--prior-poses", type=Path, default=None,
+        help="'name qw qx qy qz tx ty tz' poses to refine (retrieval and PnP skipped)",
+    )  # fmt: skip
     options.add_argument("--database", type=Path, default=None, help="map cache (.h5)")
     options.add_argument(
         "--rebuild-database", action="store_true", help="even if built with other weights"
@@ -150,20 +169,6 @@ def _database_options(args: argparse.Namespace) -> dict:
     return {name: getattr(args, name) for name in names}
 
 
-def write_results(path: Path, results) -> int:
-    """Write the poses of ``results`` (skipping those without one); returns how many."""
-    from dran_lightning.io.lists import write_poses
-
-    poses = {}
-    for r in results:
-        if r.q_from_world is not None:
-            q, t = r.q_from_world.to_colmap()
-            poses[r.name] = (q.numpy(), t.numpy())
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_poses(path, poses)
-    return len(poses)
-
-
 def timing_table(results) -> str:
     """Median seconds per stage over the localized queries."""
     rows = [r.timings for r in results if r.status != "failed"]
@@ -173,24 +178,55 @@ def timing_table(results) -> str:
     return "median s/query: " + "  ".join(f"{s} {med[s]:.3f}" for s in TIMING_STAGES)
 
 
+def _candidates_and_priors(args: argparse.Namespace, localizer) -> tuple[dict | None, dict | None]:
+    """The ``--pairs`` candidates (every name checked against the map) and ``--prior-poses``."""
+    from dran_lightning.geometry import Pose
+    from dran_lightning.io.lists import read_pairs, read_poses
+
+    candidates = priors = None
+    if args.pairs is not None:
+        candidates = read_pairs(args.pairs)
+        known = set(localizer.database.names)
+        unknown = sorted({n for names in candidates.values() for n in names} - known)
+        if unknown:
+            raise ValueError(
+                f"{args.pairs} names {len(unknown)} images that are not in the map {args.sfm}: "
+                f"{', '.join(unknown[:5])}"
+            )
+    if args.prior_poses is not None:
+        priors = {name: Pose.from_colmap(q, t) for name, (q, t) in
+                  read_poses(args.prior_poses).items()}  # fmt: skip
+    return candidates, priors
+
+
 def run_localize(args: argparse.Namespace) -> int:
-    from dran_lightning.io.lists import read_query_list
-    from dran_lightning.localization import summarize
+    from dran_lightning.io.lists import read_query_lists
+    from dran_lightning.io.result_files import ResultFiles
+
+    from .runs import localize_into, report
 
     args = _resolve(args)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    entries = read_query_list(args.queries)
-    localizer = _make_localizer(args)
-    localizer.load_map(
-        args.sfm, args.images, args.database, rebuild=args.rebuild_database,
-        **_database_options(args),
-    )  # fmt: skip
-    results = localizer.localize_list(entries, args.images, args.batch_size, progress=True)
-    written = write_results(args.output, results)
-    print(summarize(results))
-    print(timing_table(results))
-    print(f"wrote {written} poses to {args.output}")
-    return 0
+    entries = read_query_lists(args.queries)
+    with ResultFiles(args.output, args.log, args.export_pairs, resume=args.resume) as files:
+        skipped = sum(e.name in files.done for e in entries)
+        localizer = _make_localizer(args)
+        localizer.load_map(
+            args.sfm, args.images, args.database, rebuild=args.rebuild_database,
+            **_database_options(args),
+        )  # fmt: skip
+        candidates, priors = _candidates_and_priors(args, localizer)
+        run = localize_into(
+            localizer, entries, args.query_images or args.images, files, args.batch_size,
+            candidates, priors,
+        )  # fmt: skip
+    report(run, len(entries), skipped, args.output)
+    print(timing_table(run.results))
+    written = sum(r.q_from_world is not None for r in run.results)
+    print(
+        f"wrote {written} poses to {args.output}" + (f", the log to {args.log}" if args.log else "")
+    )
+    return run.exit_code
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
@@ -206,7 +242,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
 def run_demo(args: argparse.Namespace) -> int:
     from dran_lightning.datamodules.synthetic import export_benchmark
-    from dran_lightning.io.lists import read_poses, read_query_list
+    from dran_lightning.io.lists import read_poses, read_query_list, write_poses
     from dran_lightning.localization import evaluate_poses, summarize
 
     args = _resolve(args)
@@ -231,11 +267,8 @@ def run_demo(args: argparse.Namespace) -> int:
         results = localizer.with_options(mode=mode).localize_list(
             entries, bench.images, args.batch_size, return_details=mode == "full"
         )
-        write_results(out / f"poses_{title}.txt", results)
-        estimates = {
-            r.name: r.q_from_world.to_colmap() for r in results if r.q_from_world is not None
-        }
-        estimates = {k: (q.numpy(), t.numpy()) for k, (q, t) in estimates.items()}
+        estimates = {r.name: r.colmap_pose() for r in results if r.q_from_world is not None}
+        write_poses(out / f"poses_{title}.txt", estimates)
         print()
         print(evaluate_poses(gt, estimates).format(f"== {title}: {summarize(results)}"))
         print(timing_table(results))

@@ -180,6 +180,13 @@ class OptionsParser:
             if not isinstance(value, bool):
                 raise ValueError(f"{where}: expected true or false, got {value!r}")
             return value
+        if action.nargs is not None and action.nargs != "?":  # a list of values
+            values = value if isinstance(value, list) else [value]
+            return [OptionsParser._convert_one(action, v, where) for v in values]
+        return OptionsParser._convert_one(action, value, where)
+
+    @staticmethod
+    def _convert_one(action: argparse.Action, value: Any, where: str) -> Any:
         try:
             if value is not None and action.type is not None:
                 value = action.type(str(value))
@@ -213,6 +220,8 @@ class OptionsParser:
         import yaml
 
         def plain(value: Any) -> Any:
+            if isinstance(value, (list, tuple)):
+                return [plain(v) for v in value]
             return str(value) if isinstance(value, Path) else value
 
         keep = {

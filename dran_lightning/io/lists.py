@@ -5,6 +5,8 @@
   removed only when a :class:`~dran_lightning.geometry.Camera` is built from the entry).
 - Pose files (``POSES.txt``, ``gt_poses.txt``): one line per image, ``name qw qx qy qz tx ty tz``,
   world-to-camera (``x_cam = R(q) x_world + t``), Hamilton quaternion with the scalar first.
+- Pairs files (hloc retrieval, ``pairs-query-netvlad50.txt``): one line ``query db`` per pair, the
+  pairs of a query in order of decreasing similarity.
 
 Empty lines and lines starting with ``#`` are skipped. Malformed lines raise ``ValueError`` with
 the file name and the line number.
@@ -12,6 +14,7 @@ the file name and the line number.
 
 from __future__ import annotations
 
+import glob
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -110,6 +113,32 @@ def read_query_list(path: str | Path) -> list[QueryEntry]:
     return entries
 
 
+def read_query_lists(patterns: Iterable[str | Path]) -> list[QueryEntry]:
+    """The entries of several query lists, each given as a path or a glob pattern (files in
+    sorted order), in the order given.
+
+    Raises:
+        FileNotFoundError: a pattern that matches no file.
+        ValueError: a malformed list, or a query listed in two lists (both named).
+    """
+    entries: list[QueryEntry] = []
+    source: dict[str, Path] = {}
+    for pattern in patterns:
+        text = str(pattern)
+        paths = sorted(Path(p) for p in glob.glob(text)) if glob.has_magic(text) else [Path(text)]
+        if not paths:
+            raise FileNotFoundError(f"no query list matches {text}")
+        for path in paths:
+            for entry in read_query_list(path):
+                if entry.name in source:
+                    raise ValueError(
+                        f"query {entry.name!r} is listed in {source[entry.name]} and in {path}"
+                    )
+                source[entry.name] = path
+                entries.append(entry)
+    return entries
+
+
 def write_query_list(path: str | Path, entries: Iterable[QueryEntry]) -> None:
     """Write entries as ``name MODEL W H params...`` lines (``repr`` precision)."""
     lines = [
@@ -160,19 +189,49 @@ def read_poses(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return poses
 
 
-def write_poses(path: str | Path, poses: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> None:
-    """Write ``{name: (qvec_wxyz (4,), tvec (3,))}`` as ``name qw qx qy qz tx ty tz`` lines.
+def pose_line(name: str, qvec: np.ndarray, tvec: np.ndarray) -> str:
+    """One pose-file line (newline included): unit quaternion, ``qw >= 0``, ``repr`` precision."""
+    if " " in name:
+        raise ValueError(f"image names cannot contain spaces in a pose file: {name!r}")
+    values = [*normalize_qvec(qvec).tolist(), *np.asarray(tvec, dtype=np.float64).tolist()]
+    return " ".join([name, *(repr(float(v)) for v in values)]) + "\n"
 
-    Quaternions are normalised to unit length with ``qw >= 0``; values use ``repr`` precision. The
-    file is written to a temporary name and renamed, so a crash never leaves half a file.
+
+def write_poses(path: str | Path, poses: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> None:
+    """Write ``{name: (qvec_wxyz (4,), tvec (3,))}`` as :func:`pose_line` lines.
+
+    The file is written to a temporary name and renamed, so a crash never leaves half a file.
     """
     path = Path(path)
-    lines = []
-    for name, (qvec, tvec) in poses.items():
-        if " " in name:
-            raise ValueError(f"image names cannot contain spaces in a pose file: {name!r}")
-        values = [*normalize_qvec(qvec).tolist(), *np.asarray(tvec, dtype=np.float64).tolist()]
-        lines.append(" ".join([name, *(repr(float(v)) for v in values)]) + "\n")
+    lines = [pose_line(name, qvec, tvec) for name, (qvec, tvec) in poses.items()]
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text("".join(lines), encoding="utf-8")
     tmp.replace(path)
+
+
+def read_pairs(path: str | Path) -> dict[str, list[str]]:
+    """Parse a pairs file: ``{query: [db names in file order]}`` in the order queries appear.
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: a line without exactly two names (with its number), a repeated pair, or no
+            pair at all.
+    """
+    path = Path(path)
+    pairs: dict[str, list[str]] = {}
+    seen: set[tuple[str, str]] = set()
+    for lineno, tokens in _data_lines(path):
+        if len(tokens) != 2:
+            raise ValueError(f"{path}:{lineno}: expected 'query db' (2 names), got {len(tokens)}")
+        if tuple(tokens) in seen:
+            raise ValueError(f"{path}:{lineno}: pair {tokens[0]} {tokens[1]} listed twice")
+        seen.add(tuple(tokens))
+        pairs.setdefault(tokens[0], []).append(tokens[1])
+    if not pairs:
+        raise ValueError(f"pairs file {path} has no pairs")
+    return pairs
+
+
+def pair_lines(query: str, db_names: Iterable[str]) -> str:
+    """The ``query db`` lines of one query (its candidates in order)."""
+    return "".join(f"{query} {name}\n" for name in db_names)

@@ -513,6 +513,10 @@ class Localizer:
             keyframe=None if keyframe is None else db.names[keyframe],
             retrieved=tuple(db.names[i] for i in retrieval.keyframes),
             retrieval_scores=retrieval.scores,
+            candidates=tuple(
+                (db.names[c.keyframe], c.pnp.num_inliers)
+                for c in (rerank.candidates if rerank else ())
+            ),
             timings=timings,
             message=message,
             refinement=refinement,

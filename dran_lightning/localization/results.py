@@ -75,6 +75,7 @@ class QueryResult:
         num_matches: ratio-test matches of the winning candidate.
         keyframe: the winning keyframe's name (the top-1 retrieval without PnP).
         retrieved: the top-K keyframe names; retrieval_scores: their descriptor similarities.
+        candidates: ``(keyframe name, PnP inliers)`` of every re-ranked candidate, in order.
         timings: seconds per stage (image, network, retrieval, matching, pnp, refinement, total).
         message: why a stage failed or fell back ("" when all went well).
         refinement: the LM's :class:`~dran_lightning.localization.refine.Refinement` (per-level
@@ -91,6 +92,7 @@ class QueryResult:
     keyframe: str | None = None
     retrieved: tuple[str, ...] = ()
     retrieval_scores: tuple[float, ...] = ()
+    candidates: tuple[tuple[str, int], ...] = ()
     timings: dict[str, float] = field(default_factory=dict)
     message: str = ""
     refinement: Refinement | None = None
@@ -105,25 +107,52 @@ class QueryResult:
         return cls(name, QueryStatus.FAILED, None, message=message)
 
     def to_record(self) -> dict:
-        """Plain-data view (JSON-serialisable): name, status, qvec/tvec (wxyz, or None), counts,
-        keyframe, retrieved with scores, timings, message."""
-        qvec = tvec = None
-        if self.q_from_world is not None:
-            q, t = self.q_from_world.to_colmap()
-            qvec, tvec = q.tolist(), t.tolist()
+        """Plain-data view (JSON-serialisable): name, status, qvec/tvec (wxyz, or None) and those
+        of the initial pose, counts, keyframe, retrieved with scores, candidates with inliers,
+        timings, message, and the LM's levels, statuses, costs and valid points."""
+        qvec, tvec = _colmap(self.q_from_world)
+        qvec_init, tvec_init = _colmap(self.q_from_world_init)
+        lm = None
+        if self.refinement is not None:
+            r = self.refinement
+            lm = {
+                "levels": list(r.levels),
+                "statuses": [s.name for s in r.statuses],
+                "costs": [list(c) for c in r.costs],
+                "num_points": r.num_points,
+                "num_valid": r.num_valid,
+            }
         return {
             "name": self.name,
             "status": self.status.value,
             "qvec": qvec,
             "tvec": tvec,
+            "qvec_init": qvec_init,
+            "tvec_init": tvec_init,
             "num_inliers": self.num_inliers,
             "num_matches": self.num_matches,
             "keyframe": self.keyframe,
             "retrieved": list(self.retrieved),
             "retrieval_scores": list(self.retrieval_scores),
+            "candidates": [list(c) for c in self.candidates],
             "timings": dict(self.timings),
             "message": self.message,
+            "lm": lm,
         }
+
+    def colmap_pose(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(qvec_wxyz, tvec)`` float64 arrays of the pose (for pose files), None iff failed."""
+        if self.q_from_world is None:
+            return None
+        q, t = self.q_from_world.to_colmap()
+        return q.numpy(), t.numpy()
+
+
+def _colmap(pose: Pose | None) -> tuple[list[float] | None, list[float] | None]:
+    if pose is None:
+        return None, None
+    q, t = pose.to_colmap()
+    return q.tolist(), t.tolist()
 
 
 def summarize(records: Iterable[QueryResult | Mapping]) -> str:

@@ -1,0 +1,94 @@
+"""Running a query list into result files, interruptibly (``dran localize``, ``dran benchmark``).
+
+Every result is written as soon as it exists (``io.result_files.ResultFiles``); SIGINT and SIGTERM
+end the run after the query in progress, with what was done written and the summary printed, and
+the command exits with ``128 + signal``; a rerun with ``--resume`` skips the queries done.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+
+class Interrupted(Exception):
+    """A signal asked the run to stop."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+@contextmanager
+def stop_on_signals() -> Iterator[None]:
+    """Turn SIGINT and SIGTERM into :class:`Interrupted` inside the block (main thread only)."""
+
+    def stop(signum, frame):
+        raise Interrupted(signum)
+
+    signals = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.signal(s, stop) for s in signals}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+@dataclass
+class Run:
+    """What a run did: the results of this run (resumed queries excluded), the queries it had to
+    do, and the signal that stopped it (None when it finished)."""
+
+    results: list
+    todo: int
+    interrupted: int | None = None
+
+    @property
+    def exit_code(self) -> int:
+        return 0 if self.interrupted is None else 128 + self.interrupted
+
+
+def localize_into(
+    localizer,
+    entries: Sequence,
+    image_root: str | Path,
+    files,
+    batch_size: int = 1,
+    candidates: Mapping[str, Sequence[str]] | None = None,
+    priors: Mapping | None = None,
+) -> Run:
+    """Localize the ``entries`` that ``files`` (a ``ResultFiles``) has not done yet, writing each
+    result as it comes; stops cleanly on SIGINT / SIGTERM."""
+    todo = [e for e in entries if e.name not in files.done]
+    run = Run([], len(todo))
+    try:
+        with stop_on_signals():
+            for result in localizer.iter_localize(
+                todo, image_root, batch_size, progress=True, candidates=candidates, priors=priors
+            ):
+                files.add(result.name, result.colmap_pose(), result.to_record(), result.retrieved)
+                run.results.append(result)
+    except Interrupted as stop:
+        run.interrupted = stop.signum
+    return run
+
+
+def report(run: Run, total: int, skipped: int, output: Path) -> None:
+    """Print the summary of a run (and how to finish it when it was interrupted)."""
+    from dran_lightning.localization import summarize
+
+    print(summarize(run.results))
+    if skipped:
+        print(f"resumed: {skipped} of {total} queries were already done")
+    if run.interrupted is not None:
+        name = signal.Signals(run.interrupted).name
+        print(
+            f"interrupted by {name} after {len(run.results)} of {run.todo} queries; their results "
+            f"are in {output}; rerun with --resume to finish",
+            file=sys.stderr,
+        )
