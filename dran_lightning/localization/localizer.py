@@ -27,7 +27,6 @@ import math
 import re
 import time
 from collections.abc import Iterator, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -41,12 +40,13 @@ from dran_lightning.io.images import read_image
 from dran_lightning.io.lists import QueryEntry
 from dran_lightning.optim import FixedDamping
 
-from .database import DatabaseOptions, Keyframe, MapDatabase
+from .checks import map_extent, refinement_problem
+from .database import DatabaseOptions, MapDatabase
 from .features import prepare_image
-from .matching import SparseToDenseMatches, best_per_cell, match_sparse_to_dense
 from .options import LocalizerOptions
-from .pnp import PnPResult, estimate_pose_pnp
 from .refine import Refinement, refine_pose
+from .rerank import Candidate, candidate_matches, pnp_threshold
+from .rerank import rerank as rerank_candidates
 from .results import QueryDetails, QueryResult, QueryStatus
 
 logger = logging.getLogger(__name__)
@@ -58,7 +58,8 @@ def synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-PNP_REFERENCE_SIZE = 1024
+#: Images whose pixels vary less than this (in [0, 1] units) are blank.
+MIN_IMAGE_STD = 0.5 / 255
 #: From a prior pose: keyframes searched (nearest first), the largest angle between their optical
 #: axis and the prior's (degrees), the fewest map points they must show inside the query image
 #: (the reference's ``min_points_opt``).
@@ -101,31 +102,6 @@ class Retrieval:
     scores: tuple[float, ...]
     candidates: tuple[int, ...]
     seconds: float
-
-
-@dataclass(frozen=True)
-class Candidate:
-    """One re-ranked keyframe: its matches, query pixels ``p2d (M, 2)`` and world points
-    ``p3d (M, 3)`` (CPU), and the PnP on them."""
-
-    keyframe: int
-    p2d: torch.Tensor
-    p3d: torch.Tensor
-    pnp: PnPResult
-
-
-@dataclass(frozen=True)
-class Reranking:
-    """The candidates in retrieval order and the seconds of their matching and PnP."""
-
-    candidates: tuple[Candidate, ...]
-    seconds_matching: float
-    seconds_pnp: float
-
-    def ranked(self) -> list[Candidate]:
-        """The candidates that passed PnP, most inliers first (retrieval order on ties)."""
-        successes = [c for c in self.candidates if c.pnp.success]
-        return sorted(successes, key=lambda c: -c.pnp.num_inliers)
 
 
 class Localizer:
@@ -224,6 +200,9 @@ class Localizer:
         world_from_keyframe = database.poses.inv().to("cpu", torch.float64)
         self._keyframe_centres = world_from_keyframe.t
         self._keyframe_axes = database.poses.R[..., 2, :].to("cpu", torch.float64)  # z in world
+        sample = range(0, len(database), max(1, len(database) // 16))  # a few keyframes suffice
+        depth = float(np.median([self._median_depth([i], database.poses[i]) for i in sample]))
+        self._map_extent = map_extent(self._keyframe_centres, depth)
         self._retrieval_mask, self._num_allowed = None, len(database)
         pattern = self.options.retrieval_filter
         if pattern is not None:
@@ -261,11 +240,20 @@ class Localizer:
                 None if priors is None else priors.get(entry.name, False),
             )
             image = read_image(image_root / entry.name)
-            tensor, camera = prepare_image(image, entry.camera(), self.database.options.resize_max)
+            tensor, camera = self._prepare_image(image, entry.camera())
         except (FileNotFoundError, ValueError) as err:
             logger.warning("query %s failed: %s", entry.name, err)
             return QueryResult.failure(entry.name, str(err))
         return PreparedQuery(entry.name, tensor, camera, time.perf_counter() - tic, *hints)
+
+    def _prepare_image(self, image: np.ndarray, camera: Camera) -> tuple[torch.Tensor, Camera]:
+        """``features.prepare_image`` at the database's size; a blank image (no texture at all:
+        black, white, one grey) is refused, since any pose found for it would be a guess."""
+        tensor, camera = prepare_image(image, camera, self.database.options.resize_max)
+        spread = float(tensor.std())
+        if spread < MIN_IMAGE_STD:
+            raise ValueError(f"the image is blank (pixel standard deviation {spread:.2g})")
+        return tensor, camera
 
     def _hints(self, name: str, candidates, prior) -> tuple[tuple[int, ...] | None, Pose | None]:
         """Keyframe indices of candidate names, and the prior (``False``: asked for, absent)."""
@@ -342,10 +330,10 @@ class Localizer:
                 retrieval and PnP are skipped. The status is ``refined`` when the refinement
                 passes its checks, else ``prior_only`` with the prior pose.
         """
-        db = self._require_map()
+        self._require_map()
         tic = time.perf_counter()
         hints = self._hints(name, candidates, prior)
-        tensor, camera = prepare_image(image, camera, db.options.resize_max)
+        tensor, camera = self._prepare_image(image, camera)
         query = PreparedQuery(name, tensor, camera, time.perf_counter() - tic, *hints)
         return self._localize_prepared([query], return_details)[0]
 
@@ -448,23 +436,37 @@ class Localizer:
         opts, db = self.options, self.database
         retrieval = self._retrieve(maps, query.candidates)
         top1 = retrieval.candidates[0]
-        rerank = None if opts.mode == "R+A" else self._rerank(retrieval.candidates, maps, query)
+        subset = self.light_subset if opts.mode == "light" else None
+        rerank = None
+        if opts.mode != "R+A":
+            rerank = rerank_candidates(
+                db, retrieval.candidates, maps.hypercolumn, query.camera, opts, subset
+            )
         ranked = rerank.ranked() if rerank else []
-        if ranked:
-            T_init, status, message = ranked[0].pnp.q_from_world, QueryStatus.PNP_ONLY, ""
+        winner = ranked[0] if ranked else None
+        evidence: dict = {}
+        if winner is not None:
+            T_init, status, message = winner.pnp.q_from_world, QueryStatus.PNP_ONLY, ""
             observers = [c.keyframe for c in ranked[: opts.refine_candidates]]
+            mask = torch.from_numpy(winner.pnp.inlier_mask)
+            evidence["inliers"] = (winner.p2d[mask], winner.p3d[mask])
         else:
             T_init, status = db.poses[top1], QueryStatus.RETRIEVAL_ONLY
             observers = [top1] if opts.mode == "R+A" else list(retrieval.candidates)
             message = "" if opts.mode == "R+A" else "no candidate passed PnP"
+            if rerank is not None:
+                evidence["support"] = [(c.p2d, c.p3d) for c in rerank.candidates]
         tic, refinement = time.perf_counter(), None
         if opts.mode != "R+P":
             refinement = self._refine(observers, maps, query.camera, T_init)
-        winner = ranked[0] if ranked else None
+        seconds = {"network": network_seconds, "refinement": time.perf_counter() - tic}
+        if opts.mode == "R+A" and refinement.pose is not None:  # matches to check it against
+            tic = time.perf_counter()
+            evidence["support"] = candidate_matches(db, [top1], maps.hypercolumn, opts, subset)
+            seconds["matching"] = time.perf_counter() - tic
         return self._result(
-            query, maps, T_init, status, message, refinement,
-            retrieval, rerank, winner.keyframe if winner else top1, winner,
-            {"network": network_seconds, "refinement": time.perf_counter() - tic},
+            query, maps, T_init, status, message, refinement, evidence,
+            retrieval, rerank, winner.keyframe if winner else top1, winner, seconds,
             return_details,
         )  # fmt: skip
 
@@ -475,29 +477,45 @@ class Localizer:
         tic = time.perf_counter()
         observers, message = self._prior_observers(query.prior, query.camera)
         refinement = self._refine(observers, maps, query.camera, query.prior) if observers else None
+        evidence = {"depth": self._median_depth(observers, query.prior)} if observers else {}
         return self._result(
-            query, maps, query.prior, QueryStatus.PRIOR_ONLY, message, refinement,
+            query, maps, query.prior, QueryStatus.PRIOR_ONLY, message, refinement, evidence,
             Retrieval((), (), (), 0.0), None, observers[0] if observers else None, None,
             {"network": network_seconds, "refinement": time.perf_counter() - tic},
             return_details,
         )  # fmt: skip
 
+    def _median_depth(self, keyframes: Sequence[int], q_from_world: Pose) -> float:
+        """Median depth of the keyframes' points in the frame of ``q_from_world``."""
+        pose = q_from_world.to("cpu", torch.float64)
+        points = torch.cat([self.database.keyframe_points(i) for i in keyframes])
+        return float(pose.transform(points)[:, 2].median())
+
     def _result(
-        self, query, maps, T_init, status, message, refinement, retrieval, rerank, keyframe,
-        winner, seconds, return_details,
+        self, query, maps, T_init, status, message, refinement, evidence, retrieval, rerank,
+        keyframe, winner, seconds, return_details,
     ) -> QueryResult:  # fmt: skip
-        """The :class:`QueryResult` of the stages' outcomes: refined when the refinement gave a
-        pose, else ``status`` with the initial pose."""
+        """The :class:`QueryResult` of the stages' outcomes: ``refined`` when the refinement gave
+        a pose that passes ``checks.refinement_problem`` (with the ``evidence`` of its start),
+        else ``status`` with the initial pose and the reason."""
         pose = T_init
         if refinement is not None and refinement.pose is not None:
-            pose, status = refinement.pose, QueryStatus.REFINED
+            problem = refinement_problem(
+                refinement.pose, T_init, query.camera, self._keyframe_centres, self._map_extent,
+                pnp_threshold(self.options, query.camera), self.options.pnp_min_inliers,
+                **evidence,
+            )  # fmt: skip
+            if problem:
+                message = "; ".join(m for m in (message, f"refinement rejected: {problem}") if m)
+            else:
+                pose, status = refinement.pose, QueryStatus.REFINED
         elif refinement is not None:
             message = "; ".join(m for m in (message, refinement.message) if m)
         timings = {
             "image": query.seconds,
             "network": seconds["network"],
             "retrieval": retrieval.seconds,
-            "matching": rerank.seconds_matching if rerank else 0.0,
+            "matching": (rerank.seconds_matching if rerank else 0.0) + seconds.get("matching", 0),
             "pnp": rerank.seconds_pnp if rerank else 0.0,
             "refinement": seconds["refinement"],
         }
@@ -556,78 +574,6 @@ class Localizer:
         if n <= self.options.light_points:
             return np.arange(n)
         return np.sort(np.random.RandomState(0).choice(n, self.options.light_points, replace=False))
-
-    def _match(
-        self, keyframes: list[Keyframe], subsets: list[np.ndarray], hypercolumn: torch.Tensor
-    ) -> SparseToDenseMatches:
-        """All candidates' points (concatenated: batch 1) against the ``(C, h, w)`` query
-        hypercolumn in one batched product."""
-        opts = self.options
-        light = opts.mode == "light"
-        # the full mode takes every point: no indexed copy of the hypercolumns
-        ref = torch.cat(
-            [kf.hypercolumn[s] if light else kf.hypercolumn for kf, s in zip(keyframes, subsets)]
-        )
-        return match_sparse_to_dense(
-            ref[None],
-            hypercolumn,
-            factor=opts.ratio_factor,
-            ratio=opts.ratio,
-            max_chunk_bytes=opts.match_chunk_bytes,
-            center=opts.center_hypercolumns,
-            compute_dtype=opts.torch_dtype,
-            screen=opts.match_screen and opts.torch_dtype is None,
-        )
-
-    def _rerank(
-        self, candidates: tuple[int, ...], maps: QueryMaps, query: PreparedQuery
-    ) -> Reranking:
-        """Match all candidates' points at once, then PnP per candidate."""
-        opts, db = self.options, self.database
-        tic = time.perf_counter()
-        keyframes = [db.keyframe(i) for i in candidates]
-        subsets = [
-            self.light_subset(len(kf.p3d)) if opts.mode == "light" else np.arange(len(kf.p3d))
-            for kf in keyframes
-        ]
-        matches = self._match(keyframes, subsets, maps.hypercolumn)
-        p2d_all, valid_all, cells_all, scores_all = (
-            x[0].cpu() for x in (matches.p2d, matches.valid, matches.cell, matches.score)
-        )
-        seconds_matching = time.perf_counter() - tic
-        tic = time.perf_counter()
-        problems, start = [], 0
-        for kf, subset in zip(keyframes, subsets):
-            part = slice(start, start + len(subset))
-            valid = valid_all[part].clone()
-            if opts.unique_cells:
-                index_valid = valid.nonzero().squeeze(1)
-                keep = best_per_cell(cells_all[part][valid], scores_all[part][valid])
-                valid[index_valid[~keep]] = False
-            problems.append((p2d_all[part][valid], kf.p3d[subset].cpu()[valid]))
-            start = part.stop
-        max_error = opts.pnp_max_error * float(query.camera.size.max()) / PNP_REFERENCE_SIZE
-
-        def solve(problem):
-            return estimate_pose_pnp(
-                *problem,
-                query.camera,
-                max_error=max_error,
-                min_matches=opts.pnp_min_matches,
-                min_inliers=opts.pnp_min_inliers,
-            )
-
-        # pycolmap releases the GIL: the candidates' RANSACs run side by side (seeded: the same
-        # results as one after the other)
-        with ThreadPoolExecutor(max(1, min(len(problems), torch.get_num_threads()))) as pool:
-            results = list(pool.map(solve, problems))
-        return Reranking(
-            tuple(
-                Candidate(i, *problem, r) for i, problem, r in zip(candidates, problems, results)
-            ),
-            seconds_matching,
-            time.perf_counter() - tic,
-        )
 
     def with_options(self, **changes) -> Localizer:
         """A localizer sharing this model and map with some options changed (e.g. the mode)."""

@@ -1,25 +1,33 @@
 """The pipeline with the embedded default weights on a tiny procedural benchmark."""
 
+import numpy as np
 import pytest
 import torch
 
 from dran_lightning.geometry import Pose
 from dran_lightning.io.checkpoint import DEFAULT_CHECKPOINT
 from dran_lightning.io.images import read_image
-from dran_lightning.io.lists import read_poses, read_query_list
+from dran_lightning.io.lists import QueryEntry, read_poses, read_query_list
 from dran_lightning.localization import Localizer, refine_pose
 from dran_lightning.localization.features import prepare_image
 
 pytestmark = pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no embedded weights")
 
 
-def test_embedded_weights_pose_per_query_and_refinement(tmp_path):
+@pytest.fixture(scope="module")
+def embedded(tmp_path_factory):
     from dran_lightning.datamodules.synthetic import export_benchmark
 
-    bench = export_benchmark(tmp_path / "b", seed=0, num_db=6, queries_per_condition=1,
+    root = tmp_path_factory.mktemp("embedded")
+    bench = export_benchmark(root / "b", seed=0, num_db=6, queries_per_condition=1,
                              image_size=(320, 240))  # fmt: skip
     loc = Localizer.from_checkpoint(None, num_candidates=3, lm_iters=30, lm_damping=1e-2)
-    loc.load_map(bench.sfm, bench.images, tmp_path / "db.h5", progress=False)
+    loc.load_map(bench.sfm, bench.images, root / "db.h5", progress=False)
+    return bench, loc
+
+
+def test_embedded_weights_pose_per_query_and_refinement(embedded):
+    bench, loc = embedded
     entries = read_query_list(bench.queries)
     results = loc.localize_list(entries, bench.images)
     assert [r.name for r in results] == [e.name for e in entries]
@@ -48,3 +56,29 @@ def test_embedded_weights_pose_per_query_and_refinement(tmp_path):
         before.append(float((init.inv() @ T).magnitude()[1]))
         after.append(float((pose.inv() @ T).magnitude()[1]))
     assert sum(after) < 0.6 * sum(before), (before, after)
+
+
+@pytest.mark.parametrize("mode", ["full", "R+A"])
+def test_junk_queries_are_never_refined(embedded, mode):
+    bench, loc = embedded
+    loc = loc.with_options(mode=mode)
+    entry = read_query_list(bench.queries)[0]
+    image = read_image(bench.images / entry.name)
+    rng = np.random.default_rng(0)
+    for blank in (np.zeros_like(image), np.ones_like(image), np.full_like(image, 0.5)):
+        with pytest.raises(ValueError, match="the image is blank"):
+            loc.localize(blank, entry.camera(), entry.name)
+    junk = {
+        "noise": rng.random(image.shape).astype(np.float32),
+        "mirrored": np.ascontiguousarray(image[:, ::-1]),
+        "upside down": np.ascontiguousarray(image[::-1]),
+    }
+    for what, picture in junk.items():
+        result = loc.localize(picture, entry.camera(), entry.name)
+        assert result.status != "refined", (what, result.message)
+        if result.refinement is not None and result.refinement.pose is not None:
+            assert "refinement rejected" in result.message, what
+    params = list(entry.params)
+    params[:2] = [1e9, 1e9]  # a focal length that puts the camera absurdly far away
+    far = QueryEntry(entry.name, entry.model, entry.width, entry.height, tuple(params))
+    assert loc.localize(image, far.camera(), entry.name).status != "refined"

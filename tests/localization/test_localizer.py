@@ -106,7 +106,7 @@ def test_refinement_reduces_error_from_perturbed_pose(localizer, small_map):
 
 def test_fallback_without_pnp_and_bad_queries(tmp_path, localizer, small_map):
     _, images, model = small_map
-    strict = localizer.with_options(pnp_min_inliers=10_000)
+    strict = localizer.with_options(pnp_min_matches=10_000)  # PnP never runs
     name = model.image_names[2]
     res = strict.localize(read_image(images / name), camera(model, 2), name)
     # no PnP success: refined from the top-1 keyframe's pose with all candidates' observations

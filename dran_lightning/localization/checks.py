@@ -1,0 +1,121 @@
+"""When a refined pose is called ``refined``: the checks of :func:`refinement_problem`.
+
+The LM reports success whenever it kept enough points at every level, which it also does when it
+slides off to a wrong pose (a wrong PnP pose, a junk image, a bad camera). A refined pose is kept
+only when it also passes, in this order:
+
+1. **Every level ran** without failing (``LMStatus`` TOO_FEW_POINTS, SINGULAR, NAN).
+2. **It lies in the map**: the camera is at most the map's extent (:func:`map_extent`) from the
+   nearest keyframe.
+3. **The sparse matches support it**, where there are any:
+
+   - from a PnP pose: that PnP's inliers still agree with the refined pose, their median
+     reprojection error within the RANSAC threshold (a refinement that drifts away from the
+     matches that produced its start is not trusted);
+   - from the top-1 keyframe (every candidate failed PnP, and in mode R+A, which matches the
+     top-1 keyframe's points for this check): at least ``pnp_min_inliers`` matches of one
+     candidate reproject within the RANSAC threshold.
+
+4. **From a prior** (no matches, by design): the refinement moved the camera by less than
+   ``PRIOR_MAX_ROTATION`` degrees and half the median depth of the points it aligned.
+
+A pose that fails is returned with the status of its start (``pnp_only``, ``retrieval_only``,
+``prior_only``) and the reason in ``QueryResult.message``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from dran_lightning.geometry import Camera, Pose
+
+PRIOR_MAX_ROTATION = 30.0
+
+
+def reprojection_errors(
+    camera: Camera, q_from_world: Pose, p2d: torch.Tensor, p3d: torch.Tensor
+) -> torch.Tensor:
+    """Pixel distances ``(M,)`` between ``p2d (M, 2)`` and the projections of ``p3d (M, 3)``
+    (inf for points behind the camera or outside the image)."""
+    p3d = torch.as_tensor(p3d, dtype=torch.float64)
+    camera, pose = camera.to("cpu", torch.float64), q_from_world.to("cpu", torch.float64)
+    projected, visible = camera.project(pose.transform(p3d))
+    error = torch.linalg.vector_norm(projected - torch.as_tensor(p2d, dtype=torch.float64), dim=-1)
+    return torch.where(visible, error, torch.inf)
+
+
+def count_agreeing(
+    camera: Camera, q_from_world: Pose, matches: Sequence[tuple], max_error: float
+) -> int:
+    """The most matches ``(p2d, p3d)`` of one keyframe that reproject within ``max_error``."""
+    counts = [
+        int((reprojection_errors(camera, q_from_world, p2d, p3d) <= max_error).sum())
+        for p2d, p3d in matches
+        if len(p2d)
+    ]
+    return max(counts, default=0)
+
+
+def map_extent(keyframe_centres: torch.Tensor, scene_depth: float) -> float:
+    """How far from the nearest keyframe a camera may be: the diagonal of the keyframes'
+    bounding box, or the median scene depth when that is larger (a map of few keyframes)."""
+    diagonal = float(torch.linalg.vector_norm(keyframe_centres.amax(0) - keyframe_centres.amin(0)))
+    return max(diagonal, scene_depth)
+
+
+def refinement_problem(
+    refined: Pose,
+    start: Pose,
+    camera: Camera,
+    keyframe_centres: torch.Tensor,
+    extent: float,
+    max_error: float,
+    min_support: int,
+    inliers: tuple[torch.Tensor, torch.Tensor] | None = None,
+    support: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None,
+    depth: float | None = None,
+) -> str:
+    """Why the ``refined`` pose (started from ``start``) is not trusted, "" when it is.
+
+    Args:
+        refined, start: world-to-query poses; camera: the query camera of the network input.
+        keyframe_centres: ``(M, 3)`` keyframe camera centres; extent: :func:`map_extent`.
+        max_error: the RANSAC threshold in pixels; min_support: matches a pose needs.
+        inliers: ``(p2d, p3d)`` of the PnP that gave ``start`` (check 3, PnP start).
+        support: per keyframe ``(p2d, p3d)`` matches (check 3, keyframe start).
+        depth: median depth of the aligned points from ``start`` (check 4, prior start).
+    """
+    centre = refined.to("cpu", torch.float64).inv().t
+    distance = float(torch.linalg.vector_norm(keyframe_centres - centre, dim=-1).min())
+    if distance > extent:
+        return (
+            f"the refined camera is {distance:.3g} from the nearest keyframe (map extent "
+            f"{extent:.3g})"
+        )
+    if inliers is not None:
+        error = float(reprojection_errors(camera, refined, *inliers).median())
+        if not error <= max_error:
+            return (
+                f"the PnP inliers reproject {error:.3g} px from their matches after refinement "
+                f"(threshold {max_error:.3g} px)"
+            )
+    if support is not None:
+        agreeing = count_agreeing(camera, refined, support, max_error)
+        if agreeing < min_support:
+            return (
+                f"only {agreeing} matches agree with the refined pose within {max_error:.3g} px "
+                f"(needs {min_support})"
+            )
+    if depth is not None:
+        # start o refined^-1 takes the refined camera to the start's: its translation is the
+        # distance between the two camera centres
+        moved = start.to("cpu", torch.float64) @ refined.to("cpu", torch.float64).inv()
+        dR, dt = moved.magnitude()
+        if float(dR) > PRIOR_MAX_ROTATION or float(dt) > 0.5 * depth:
+            return (
+                f"the refinement moved the prior by {float(dR):.3g} deg and {float(dt):.3g} "
+                f"(limits {PRIOR_MAX_ROTATION:g} deg, half the scene depth {0.5 * depth:.3g})"
+            )
+    return ""

@@ -1,0 +1,129 @@
+"""Re-ranking of the retrieved keyframes: their points matched into the query in one batched
+product (``matching``), then PnP + RANSAC per keyframe (``pnp``), side by side on threads."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from dran_lightning.geometry import Camera
+
+from .database import MapDatabase
+from .matching import best_per_cell, match_sparse_to_dense
+from .options import LocalizerOptions
+from .pnp import PnPResult, estimate_pose_pnp
+
+#: The image size (longer side, pixels) at which ``LocalizerOptions.pnp_max_error`` holds.
+PNP_REFERENCE_SIZE = 1024
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One re-ranked keyframe: its matches, query pixels ``p2d (M, 2)`` and world points
+    ``p3d (M, 3)`` (CPU), and the PnP on them."""
+
+    keyframe: int
+    p2d: torch.Tensor
+    p3d: torch.Tensor
+    pnp: PnPResult
+
+
+@dataclass(frozen=True)
+class Reranking:
+    """The candidates in retrieval order and the seconds of their matching and PnP."""
+
+    candidates: tuple[Candidate, ...]
+    seconds_matching: float
+    seconds_pnp: float
+
+    def ranked(self) -> list[Candidate]:
+        """The candidates that passed PnP, most inliers first (retrieval order on ties)."""
+        successes = [c for c in self.candidates if c.pnp.success]
+        return sorted(successes, key=lambda c: -c.pnp.num_inliers)
+
+
+def pnp_threshold(options: LocalizerOptions, camera: Camera) -> float:
+    """The RANSAC inlier threshold in pixels of ``camera``'s image (scaled from 1024 px)."""
+    return options.pnp_max_error * float(camera.size.max()) / PNP_REFERENCE_SIZE
+
+
+def candidate_matches(
+    database: MapDatabase,
+    keyframes: Sequence[int],
+    hypercolumn: torch.Tensor,
+    options: LocalizerOptions,
+    subset: Callable[[int], np.ndarray] | None = None,
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Per keyframe, the ratio-test matches of its points (``subset`` of them, e.g. light mode)
+    in the ``(C, h, w)`` query hypercolumn: ``(p2d (M, 2), p3d (M, 3))`` on the CPU, one match per
+    query cell when ``options.unique_cells``. All keyframes share one batched product."""
+    cached = [database.keyframe(i) for i in keyframes]
+    picks = [subset(len(kf.p3d)) if subset else None for kf in cached]
+    # without a subset every point is taken: no indexed copy of the hypercolumns
+    ref = torch.cat(
+        [kf.hypercolumn if s is None else kf.hypercolumn[s] for kf, s in zip(cached, picks)]
+    )
+    matches = match_sparse_to_dense(
+        ref[None],
+        hypercolumn,
+        factor=options.ratio_factor,
+        ratio=options.ratio,
+        max_chunk_bytes=options.match_chunk_bytes,
+        center=options.center_hypercolumns,
+        compute_dtype=options.torch_dtype,
+        screen=options.match_screen and options.torch_dtype is None,
+    )
+    p2d_all, valid_all, cells_all, scores_all = (
+        x[0].cpu() for x in (matches.p2d, matches.valid, matches.cell, matches.score)
+    )
+    out, start = [], 0
+    for kf, pick in zip(cached, picks):
+        p3d = kf.p3d.cpu() if pick is None else kf.p3d[pick].cpu()
+        part = slice(start, start + len(p3d))
+        valid = valid_all[part].clone()
+        if options.unique_cells:
+            index_valid = valid.nonzero().squeeze(1)
+            keep = best_per_cell(cells_all[part][valid], scores_all[part][valid])
+            valid[index_valid[~keep]] = False
+        out.append((p2d_all[part][valid], p3d[valid]))
+        start = part.stop
+    return out
+
+
+def rerank(
+    database: MapDatabase,
+    keyframes: Sequence[int],
+    hypercolumn: torch.Tensor,
+    camera: Camera,
+    options: LocalizerOptions,
+    subset: Callable[[int], np.ndarray] | None = None,
+) -> Reranking:
+    """Match the ``keyframes``' points into the query, then PnP per keyframe."""
+    tic = time.perf_counter()
+    problems = candidate_matches(database, keyframes, hypercolumn, options, subset)
+    seconds_matching = time.perf_counter() - tic
+    tic = time.perf_counter()
+    max_error = pnp_threshold(options, camera)
+
+    def solve(problem):
+        return estimate_pose_pnp(
+            *problem,
+            camera,
+            max_error=max_error,
+            min_matches=options.pnp_min_matches,
+            min_inliers=options.pnp_min_inliers,
+        )
+
+    # pycolmap releases the GIL: the keyframes' RANSACs run side by side (seeded: the same
+    # results as one after the other)
+    with ThreadPoolExecutor(max(1, min(len(problems), torch.get_num_threads()))) as pool:
+        results = list(pool.map(solve, problems))
+    candidates = tuple(
+        Candidate(i, *problem, result) for i, problem, result in zip(keyframes, problems, results)
+    )
+    return Reranking(candidates, seconds_matching, time.perf_counter() - tic)
