@@ -1,27 +1,46 @@
 """On-disk cache of a map database (HDF5): per keyframe, what localization needs.
 
-Layout of ``DB.h5``::
+Layout of ``DB.h5`` (format 2)::
 
-    attrs: format (int), fingerprint (JSON), complete (bool)
+    attrs: format (int), fingerprint (JSON), model_signatures (JSON), complete (bool),
+           checksum (of the six arrays below)
     names (M,) str; cameras (M, 10) f64; R_cam_from_world (M, 3, 3) f64; t_cam_from_world (M, 3)
-    global_descriptors (M, D)                      (written when complete)
+    image_signatures (M,) str: JSON signature of the image each keyframe record was computed from
+    global_descriptors (M, D)
     keyframes/<index>/                             (one group per keyframe, index = row above)
         point_index (N,) i64 into the model's points; p3d (N, 3) f64 world coordinates
         hypercolumn (N, Ch); features_<l> (N, C_l) L2-normalised; confidences_<l> (N,)
         global_descriptor (D,)
+        attrs: complete (bool), checksum (of its datasets), image (JSON signature)
 
 Writing is resumable and atomic: a build writes ``DB.h5.partial`` keyframe by keyframe (each
-group flushed as it is computed), a restarted build with the same fingerprint skips the groups
-already there, and the finished file is renamed to ``DB.h5``, so ``DB.h5`` is never incomplete.
-The fingerprint (a JSON dict: model files, image files, weights hash, options) decides whether a
-cache or a partial build is still valid.
+group flushed as it is computed), a restarted build with the same fingerprint keeps the records
+already there, and the finished file (the arrays above written last) is renamed to ``DB.h5``, so
+``DB.h5`` is never incomplete and is only ever replaced as a whole.
+
+Integrity: every keyframe record carries a CRC-32 of its datasets (names, dtypes, shapes and
+bytes), checked each time it is read; the file's arrays carry one, checked when it is opened, and
+HDF5 writes its own metadata with checksums. A failed check raises
+:class:`DamagedDatabaseError` naming the file and the record. CRC-32 finds accidental damage (a
+disk, a copy, a program writing over the file), not a deliberate forgery.
+
+Signatures: the fingerprint (JSON: the sha256 of each model file, the hash of the network
+weights, the options, the format) says for which inputs a file or a partial build was made.
+Each record also stores the signature of its image file, :func:`file_signature`: size, mtime,
+ctime and the sha256 of the content. A file whose size, mtime and ctime are all unchanged is
+taken as unchanged without being read; otherwise its content is hashed. So a same-size edit whose
+mtime was put back is still found (putting the mtime back changes the ctime), and a copied or
+touched but identical file costs one hash, not a recomputation.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
+import zlib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,18 +48,58 @@ import h5py
 import numpy as np
 import torch
 
-FORMAT_VERSION = 1
+logger = logging.getLogger(__name__)
+
+FORMAT_VERSION = 2
 NUM_LEVELS = 3
+#: HDF5 1.8 object formats and later carry metadata checksums; capped at 1.10 for old readers.
+LIBVER = ("v108", "v110")
+RECORD_DATASETS = (
+    "point_index",
+    "p3d",
+    "hypercolumn",
+    "global_descriptor",
+    *(f"features_{level}" for level in range(NUM_LEVELS)),
+    *(f"confidences_{level}" for level in range(NUM_LEVELS)),
+)
+HEADER_DATASETS = ("names", "cameras", "R_cam_from_world", "t_cam_from_world",
+                   "image_signatures", "global_descriptors")  # fmt: skip
+_CHUNK = 1 << 22
 
 
-def file_signatures(root: str | Path, names: list[str] | tuple[str, ...]) -> str:
-    """sha256 over ``(name, size, mtime_ns)`` of files under ``root`` (cheap change detection)."""
+class DamagedDatabaseError(ValueError):
+    """A database file, or one keyframe record of it (``index``), fails its checks."""
+
+    def __init__(self, path: str | Path, problem: str, index: int | None = None):
+        self.path, self.problem, self.index = Path(path), problem, index
+        where = str(path) if index is None else f"{path}, keyframe record {index}"
+        super().__init__(f"{where}: {problem}")
+
+
+def partial_path(path: str | Path) -> Path:
+    """The file a build of ``path`` writes before it is renamed into place."""
+    path = Path(path)
+    return path.with_name(path.name + ".partial")
+
+
+def file_signature(path: str | Path, known: Mapping | None = None) -> dict:
+    """``{"size", "mtime_ns", "ctime_ns", "sha256"}`` of a file.
+
+    The content is hashed unless ``known`` (an earlier signature of the same file) has the same
+    size, mtime and ctime, in which case its sha256 is reused without reading the file.
+
+    Raises:
+        OSError: the file cannot be read (FileNotFoundError when it is absent).
+    """
+    stat = Path(path).stat()
+    signature = {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns, "ctime_ns": stat.st_ctime_ns}
+    if known and "sha256" in known and all(known.get(k) == v for k, v in signature.items()):
+        return {**signature, "sha256": known["sha256"]}
     digest = hashlib.sha256()
-    root = Path(root)
-    for name in names:
-        stat = (root / name).stat()
-        digest.update(f"{name}\0{stat.st_size}\0{stat.st_mtime_ns}\n".encode())
-    return digest.hexdigest()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(_CHUNK), b""):
+            digest.update(chunk)
+    return {**signature, "sha256": digest.hexdigest()}
 
 
 def state_dict_hash(state_dict: dict[str, torch.Tensor]) -> str:
@@ -54,6 +113,25 @@ def state_dict_hash(state_dict: dict[str, torch.Tensor]) -> str:
         digest.update(f"{key}:{tuple(tensor.shape)}:{tensor.dtype}\n".encode())
         digest.update(tensor.view(-1).view(torch.uint8).numpy().tobytes())
     return digest.hexdigest()
+
+
+def checksum(arrays: Mapping[str, np.ndarray]) -> str:
+    """CRC-32 over the names, dtypes, shapes and bytes of numeric arrays (sorted by name)."""
+    crc = 0
+    for name in sorted(arrays):
+        array = np.ascontiguousarray(arrays[name])
+        crc = zlib.crc32(f"{name}:{array.dtype.str}:{array.shape}\n".encode(), crc)
+        crc = zlib.crc32(array.reshape(-1).view(np.uint8), crc)
+    return f"crc32:{crc:08x}"
+
+
+def _text_bytes(values: Sequence[str]) -> np.ndarray:
+    """Strings as one uint8 array for :func:`checksum`."""
+    return np.frombuffer("\n".join(values).encode(), dtype=np.uint8)
+
+
+def _strings(dataset) -> tuple[str, ...]:
+    return tuple(v.decode() if isinstance(v, bytes) else str(v) for v in dataset[()])
 
 
 @dataclass(frozen=True)
@@ -76,99 +154,178 @@ class KeyframeRecord:
     confidences: tuple[np.ndarray, ...]
     global_descriptor: np.ndarray
 
+    def arrays(self, dtype=np.float32) -> dict[str, np.ndarray]:
+        """The record's datasets as stored (hypercolumn, features, confidences in ``dtype``)."""
+        out = {
+            "point_index": self.point_index.astype(np.int64, copy=False),
+            "p3d": self.p3d.astype(np.float64, copy=False),
+            "hypercolumn": self.hypercolumn.astype(dtype, copy=False),
+            "global_descriptor": self.global_descriptor.astype(np.float32, copy=False),
+        }
+        for level in range(NUM_LEVELS):
+            out[f"features_{level}"] = self.features[level].astype(dtype, copy=False)
+            out[f"confidences_{level}"] = self.confidences[level].astype(dtype, copy=False)
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> KeyframeRecord:
+        return cls(
+            point_index=arrays["point_index"],
+            p3d=arrays["p3d"],
+            hypercolumn=arrays["hypercolumn"],
+            features=tuple(arrays[f"features_{level}"] for level in range(NUM_LEVELS)),
+            confidences=tuple(arrays[f"confidences_{level}"] for level in range(NUM_LEVELS)),
+            global_descriptor=arrays["global_descriptor"],
+        )
+
+
+def _read_record(keyframes, path: Path, index: int) -> tuple[KeyframeRecord, dict]:
+    """Record ``index`` of a ``keyframes`` group and the signature of its image, verified."""
+    try:
+        group = keyframes[str(index)]
+        if not group.attrs.get("complete"):
+            raise DamagedDatabaseError(path, "incomplete record", index)
+        arrays = {name: group[name][()] for name in RECORD_DATASETS}
+        stored, image = str(group.attrs["checksum"]), json.loads(group.attrs["image"])
+    except DamagedDatabaseError:
+        raise
+    except (KeyError, OSError, RuntimeError, TypeError, ValueError) as err:
+        raise DamagedDatabaseError(
+            path, f"unreadable record ({type(err).__name__}: {err})", index
+        ) from err
+    if checksum(arrays) != stored:
+        raise DamagedDatabaseError(path, "checksum mismatch: its data changed after writing", index)
+    return KeyframeRecord.from_arrays(arrays), image
+
 
 def read_fingerprint(path: str | Path) -> dict | None:
-    """The fingerprint of a database file, or None when it is absent or unreadable."""
+    """The fingerprint of a database file or partial build, None when absent or unreadable."""
     try:
         with h5py.File(path, "r") as f:
             return json.loads(f.attrs["fingerprint"])
-    except (OSError, KeyError, ValueError):
+    except (OSError, KeyError, TypeError, ValueError):
         return None
 
 
 class DatabaseWriter:
     """Resumable writer of ``path`` through ``path.partial`` (see the module docstring).
 
+    A partial build made for another fingerprint, or unreadable, is started again; its records
+    that fail their checksum (the one being written when a build was killed) are dropped.
+
     Args:
         path: final database file.
         fingerprint: JSON-serialisable dict describing the inputs.
+        model_signatures: ``{file name: file_signature}`` of the model files.
         names, cameras (M, 10), R_cam_from_world (M, 3, 3), t_cam_from_world (M, 3): keyframes.
         half: store hypercolumns and features as float16.
+
+    Attributes:
+        images: ``{index: image signature}`` of the records written so far.
     """
 
     def __init__(
         self,
         path: str | Path,
         fingerprint: dict,
-        names: tuple[str, ...],
+        model_signatures: dict,
+        names: Sequence[str],
         cameras: np.ndarray,
         R_cam_from_world: np.ndarray,
         t_cam_from_world: np.ndarray,
         half: bool = False,
     ):
-        self.path = Path(path)
-        self.partial = self.path.with_name(self.path.name + ".partial")
+        self.path, self.partial = Path(path), partial_path(path)
         self.dtype = np.float16 if half else np.float32
+        self.header = {
+            "names": tuple(names),
+            "cameras": np.asarray(cameras, np.float64),
+            "R_cam_from_world": np.asarray(R_cam_from_world, np.float64),
+            "t_cam_from_world": np.asarray(t_cam_from_world, np.float64),
+        }
+        self.model_signatures = model_signatures
         text = json.dumps(fingerprint, sort_keys=True)
-        if self.partial.exists() and read_fingerprint(self.partial) != json.loads(text):
-            self.partial.unlink()
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.file = h5py.File(self.partial, "a")
-        if "names" not in self.file:
+        self.file = self._open(json.loads(text))
+        if "keyframes" not in self.file:
             self.file.attrs["format"] = FORMAT_VERSION
             self.file.attrs["fingerprint"] = text
             self.file.attrs["complete"] = False
-            self.file.create_dataset(
-                "names", data=np.array(names, dtype=object), dtype=h5py.string_dtype()
-            )
-            self.file.create_dataset("cameras", data=np.asarray(cameras, np.float64))
-            self.file.create_dataset(
-                "R_cam_from_world", data=np.asarray(R_cam_from_world, np.float64)
-            )
-            self.file.create_dataset(
-                "t_cam_from_world", data=np.asarray(t_cam_from_world, np.float64)
-            )
             self.file.create_group("keyframes")
             self.file.flush()
-        self.num_keyframes = len(names)
+        self.images: dict[int, dict] = {}
+        for key in list(self.file["keyframes"]):
+            try:
+                self.images[int(key)] = _read_record(
+                    self.file["keyframes"], self.partial, int(key)
+                )[1]
+            except DamagedDatabaseError as err:
+                logger.info("%s: computing it again", err)
+                self.discard(int(key))
 
-    def done(self) -> set[int]:
-        """Indices of the keyframes already written (complete groups only)."""
-        return {int(k) for k, g in self.file["keyframes"].items() if g.attrs.get("complete")}
-
-    def write(self, index: int, record: KeyframeRecord) -> None:
-        """Write one keyframe and flush it to disk."""
-        group_name = str(index)
-        keyframes = self.file["keyframes"]
-        if group_name in keyframes:
-            del keyframes[group_name]
-        g = keyframes.create_group(group_name)
-        g.create_dataset("point_index", data=record.point_index.astype(np.int64))
-        g.create_dataset("p3d", data=record.p3d.astype(np.float64))
-        g.create_dataset("hypercolumn", data=record.hypercolumn.astype(self.dtype))
-        g.create_dataset("global_descriptor", data=record.global_descriptor.astype(np.float32))
-        for level in range(NUM_LEVELS):
-            g.create_dataset(f"features_{level}", data=record.features[level].astype(self.dtype))
-            g.create_dataset(
-                f"confidences_{level}", data=record.confidences[level].astype(self.dtype)
+    def _open(self, fingerprint: dict) -> h5py.File:
+        if self.partial.exists():
+            found = read_fingerprint(self.partial)
+            if found == fingerprint:
+                try:
+                    return h5py.File(self.partial, "a", libver=LIBVER)
+                except OSError as err:
+                    found = f"unreadable ({err})"
+            logger.warning(
+                "partial build %s %s: starting it again",
+                self.partial,
+                "was made for other inputs" if isinstance(found, dict) else found or "unreadable",
             )
-        g.attrs["complete"] = True
+            self.partial.unlink()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        return h5py.File(self.partial, "w", libver=LIBVER)
+
+    def discard(self, index: int) -> None:
+        """Forget the record of keyframe ``index`` (its image changed, or it is damaged)."""
+        self.images.pop(index, None)
+        if str(index) in self.file["keyframes"]:
+            del self.file["keyframes"][str(index)]
+
+    def write(self, index: int, record: KeyframeRecord, image_signature: dict) -> None:
+        """Write one keyframe record with the signature of its image and flush it to disk."""
+        arrays = record.arrays(self.dtype)
+        self.discard(index)
+        group = self.file["keyframes"].create_group(str(index))
+        for name, array in arrays.items():
+            group.create_dataset(name, data=array)
+        group.attrs["image"] = json.dumps(image_signature, sort_keys=True)
+        group.attrs["checksum"] = checksum(arrays)
+        group.attrs["complete"] = True
         self.file.flush()
+        self.images[index] = image_signature
 
     def finalize(self) -> Path:
-        """Check every keyframe is there, write the descriptor matrix, rename into place."""
-        missing = set(range(self.num_keyframes)) - self.done()
+        """Check every keyframe is there, write the file's arrays, rename into place."""
+        num = len(self.header["names"])
+        missing = set(range(num)) - set(self.images)
         if missing:
             raise RuntimeError(
                 f"cannot finalize {self.path}: keyframes {sorted(missing)[:5]} missing"
             )
         keyframes = self.file["keyframes"]
-        descriptors = np.stack(
-            [keyframes[str(i)]["global_descriptor"][()] for i in range(self.num_keyframes)]
-        )
-        if "global_descriptors" in self.file:
-            del self.file["global_descriptors"]
-        self.file.create_dataset("global_descriptors", data=descriptors)
+        header = {
+            **self.header,
+            "image_signatures": tuple(
+                json.dumps(self.images[i], sort_keys=True) for i in range(num)
+            ),
+            "global_descriptors": np.stack(
+                [keyframes[str(i)]["global_descriptor"][()] for i in range(num)]
+            ),
+        }
+        for name in HEADER_DATASETS:
+            if name in self.file:
+                del self.file[name]
+            if name in ("names", "image_signatures"):
+                data = np.array(header[name], dtype=object)
+                self.file.create_dataset(name, data=data, dtype=h5py.string_dtype())
+            else:
+                self.file.create_dataset(name, data=header[name])
+        self.file.attrs["model_signatures"] = json.dumps(self.model_signatures, sort_keys=True)
+        self.file.attrs["checksum"] = checksum(_checksummed(header))
         self.file.attrs["complete"] = True
         self.file.close()
         os.replace(self.partial, self.path)
@@ -185,12 +342,27 @@ class DatabaseWriter:
         self.close()
 
 
+def _checksummed(header: Mapping) -> dict[str, np.ndarray]:
+    """The file's arrays as :func:`checksum` takes them (strings joined into bytes)."""
+    out = {}
+    for name in HEADER_DATASETS:
+        value = header[name]
+        out[name] = _text_bytes(value) if name in ("names", "image_signatures") else value
+    return out
+
+
 class DatabaseFile:
-    """Read access to a finished database file (keyframe records read on demand).
+    """Read access to a finished database file (keyframe records read and verified on demand).
+
+    Attributes:
+        fingerprint, model_signatures: dicts (see the module docstring).
+        names (M,), cameras (M, 10), R_cam_from_world (M, 3, 3), t_cam_from_world (M, 3),
+        global_descriptors (M, D), image_signatures: M dicts.
 
     Raises:
         FileNotFoundError: no file at ``path``.
-        ValueError: not a database file of this format, or an incomplete one.
+        DamagedDatabaseError: not readable as a database, or its arrays fail their checksum.
+        ValueError: a database of another format version, or an incomplete one.
     """
 
     def __init__(self, path: str | Path):
@@ -199,34 +371,51 @@ class DatabaseFile:
             raise FileNotFoundError(f"map database not found: {self.path}")
         try:
             self.file = h5py.File(self.path, "r")
-        except OSError as err:
-            raise ValueError(f"{self.path} is not a readable HDF5 map database: {err}") from err
-        attrs = self.file.attrs
-        if attrs.get("format") != FORMAT_VERSION or not attrs.get("complete"):
+            version, complete = self.file.attrs.get("format"), self.file.attrs.get("complete")
+        except (OSError, KeyError, TypeError, ValueError) as err:
+            raise DamagedDatabaseError(
+                self.path, f"not a readable HDF5 map database ({err})"
+            ) from err
+        if version != FORMAT_VERSION or not complete:
             self.file.close()
             raise ValueError(
                 f"{self.path} is not a complete map database of format {FORMAT_VERSION} "
-                f"(format {attrs.get('format')}, complete {attrs.get('complete')})"
+                f"(format {version}, complete {complete})"
             )
-        self.fingerprint = json.loads(attrs["fingerprint"])
-        self.names = tuple(
-            n.decode() if isinstance(n, bytes) else n for n in self.file["names"][()]
-        )
-        self.cameras = self.file["cameras"][()]
-        self.R_cam_from_world = self.file["R_cam_from_world"][()]
-        self.t_cam_from_world = self.file["t_cam_from_world"][()]
-        self.global_descriptors = self.file["global_descriptors"][()]
+        try:
+            attrs = self.file.attrs
+            self.fingerprint = json.loads(attrs["fingerprint"])
+            self.model_signatures = json.loads(attrs["model_signatures"])
+            stored = str(attrs["checksum"])
+            header = {name: self.file[name] for name in HEADER_DATASETS}
+            header = {
+                name: _strings(data) if name in ("names", "image_signatures") else data[()]
+                for name, data in header.items()
+            }
+            self.image_signatures = tuple(json.loads(s) for s in header["image_signatures"])
+        except (OSError, KeyError, RuntimeError, TypeError, ValueError) as err:
+            self.file.close()
+            raise DamagedDatabaseError(
+                self.path, f"unreadable arrays ({type(err).__name__}: {err})"
+            ) from err
+        if checksum(_checksummed(header)) != stored:
+            self.file.close()
+            raise DamagedDatabaseError(self.path, "checksum mismatch of the file's arrays")
+        self.names = header["names"]
+        self.cameras = header["cameras"]
+        self.R_cam_from_world = header["R_cam_from_world"]
+        self.t_cam_from_world = header["t_cam_from_world"]
+        self.global_descriptors = header["global_descriptors"]
 
     def keyframe(self, index: int) -> KeyframeRecord:
-        g = self.file["keyframes"][str(index)]
-        return KeyframeRecord(
-            point_index=g["point_index"][()],
-            p3d=g["p3d"][()],
-            hypercolumn=g["hypercolumn"][()],
-            features=tuple(g[f"features_{level}"][()] for level in range(NUM_LEVELS)),
-            confidences=tuple(g[f"confidences_{level}"][()] for level in range(NUM_LEVELS)),
-            global_descriptor=g["global_descriptor"][()],
-        )
+        """The verified record of keyframe ``index`` (:class:`DamagedDatabaseError` if not)."""
+        if not 0 <= index < len(self.names):
+            raise IndexError(f"{self.path} has {len(self.names)} keyframes, no index {index}")
+        try:
+            keyframes = self.file["keyframes"]
+        except (KeyError, OSError, RuntimeError) as err:
+            raise DamagedDatabaseError(self.path, f"unreadable keyframes ({err})", index) from err
+        return _read_record(keyframes, self.path, index)[0]
 
     def close(self) -> None:
         if self.file.id.valid:

@@ -4,14 +4,31 @@ For every registered image ("keyframe") :meth:`MapDatabase.build` runs the netwo
 its global descriptor and, for the 3D points it observes (track length >= ``min_track_length``,
 3 as the reference), the hypercolumn samples used for sparse-to-dense matching and the alignment
 features and confidences of the 3 levels used by the LM refinement (``features.sample_at_points``).
-The cache file (``io.database_file``) is resumable, written atomically and fingerprinted: it is
-rebuilt when the model files, the image files (size and mtime) or the options change, and rejected
-(``ValueError``) when it was built with other network weights unless ``rebuild=True``.
+
+The cache file (``io.database_file``: resumable, written atomically, checksummed, signed):
+
+- ``rebuild=True`` is decided before anything is read: the file at ``path`` is never opened (it
+  may be garbage) and a new one is built (a partial build of exactly these inputs is resumed);
+- a file that cannot be read or fails its checksum is rebuilt, a keyframe record that fails its
+  checksum when it is read is recomputed and the file rewritten, each with a warning;
+- changed model files or options rebuild the file; a changed image recomputes its keyframe only
+  (the other records are copied), and a partial build keeps its records across such changes;
+- a file made with other network weights or with the other hypercolumn kind is never replaced
+  without ``rebuild=True`` (``ValueError``): the default paths differ by kind, an explicit path
+  holds one kind;
+- processes share a database: whoever has to write it takes the lock ``<path>.lock`` (see
+  ``io.file_lock``) and the others wait, then open what it wrote, so two processes starting on
+  a new database both finish with the same file;
+- without a path, ``Localizer.load_map`` keeps it under :func:`default_database_path`, outside the
+  dataset (which may be read-only).
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import logging
+import os
 from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -22,21 +39,28 @@ import torch
 from tqdm import tqdm
 
 from dran_lightning.geometry import Camera, Pose
-from dran_lightning.io.colmap import model_files, read_model
+from dran_lightning.io.colmap import SfMModel, model_files, read_model
 from dran_lightning.io.database_file import (
     FORMAT_VERSION,
+    DamagedDatabaseError,
     DatabaseFile,
     DatabaseWriter,
     KeyframeRecord,
-    file_signatures,
-    read_fingerprint,
+    file_signature,
+    partial_path,
     state_dict_hash,
 )
+from dran_lightning.io.file_lock import BuildLock
 from dran_lightning.io.images import read_image
 
 from .features import prepare_image, sample_at_points
+from .native import _cache_dir
 
 logger = logging.getLogger(__name__)
+
+#: Seconds a process waits for another one that builds the same database without writing
+#: anything (``DRAN_DATABASE_LOCK_TIMEOUT`` overrides it); a build that progresses is waited for.
+LOCK_TIMEOUT = 1800.0
 
 
 @dataclass(frozen=True)
@@ -78,18 +102,230 @@ class Keyframe:
     confidences: tuple[torch.Tensor, ...]  # per level (N,)
 
 
-def fingerprint(
-    sfm: Path, images: Path, names, net: torch.nn.Module, options, compute_dtype
-) -> dict:
-    """The inputs a database depends on (see the module docstring)."""
-    return {
-        "compute_dtype": str(compute_dtype or torch.float32),
-        "format": FORMAT_VERSION,
-        "model": file_signatures(sfm, [p.name for p in model_files(sfm)]),
-        "images": file_signatures(images, list(names)),
-        "weights": state_dict_hash(net.state_dict()),
-        "options": asdict(options),
-    }
+def default_database_path(sfm: str | Path, images: str | Path, hypercolumn: str) -> Path:
+    """Where a map's database lives when no path is given.
+
+    ``$XDG_CACHE_HOME/dran_lightning/databases/<model folder>-<key>/dran-<hypercolumn>.h5``
+    (``~/.cache`` without ``XDG_CACHE_HOME``), the key the first 16 hex digits of the sha256 of
+    the absolute model and image root paths: one file per map, image root and hypercolumn kind,
+    never inside the dataset.
+    """
+    sfm, images = Path(sfm).resolve(), Path(images).resolve()
+    key = hashlib.sha256(f"{sfm}\n{images}".encode()).hexdigest()[:16]
+    return _cache_dir() / "databases" / f"{sfm.name}-{key}" / f"dran-{hypercolumn}.h5"
+
+
+def lock_timeout() -> float:
+    """:data:`LOCK_TIMEOUT`, or the seconds in ``DRAN_DATABASE_LOCK_TIMEOUT``."""
+    value = os.environ.get("DRAN_DATABASE_LOCK_TIMEOUT")
+    if value is None:
+        return LOCK_TIMEOUT
+    try:
+        seconds = float(value)
+    except ValueError:
+        seconds = float("nan")
+    if not seconds > 0 or seconds == float("inf"):
+        raise ValueError(
+            f"DRAN_DATABASE_LOCK_TIMEOUT must be a positive number of seconds, got {value!r}"
+        )
+    return seconds
+
+
+def warn_if_pointless(model: SfMModel, options: DatabaseOptions) -> None:
+    """Warn when ``min_track_length`` leaves the map, or some keyframes, without any point."""
+    mtl = options.min_track_length
+    if not (model.track_lengths >= mtl).any():
+        logger.warning(
+            "none of the %d points of the model %s is seen by %d or more images "
+            "(min_track_length): the map database holds no 3D point, so no query can get a "
+            "pose from PnP or refinement; use a model with longer tracks or a lower "
+            "min_track_length",
+            len(model.track_lengths),
+            model.path,
+            mtl,
+        )
+        return
+    empty = [n for i, n in enumerate(model.image_names) if not len(model.observed_points(i, mtl))]
+    if empty:
+        logger.warning(
+            "%d of %d keyframes of the model %s see no point with a track of %d or more images "
+            "(e.g. %s): they can be retrieved but give no pose",
+            len(empty),
+            model.num_images,
+            model.path,
+            mtl,
+            empty[0],
+        )
+
+
+def _intact(source: DatabaseFile, index: int) -> bool:
+    try:
+        source.keyframe(index)
+    except DamagedDatabaseError:
+        return False
+    return True
+
+
+def _identity(path: Path) -> tuple[int, int] | None:
+    """(inode, mtime_ns) of a file, None when absent: tells whether it was replaced."""
+    try:
+        stat = path.stat()
+    except OSError:
+        return None
+    return stat.st_ino, stat.st_mtime_ns
+
+
+@dataclass
+class _Job:
+    """The inputs of one map database and how to write it (``build`` and repairs)."""
+
+    path: Path
+    images: Path
+    model: SfMModel
+    net: torch.nn.Module
+    options: DatabaseOptions
+    device: torch.device
+    compute_dtype: torch.dtype | None
+    progress: bool
+    lock_timeout: float
+
+    @functools.cached_property
+    def weights(self) -> str:
+        return state_dict_hash(self.net.state_dict())
+
+    def lock(self) -> BuildLock:
+        progress = (partial_path(self.path), self.path)
+        return BuildLock(self.path.with_name(self.path.name + ".lock"), self.lock_timeout, progress)
+
+    def fingerprint(self, known: dict | None = None) -> tuple[dict, dict]:
+        """The fingerprint of these inputs and the model files' signatures (``known``: earlier
+        signatures, whose hashes are reused for unchanged files)."""
+        signatures = {
+            p.name: file_signature(p, (known or {}).get(p.name))
+            for p in model_files(self.model.path)
+        }
+        fingerprint = {
+            "compute_dtype": str(self.compute_dtype or torch.float32),
+            "format": FORMAT_VERSION,
+            "model": {name: s["sha256"] for name, s in signatures.items()},
+            "weights": self.weights,
+            "options": asdict(self.options),
+        }
+        return fingerprint, signatures
+
+    def current(self, index: int, known: dict) -> dict | None:
+        """The signature of keyframe ``index``'s image if its content is still ``known``'s."""
+        try:
+            signature = file_signature(self.images / self.model.image_names[index], known)
+        except OSError:
+            return None
+        return signature if signature["sha256"] == known.get("sha256") else None
+
+    def examine(self, rebuild: bool) -> tuple[DatabaseFile | None, set[int]]:
+        """The file at ``path`` if it was made for these inputs, with its keyframes whose
+        images changed since; (None, set()) when it is absent, damaged or out of date.
+
+        Raises:
+            ValueError: it was made with other weights or the other hypercolumn kind (only
+                without ``rebuild``).
+        """
+        path = self.path
+        try:
+            source = DatabaseFile(path)
+        except FileNotFoundError:
+            return None, set()
+        except ValueError as err:
+            logger.warning("map database %s is not usable (%s): rebuilding it", path, err)
+            return None, set()
+        wanted, _ = self.fingerprint(source.model_signatures)
+        existing = source.fingerprint
+        if existing != wanted:
+            source.close()
+            kind, other = wanted["options"]["hypercolumn"], existing.get("options", {})
+            if not rebuild and existing.get("weights") != wanted["weights"]:
+                raise ValueError(
+                    f"the map database {path} was built with other network weights (hash "
+                    f"{str(existing.get('weights'))[:12]}, these are {wanted['weights'][:12]}); "
+                    "pass rebuild=True (--rebuild-database) to rebuild it or choose another path"
+                )
+            if not rebuild and other.get("hypercolumn", kind) != kind:
+                raise ValueError(
+                    f"the map database {path} holds {other['hypercolumn']} hypercolumns, not "
+                    f"{kind} ones: choose another path for the {kind} database (one file per "
+                    "kind) or pass rebuild=True (--rebuild-database) to replace it"
+                )
+            changed = [k for k in wanted if existing.get(k) != wanted[k]]
+            logger.info("map database %s is out of date (%s): rebuilding", path, ", ".join(changed))
+            return None, set()
+        stale = {i for i, s in enumerate(source.image_signatures) if self.current(i, s) is None}
+        if stale:
+            logger.info(
+                "map database %s: %d of %d keyframe images changed: recomputing them",
+                path,
+                len(stale),
+                len(source.names),
+            )
+        return source, stale
+
+    def write(self, source: DatabaseFile | None, skip: set[int]) -> None:
+        """Write the database (hold :meth:`lock`): resume a partial build of these inputs, copy
+        the intact records of ``source`` whose images are unchanged (except ``skip``), compute
+        the others.
+
+        Raises:
+            FileNotFoundError / ValueError: keyframes that cannot be processed (all of them are
+                named; the partial build keeps every other record for the next run).
+        """
+        model = self.model
+        fingerprint, signatures = self.fingerprint(source.model_signatures if source else None)
+        with DatabaseWriter(
+            self.path, fingerprint, signatures, model.image_names, model.cameras,
+            model.R_cam_from_world, model.t_cam_from_world, half=self.options.half,
+        ) as writer:  # fmt: skip
+            for index, known in list(writer.images.items()):
+                if self.current(index, known) is None:
+                    writer.discard(index)
+            if writer.images:
+                logger.info("resuming %s: %d keyframes already done", self.path, len(writer.images))
+            todo = [i for i in range(model.num_images) if i not in writer.images]
+            if source is not None:
+                todo = [i for i in todo if i in skip or not self._copy(source, i, writer)]
+            self._compute(todo, writer)
+            writer.finalize()
+
+    def _copy(self, source: DatabaseFile, index: int, writer: DatabaseWriter) -> bool:
+        """Copy one record of ``source`` if it is intact and its image unchanged."""
+        signature = self.current(index, source.image_signatures[index])
+        if signature is None:
+            return False
+        try:
+            record = source.keyframe(index)
+        except DamagedDatabaseError as err:
+            logger.warning("%s: recomputing it", err)
+            return False
+        writer.write(index, record, signature)
+        return True
+
+    def _compute(self, todo: list[int], writer: DatabaseWriter) -> None:
+        model, failures = self.model, []
+        net = self.net.eval().to(self.device)
+        for index in tqdm(todo, desc="map database", disable=not self.progress, unit="image"):
+            try:
+                signature = file_signature(self.images / model.image_names[index])
+                record = process_keyframe(
+                    model, index, self.images, net, self.options, self.device, self.compute_dtype
+                )
+            except (OSError, ValueError) as err:
+                failures.append(err)
+                continue
+            writer.write(index, record, signature)
+        if failures:
+            shown = "; ".join(str(e) for e in failures[:3]) + (" ..." if len(failures) > 3 else "")
+            raise type(failures[0])(
+                f"{len(failures)} of {model.num_images} keyframes could not be processed "
+                f"(the {len(writer.images)} others are kept in {writer.partial} for the next "
+                f"run): {shown}"
+            )
 
 
 class MapDatabase:
@@ -118,16 +354,34 @@ class MapDatabase:
         self.global_descriptors = torch.from_numpy(self.file.global_descriptors).float().to(device)
         self._cache: OrderedDict[int, Keyframe] = OrderedDict()
         self.cache_size = cache_size
+        self._job: _Job | None = None
+
+    default_path = staticmethod(default_database_path)
 
     def __len__(self) -> int:
         return len(self.names)
 
     def keyframe(self, index: int) -> Keyframe:
-        """The cached data of keyframe ``index`` (kept in a small LRU in memory)."""
+        """The cached data of keyframe ``index`` (kept in a small LRU in memory).
+
+        A record that fails its checksum is recomputed and the file rewritten (with a warning)
+        when the database was opened by :meth:`build`.
+
+        Raises:
+            DamagedDatabaseError: a damaged record of a database opened directly.
+        """
         if index in self._cache:
             self._cache.move_to_end(index)
             return self._cache[index]
-        record = self.file.keyframe(index)
+        try:
+            record = self.file.keyframe(index)
+        except DamagedDatabaseError as err:
+            if self._job is None:
+                raise DamagedDatabaseError(
+                    err.path, f"{err.problem}; rebuild it (MapDatabase.build)", index
+                ) from err
+            self._repair(index, err)
+            record = self.file.keyframe(index)
 
         def tensor(x: np.ndarray) -> torch.Tensor:
             return torch.from_numpy(x).to(self.device, torch.float32)
@@ -142,6 +396,20 @@ class MapDatabase:
         if len(self._cache) > self.cache_size:
             self._cache.popitem(last=False)
         return keyframe
+
+    def _repair(self, index: int, err: DamagedDatabaseError) -> None:
+        """Rewrite the file with keyframe ``index`` recomputed (another process may have)."""
+        logger.warning("%s: recomputing it and rewriting the database", err)
+        self.file.close()
+        with self._job.lock():
+            source, stale = self._job.examine(rebuild=False)
+            try:
+                if source is None or index in stale or not _intact(source, index):
+                    self._job.write(source, stale | {index})
+            finally:
+                if source is not None:
+                    source.close()
+        self.file = DatabaseFile(self.path)
 
     def close(self) -> None:
         self.file.close()
@@ -159,61 +427,58 @@ class MapDatabase:
         compute_dtype: torch.dtype | None = None,
         progress: bool = True,
     ) -> MapDatabase:
-        """Open the cache at ``path`` if it is valid for these inputs, else (re)build it.
+        """Open the cache at ``path`` if it is valid for these inputs, else (re)build it (see
+        the module docstring: damage, changed inputs, other processes).
 
         Args:
             path: the database file (``.h5``).
             sfm: COLMAP model directory; images: the image root its names are relative to.
             net: a :class:`~dran_lightning.models.DRANNet` (its weights are fingerprinted).
             options: :class:`DatabaseOptions`.
-            rebuild: rebuild even when the cache was made with other weights.
+            rebuild: build a new file without reading the one at ``path`` (which may have been
+                made with other weights or the other hypercolumn kind, or be garbage).
             device: where the network runs and the opened database lives.
             compute_dtype: network compute dtype (None = float32; bfloat16 under autocast).
             progress: show a tqdm bar while building.
 
         Raises:
             FileNotFoundError / ValueError: a bad model or image root (``io.colmap.read_model``),
-                an unreadable keyframe image, or a cache built with other weights.
+                unreadable keyframe images (all named), or without ``rebuild`` a cache built with
+                other weights or the other hypercolumn kind.
+            TimeoutError: another process holds the build lock and writes nothing.
         """
         options = options or DatabaseOptions()
-        path, sfm, images = Path(path), Path(sfm), Path(images)
         model = read_model(sfm, images)
-        wanted = fingerprint(sfm, images, model.image_names, net, options, compute_dtype)
-        existing = read_fingerprint(path)
-        if existing == wanted:
-            return cls(path, device)
-        if existing is not None:
-            if existing.get("weights") != wanted["weights"] and not rebuild:
-                raise ValueError(
-                    f"the map database {path} was built with other network weights (hash "
-                    f"{str(existing.get('weights'))[:12]}, these are {wanted['weights'][:12]}); "
-                    "pass rebuild=True (--rebuild-database) to rebuild it or choose another path"
-                )
-            changed = [k for k in wanted if existing.get(k) != wanted[k]]
-            logger.info("map database %s is out of date (%s): rebuilding", path, ", ".join(changed))
+        warn_if_pointless(model, options)
+        job = _Job(Path(path), Path(images), model, net, options, torch.device(device),
+                   compute_dtype, progress, lock_timeout())  # fmt: skip
+        replaced = _identity(job.path) if rebuild else None
+        if not rebuild:
+            source, stale = job.examine(rebuild=False)
+            if source is not None:
+                source.close()
+                if not stale:
+                    return cls._opened(job)
+        with job.lock():
+            # Another process may have written it while this one waited for the lock.
+            source, stale = None, set()
+            if not rebuild or _identity(job.path) != replaced:
+                source, stale = job.examine(rebuild)
+                if source is not None and not stale:
+                    source.close()
+                    return cls._opened(job)
+            try:
+                job.write(source, stale)
+            finally:
+                if source is not None:
+                    source.close()
+        return cls._opened(job)
 
-        net = net.eval().to(device)
-        with DatabaseWriter(
-            path,
-            wanted,
-            model.image_names,
-            model.cameras,
-            model.R_cam_from_world,
-            model.t_cam_from_world,
-            half=options.half,
-        ) as writer:
-            todo = sorted(set(range(model.num_images)) - writer.done())
-            if len(todo) < model.num_images:
-                logger.info(
-                    "resuming %s: %d of %d keyframes left", path, len(todo), model.num_images
-                )
-            for index in tqdm(todo, desc="map database", disable=not progress, unit="image"):
-                writer.write(
-                    index,
-                    process_keyframe(model, index, images, net, options, device, compute_dtype),
-                )
-            writer.finalize()
-        return cls(path, device)
+    @classmethod
+    def _opened(cls, job: _Job) -> MapDatabase:
+        db = cls(job.path, job.device)
+        db._job = job
+        return db
 
 
 @torch.no_grad()

@@ -115,12 +115,12 @@ class Localizer:
 
         Args:
             sfm: COLMAP model directory; images: the image root.
-            database: cache file; default ``<sfm>/dran-<hypercolumn>.h5``.
+            database: cache file; default ``MapDatabase.default_path(sfm, images, kind)``.
             rebuild: rebuild a cache made with other weights instead of failing.
             database_options: :class:`DatabaseOptions` overrides (e.g. ``resize_max``, ``half``).
         """
         options = self.database_options(**database_options)
-        path = Path(database) if database else Path(sfm) / f"dran-{options.hypercolumn}.h5"
+        path = Path(database or MapDatabase.default_path(sfm, images, options.hypercolumn))
         self.database = MapDatabase.build(
             path,
             sfm,

@@ -5,6 +5,13 @@ from dran_lightning.io.colmap import read_model
 from tests.localization.helpers import StubDRAN, make_reconstruction, write_images
 
 
+@pytest.fixture(autouse=True)
+def cache_home(tmp_path, monkeypatch):
+    """Default map databases (``MapDatabase.default_path``) go under the test's folder."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
 @pytest.fixture
 def small_map(tmp_path):
     """A 4-keyframe COLMAP model (320x240 PINHOLE) with smooth random images."""

@@ -1,13 +1,25 @@
+import logging
 import os
+import threading
+import time
 
+import cv2
+import h5py
 import numpy as np
 import pytest
 import torch
 
 import dran_lightning.localization.database as database_module
-from dran_lightning.io.database_file import DatabaseFile, read_fingerprint
-from dran_lightning.localization import DatabaseOptions, MapDatabase
-from tests.localization.helpers import TextureNet, smooth_texture
+from dran_lightning.io.colmap import read_model
+from dran_lightning.io.database_file import DamagedDatabaseError, DatabaseFile, read_fingerprint
+from dran_lightning.io.file_lock import BuildLock
+from dran_lightning.localization import DatabaseOptions, Localizer, LocalizerOptions, MapDatabase
+from tests.localization.helpers import (
+    TextureNet,
+    make_reconstruction,
+    smooth_texture,
+    write_images,
+)
 
 
 def test_build_contents_and_cache_reuse(tmp_path, small_map):
@@ -99,3 +111,192 @@ def test_bad_inputs(tmp_path, small_map):
         MapDatabase(tmp_path / "junk.h5")
     with pytest.raises(ValueError, match="hypercolumn must be"):
         DatabaseOptions(hypercolumn="medium")
+
+
+def _build(path, small_map, rebuild=False, **options):
+    sfm, images, _ = small_map
+    return MapDatabase.build(
+        path, sfm, images, TextureNet(), DatabaseOptions(**options), rebuild, progress=False
+    )
+
+
+def _records(db):
+    return [db.file.keyframe(i) for i in range(len(db))]
+
+
+def _assert_same_records(a, b):
+    for x, y in zip(a, b, strict=True):
+        for name, value in x.arrays().items():
+            np.testing.assert_array_equal(value, y.arrays()[name], err_msg=name)
+
+
+def _count_computed(monkeypatch):
+    original, calls = database_module.process_keyframe, []
+    monkeypatch.setattr(
+        database_module, "process_keyframe", lambda *a: calls.append(a[1]) or original(*a)
+    )
+    return calls
+
+
+def test_garbage_over_a_record_is_found_and_recomputed(tmp_path, small_map, caplog):
+    path = tmp_path / "db.h5"
+    good = _records(_build(path, small_map))
+    with h5py.File(path, "r") as f:
+        offset = f["keyframes/1/hypercolumn"].id.get_offset()
+    size = path.stat().st_size
+    with open(path, "r+b") as f:  # the issue's case: header intact, data arrays overwritten
+        f.seek(offset + 64)
+        f.write(np.random.default_rng(0).bytes(512))
+    assert path.stat().st_size == size
+    with pytest.raises(DamagedDatabaseError, match=r"keyframe record 1: checksum mismatch"):
+        MapDatabase(path).keyframe(1)
+    db = _build(path, small_map)  # opens: the file's own arrays are intact
+    with caplog.at_level(logging.WARNING):
+        kf = db.keyframe(1)
+    assert "keyframe record 1: checksum mismatch" in caplog.text and "recomputing" in caplog.text
+    torch.testing.assert_close(kf.hypercolumn, torch.from_numpy(good[1].hypercolumn))
+    _assert_same_records(_records(MapDatabase(path)), good)  # the file itself was rewritten
+
+
+def test_garbage_inside_the_file_is_rebuilt_with_or_without_rebuild(tmp_path, small_map, caplog):
+    path = tmp_path / "db.h5"
+    good = _records(_build(path, small_map))
+    with h5py.File(path, "r") as f:
+        group = h5py.h5o.get_info(f["keyframes"].id).addr
+    with open(path, "r+b") as f:  # the group index of the keyframes: a KeyError before
+        f.seek(group)
+        f.write(b"\xff" * 64)
+    with caplog.at_level(logging.WARNING):
+        db = _build(path, small_map)
+        for i in range(len(db)):
+            db.keyframe(i)
+    _assert_same_records(_records(db), good)
+    assert "unreadable keyframes" in caplog.text and "recomputing it" in caplog.text
+
+    path.write_bytes(b"\x89HDF\r\n\x1a\n" + bytes(range(256)) * 40)  # garbage with a header
+    partial = path.with_name("db.h5.partial")
+    partial.write_bytes(b"garbage")
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        _assert_same_records(_records(_build(path, small_map, rebuild=True)), good)
+    assert "is not usable" not in caplog.text  # rebuild never opened the garbage file
+    path.write_bytes(b"garbage")
+    with caplog.at_level(logging.WARNING):
+        _assert_same_records(_records(_build(path, small_map)), good)
+    assert "is not usable" in caplog.text and "rebuilding it" in caplog.text
+
+
+def test_same_size_image_change_with_restored_mtime(tmp_path, small_map, monkeypatch):
+    _, images, model = small_map
+    name = images / model.image_names[0]
+    cv2.imwrite(str(name), (255 * smooth_texture((320, 240), 0)).astype(np.uint8),
+                [cv2.IMWRITE_PNG_COMPRESSION, 0])  # fmt: skip
+    path = tmp_path / "db.h5"
+    before = _records(_build(path, small_map))
+    stat = name.stat()
+    changed = (255 * smooth_texture((320, 240), 7)).astype(np.uint8)
+    cv2.imwrite(str(name), changed, [cv2.IMWRITE_PNG_COMPRESSION, 0])
+    os.utime(name, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    assert name.stat().st_size == stat.st_size and name.stat().st_mtime_ns == stat.st_mtime_ns
+    calls = _count_computed(monkeypatch)
+    after = _records(_build(path, small_map))
+    assert calls == [0]  # only the changed keyframe is recomputed, the others are copied
+    assert not np.allclose(after[0].hypercolumn[:20], before[0].hypercolumn[:20])
+    _assert_same_records(after[1:], before[1:])
+
+    os.utime(name, ns=(1, 1))  # touched, same content: hashed, nothing recomputed or rewritten
+    mtime = path.stat().st_mtime_ns
+    _build(path, small_map)
+    assert calls == [0] and path.stat().st_mtime_ns == mtime
+
+
+def test_one_database_per_hypercolumn_kind(tmp_path, small_map, stub_model, cache_home):
+    sfm, images, _ = small_map
+    path = tmp_path / "db.h5"
+    _build(path, small_map)
+    mtime = path.stat().st_mtime_ns
+    with pytest.raises(ValueError, match="holds full hypercolumns, not light ones"):
+        _build(path, small_map, hypercolumn="light")
+    assert path.stat().st_mtime_ns == mtime  # the issue: --mode light overwrote it silently
+    assert _build(path, small_map, rebuild=True, hypercolumn="light").options.hypercolumn == "light"
+
+    def dataset():
+        return sorted(p for p in tmp_path.rglob("*") if cache_home not in (p, *p.parents))
+
+    before = dataset()
+    full = Localizer(stub_model, LocalizerOptions(lm_iters=2))
+    light = Localizer(stub_model, LocalizerOptions(mode="light", lm_iters=2))
+    for loc, kind in ((full, "full"), (light, "light")):
+        db = loc.load_map(sfm, images, progress=False)
+        assert db.path == cache_home / "dran_lightning" / "databases" / db.path.parent.name / (
+            f"dran-{kind}.h5"
+        )
+        assert db.options.hypercolumn == kind
+    assert full.database.path.parent == light.database.path.parent
+    # nothing is written next to the model or the images (they may be read-only)
+    assert dataset() == before
+    other = MapDatabase.default_path(sfm, tmp_path / "elsewhere", "full")
+    assert other.parent != full.database.path.parent
+
+
+def test_partial_build_survives_fixing_one_image(tmp_path, small_map, monkeypatch):
+    _, images, model = small_map
+    bad = images / model.image_names[1]
+    content = bad.read_bytes()
+    bad.write_bytes(b"not a png")
+    (images / model.image_names[3]).write_bytes(b"nor this")
+    path = tmp_path / "db.h5"
+    with pytest.raises(ValueError, match=r"2 of 4 keyframes .*db/001\.png.*db/003\.png"):
+        _build(path, small_map)
+    assert read_fingerprint(path.with_name("db.h5.partial")) is not None
+    bad.write_bytes(content)
+    write_images(images, [model.image_names[3]], (320, 240), seed=3)
+    calls = _count_computed(monkeypatch)
+    assert len(_build(path, small_map)) == 4
+    assert calls == [1, 3]  # keyframes 0 and 2 came from the partial build
+
+
+def test_all_points_dropped_warns(tmp_path, caplog):
+    sfm, _, _ = make_reconstruction(tmp_path, num_images=2, num_points=100)
+    model = read_model(sfm)
+    write_images(tmp_path / "images", list(model.image_names), (320, 240))
+    with caplog.at_level(logging.WARNING):
+        db = MapDatabase.build(tmp_path / "db.h5", sfm, tmp_path / "images", TextureNet(),
+                               progress=False)  # fmt: skip
+    assert "none of the" in caplog.text and "min_track_length" in caplog.text
+    assert sum(len(db.keyframe(i).p3d) for i in range(2)) == 0
+
+
+def test_waiting_for_a_lock_holder(tmp_path, small_map, monkeypatch, caplog):
+    path = tmp_path / "db.h5"
+    lock = BuildLock(tmp_path / "db.h5.lock", timeout=60)
+    monkeypatch.setenv("DRAN_DATABASE_LOCK_TIMEOUT", "0.5")
+    with (
+        lock,
+        pytest.raises(TimeoutError, match=r"db\.h5\.lock: process \d+ on .* holds this lock"),
+    ):
+        _build(path, small_map)
+    monkeypatch.setenv("DRAN_DATABASE_LOCK_TIMEOUT", "-1")
+    with pytest.raises(ValueError, match="DRAN_DATABASE_LOCK_TIMEOUT must be a positive"):
+        _build(path, small_map)
+
+    # a holder that keeps writing is waited for beyond the timeout
+    monkeypatch.setenv("DRAN_DATABASE_LOCK_TIMEOUT", "2")
+    lock.acquire()
+    partial = path.with_name("db.h5.partial")
+
+    def holder():
+        for i in range(15):
+            partial.write_bytes(b"x" * (i + 1))
+            time.sleep(0.2)
+        partial.unlink()
+        lock.release()
+
+    thread = threading.Thread(target=holder)
+    start = time.monotonic()
+    thread.start()
+    with caplog.at_level(logging.WARNING):
+        db = _build(path, small_map)
+    thread.join()
+    assert time.monotonic() - start > 3 and len(db) == 4
+    assert "is being built by process" in caplog.text
