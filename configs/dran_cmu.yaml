@@ -25,7 +25,10 @@ trainer:
     init_args: {save_dir: outputs/training, name: dran_cmu}
   callbacks:
     - class_path: pytorch_lightning.callbacks.ModelCheckpoint
-      init_args: {monitor: val/loss, mode: min, save_last: true, filename: "best-{step}"}
+      init_args: {monitor: val/loss, mode: min, filename: "best-{step}"}
+    # last.ckpt every 250 steps, so that --ckpt_path .../last.ckpt resumes a killed run
+    - class_path: pytorch_lightning.callbacks.ModelCheckpoint
+      init_args: {save_last: true, save_top_k: 0, every_n_train_steps: 250}
     - class_path: pytorch_lightning.callbacks.LearningRateMonitor
     - class_path: dran_lightning.callbacks.LocalizationImageLogger
       init_args: {every_n_steps: 500, num_val_batches: 2}

@@ -30,7 +30,7 @@ trainer:
     init_args: {save_dir: outputs/training, name: synthetic_localization}
   callbacks:
     - class_path: pytorch_lightning.callbacks.ModelCheckpoint
-      init_args: {dirpath: outputs/training/synthetic_localization/checkpoints, save_last: true, save_top_k: 0, enable_version_counter: false}
+      init_args: {dirpath: outputs/training/synthetic_localization/checkpoints, save_last: true, save_top_k: 0, every_n_train_steps: 50, enable_version_counter: false}
     - class_path: dran_lightning.callbacks.LocalizationImageLogger
       init_args: {every_n_steps: 300, num_val_batches: 1}
 model:

@@ -22,7 +22,7 @@ trainer:
     init_args: {save_dir: outputs/training, name: synthetic_retrieval}
   callbacks:
     - class_path: pytorch_lightning.callbacks.ModelCheckpoint
-      init_args: {dirpath: outputs/training/synthetic_retrieval/checkpoints, save_last: true, save_top_k: 0, enable_version_counter: false}
+      init_args: {dirpath: outputs/training/synthetic_retrieval/checkpoints, save_last: true, save_top_k: 0, every_n_train_steps: 100, enable_version_counter: false}
 model:
   class_path: dran_lightning.lit.DRANRetrievalModule
   init_args:
