@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .colmap_format import check_model_files
+
 _MODEL_FILES = ("cameras", "images", "points3D", "rigs", "frames")
 
 
@@ -79,8 +81,9 @@ def read_model(path: str | Path, image_root: str | Path | None = None) -> SfMMod
 
     Raises:
         FileNotFoundError: no model in ``path``, or model images absent from ``image_root``.
-        ValueError: an unreadable model, no registered images, no 3D points, or a camera model
-            the geometry does not support.
+        ValueError: an unreadable model (the structure of its files is checked first, see
+            ``io.colmap_format``: a truncated file names itself), no registered images, no 3D
+            points, or a camera model the geometry does not support.
     """
     import pycolmap
 
@@ -96,8 +99,9 @@ def read_model(path: str | Path, image_root: str | Path | None = None) -> SfMMod
             f"no COLMAP model in {path}: missing {', '.join(m + '.bin/.txt' for m in missing)}"
         )
     try:
+        check_model_files(path)
         rec = pycolmap.Reconstruction(str(path))
-    except (ValueError, RuntimeError) as err:
+    except Exception as err:  # pycolmap raises what its C++ reader threw
         raise ValueError(f"cannot read the COLMAP model in {path}: {err}") from err
 
     image_ids = sorted(i for i in rec.reg_image_ids())

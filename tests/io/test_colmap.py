@@ -80,3 +80,77 @@ def test_read_model_bad_inputs(tmp_path):
         (corrupt / name).write_bytes(b"\x01\x02garbage")
     with pytest.raises(ValueError, match="cannot read the COLMAP model"):
         read_model(corrupt)
+
+
+def _truncations(size: int) -> list[int]:
+    cuts = {0, 1, 7, 8, 9, 100, 1000, size // 3, size // 2, size - 9, size - 1}
+    return sorted(c for c in cuts if 0 <= c < size)
+
+
+@pytest.mark.parametrize("name", ["cameras.bin", "images.bin", "points3D.bin", "frames.bin",
+                                  "rigs.bin"])  # fmt: skip
+def test_truncated_binary_file_is_named(tmp_path, name):
+    path, _, _ = make_reconstruction(tmp_path / "m", num_images=3, num_points=60)
+    data = (path / name).read_bytes()
+    for size in _truncations(len(data)):
+        (path / name).write_bytes(data[:size])
+        with pytest.raises(ValueError, match=rf"cannot read the COLMAP model .*{name}"):
+            read_model(path)
+    (path / name).write_bytes(data + b"\0" * 5)
+    with pytest.raises(ValueError, match=rf"{name}: 5 bytes after the last record"):
+        read_model(path)
+
+
+def test_overwritten_counts_never_allocate(tmp_path):
+    path, _, _ = make_reconstruction(tmp_path / "m", num_images=3, num_points=60)
+    data = bytearray((path / "points3D.bin").read_bytes())
+    data[8 + 43 : 8 + 51] = (2**40).to_bytes(8, "little")  # the first track: 8 TB
+    (path / "points3D.bin").write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"points3D\.bin: truncated: the track of point 0"):
+        read_model(path)
+    data[:8] = (2**62).to_bytes(8, "little")
+    (path / "points3D.bin").write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"points3D\.bin: announces 4611686018427387904 points"):
+        read_model(path)
+
+
+def test_binary_model_references_and_models(tmp_path):
+    path, _, _ = make_reconstruction(tmp_path / "m", num_images=2, num_points=20)
+    cameras = bytearray((path / "cameras.bin").read_bytes())
+    cameras[8:12] = (7).to_bytes(4, "little")  # camera 1 becomes camera 7
+    (path / "cameras.bin").write_bytes(bytes(cameras))
+    with pytest.raises(ValueError, match=r"images\.bin: images refer to cameras \[1\] absent"):
+        read_model(path)
+    cameras[12:16] = (99).to_bytes(4, "little")
+    (path / "cameras.bin").write_bytes(bytes(cameras))
+    with pytest.raises(ValueError, match="camera 0 has the unknown camera model id 99"):
+        read_model(path)
+
+
+def test_truncated_or_malformed_text_model_names_file_and_line(tmp_path):
+    path, _, _ = make_reconstruction(tmp_path / "m", num_images=3, num_points=60)
+    text = tmp_path / "text"
+    text.mkdir()
+    pycolmap.Reconstruction(str(path)).write_text(str(text))
+    files = {p.name: p.read_text() for p in text.iterdir()}
+    for name in ("cameras.txt", "images.txt", "points3D.txt", "frames.txt", "rigs.txt"):
+        content = files[name]
+        for size in range(len(content) // 5, len(content), max(1, len(content) // 7)):
+            (text / name).write_text(content[:size])
+            try:
+                read_model(text)  # a cut at a line end can leave a valid, smaller model
+            except ValueError as err:
+                assert str(text) in str(err), err
+        (text / name).write_text(content)
+    lines = files["cameras.txt"].splitlines()
+    (text / "cameras.txt").write_text("\n".join([*lines[:-1], lines[-1] + " 7.5"]) + "\n")
+    with pytest.raises(ValueError, match=r"cameras\.txt:\d+: camera model PINHOLE has 4 param"):
+        read_model(text)
+    (text / "cameras.txt").write_text(files["cameras.txt"])
+    images = files["images.txt"].rstrip("\n").splitlines()
+    (text / "images.txt").write_text("\n".join(images[:-1]) + "\n")  # the last points line
+    with pytest.raises(ValueError, match=r"images\.txt:\d+: truncated: image 3 has no points"):
+        read_model(text)
+    (text / "images.txt").write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
+    with pytest.raises(ValueError, match=r"images\.txt: not a text file"):
+        read_model(text)
