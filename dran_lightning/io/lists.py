@@ -7,11 +7,21 @@
   world-to-camera (``x_cam = R(q) x_world + t``), Hamilton quaternion with the scalar first.
 
 Empty lines and lines starting with ``#`` are skipped. Malformed lines raise ``ValueError`` with
-the file name and the line number.
+the file name and the line number, a file that is not UTF-8 text one with the file name.
+
+Query cameras must be plausible (:func:`check_camera_params`, the field is named in the error):
+
+- focal lengths between 1/100 and 100 times the longer image side (fields of view of about 179°
+  down to 0.6°);
+- the principal point inside the image (``0 <= cx <= W``, ``0 <= cy <= H``, COLMAP convention);
+- radial distortion one-to-one over the image: ``r (1 + k1 r^2 + k2 r^4)`` increases from the
+  principal point to beyond the farthest image corner (normalized radius), so that every pixel
+  has one undistorted direction; tangential coefficients ``|p1|, |p2| <= 0.1``.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,13 +65,24 @@ def condition_of(name: str) -> str:
 
 
 def _data_lines(path: Path) -> Iterable[tuple[int, list[str]]]:
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a directory, not a list file")
     if not path.is_file():
         raise FileNotFoundError(f"list file not found: {path}")
+    lineno = 0
     with open(path, encoding="utf-8") as f:
-        for lineno, line in enumerate(f, start=1):
-            stripped = line.strip()
-            if stripped and not stripped.startswith("#"):
-                yield lineno, stripped.split()
+        try:
+            for lineno, line in enumerate(f, start=1):
+                if "\0" in line:
+                    raise ValueError(f"{path}:{lineno}: not a text file (NUL byte)")
+                stripped = line.strip()
+                if stripped and not stripped.startswith("#"):
+                    yield lineno, stripped.split()
+        except UnicodeDecodeError as err:
+            raise ValueError(
+                f"{path}: not a UTF-8 text file (byte {err.object[err.start]:#04x} after line "
+                f"{lineno})"
+            ) from None
 
 
 def read_query_list(path: str | Path) -> list[QueryEntry]:
@@ -101,6 +122,7 @@ def read_query_list(path: str | Path) -> list[QueryEntry]:
         entry = QueryEntry(name, model, width, height, params)
         try:
             entry.camera()
+            check_camera_params(model, width, height, params)
         except ValueError as err:
             raise ValueError(f"{where}: invalid camera for {name!r}: {err}") from err
         seen[name] = lineno
@@ -108,6 +130,78 @@ def read_query_list(path: str | Path) -> list[QueryEntry]:
     if not entries:
         raise ValueError(f"query list {path} has no entries")
     return entries
+
+
+#: COLMAP parameter names of the supported camera models.
+PARAM_NAMES = {
+    "SIMPLE_PINHOLE": ("f", "cx", "cy"),
+    "PINHOLE": ("fx", "fy", "cx", "cy"),
+    "SIMPLE_RADIAL": ("f", "cx", "cy", "k"),
+    "RADIAL": ("f", "cx", "cy", "k1", "k2"),
+    "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
+}
+FOCAL_RANGE = (0.01, 100.0)
+MAX_TANGENTIAL = 0.1
+
+
+def check_camera_params(model: str, width: int, height: int, params: tuple[float, ...]) -> None:
+    """Reject implausible COLMAP camera parameters (see the module docstring).
+
+    Raises:
+        ValueError: naming the field (``field 5 (fx) = -277: ...``, fields counted from 1 on a
+            query line ``name MODEL W H params...``).
+    """
+    values = dict(zip(PARAM_NAMES[model], params))
+
+    def field(name: str) -> str:
+        return f"field {5 + PARAM_NAMES[model].index(name)} ({name}) = {values[name]!r}"
+
+    side = max(width, height)
+    for name in ("f", "fx", "fy"):
+        if name in values and not (FOCAL_RANGE[0] * side <= values[name] <= FOCAL_RANGE[1] * side):
+            raise ValueError(
+                f"{field(name)}: focal lengths must lie between {FOCAL_RANGE[0]:g} and "
+                f"{FOCAL_RANGE[1]:g} times the longer image side ({side} px)"
+            )
+    for name, size in (("cx", width), ("cy", height)):
+        if not 0 <= values[name] <= size:
+            raise ValueError(f"{field(name)}: the principal point must lie inside the {width}x"
+                             f"{height} image")  # fmt: skip
+    for name in ("p1", "p2"):
+        if name in values and abs(values[name]) > MAX_TANGENTIAL:
+            raise ValueError(f"{field(name)}: tangential distortion beyond +-{MAX_TANGENTIAL:g}")
+    k1 = values.get("k1", values.get("k", 0.0))
+    k2 = values.get("k2", 0.0)
+    fx, fy = values.get("fx", values.get("f")), values.get("fy", values.get("f"))
+    corner = max(
+        math.hypot((u - values["cx"]) / fx, (v - values["cy"]) / fy)
+        for u in (0, width)
+        for v in (0, height)
+    )
+    reach = radial_reach(k1, k2)
+    if corner >= reach:
+        name = "k1" if "k1" in values else "k"
+        raise ValueError(
+            f"{field(name)}{f', k2 = {k2!r}' if 'k2' in values else ''}: the radial distortion "
+            f"folds back at normalized radius {reach:.3g}, inside the image (its corners reach "
+            f"{corner:.3g})"
+        )
+
+
+def radial_reach(k1: float, k2: float) -> float:
+    """The largest distorted radius ``r (1 + k1 r^2 + k2 r^4)`` reaches while it still increases
+    from ``r = 0`` (``inf`` when it increases everywhere)."""
+    # d/dr = 1 + 3 k1 u + 5 k2 u^2 with u = r^2: its first positive root ends the one-to-one range
+    if k2 == 0:
+        roots = [-1 / (3 * k1)] if k1 < 0 else []
+    else:
+        disc = 9 * k1 * k1 - 20 * k2
+        roots = [] if disc < 0 else [(-3 * k1 + s * math.sqrt(disc)) / (10 * k2) for s in (-1, 1)]
+    roots = sorted(u for u in roots if u > 0)
+    if not roots:
+        return math.inf
+    r = math.sqrt(roots[0])
+    return r * (1 + k1 * r * r + k2 * r**4)
 
 
 def write_query_list(path: str | Path, entries: Iterable[QueryEntry]) -> None:

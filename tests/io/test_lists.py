@@ -92,3 +92,48 @@ def test_condition_of():
     assert condition_of("query/night/x.png") == "query/night"
     assert condition_of("x.png") == ""
     assert QueryEntry("a/b.png", "PINHOLE", 2, 2, (1, 1, 1, 1)).condition == "a"
+
+
+@pytest.mark.parametrize(
+    ("params", "message"),
+    [
+        ("PINHOLE 640 480 -277 500 320 240", r"field 5 \(fx\) = -277.0: focal lengths must lie"),
+        ("SIMPLE_PINHOLE 640 480 1e9 320 240", r"field 5 \(f\) = 1000000000.0: focal lengths"),
+        ("PINHOLE 640 480 500 3 320 240", r"field 6 \(fy\) = 3.0: focal"),
+        ("PINHOLE 640 480 500 500 -5 240", r"field 7 \(cx\) = -5.0: the principal point"),
+        ("PINHOLE 640 480 500 500 320 481", r"field 8 \(cy\) = 481.0: the principal point"),
+        ("SIMPLE_RADIAL 640 480 500 320 240 -0.9", r"field 8 \(k\) = -0.9: the radial distortion "
+         r"folds back at normalized radius 0.406"),
+        ("RADIAL 640 480 500 320 240 0.1 -0.5", r"field 8 \(k1\) = 0.1, k2 = -0.5: the radial"),
+        ("OPENCV 640 480 500 500 320 240 0 0 0.3 0", r"field 11 \(p1\) = 0.3: tangential"),
+    ],
+)  # fmt: skip
+def test_query_list_rejects_implausible_cameras(tmp_path, params, message):
+    path = tmp_path / "q.txt"
+    path.write_text(f"ok.png PINHOLE 640 480 500 500 320 240\nbad.png {params}\n")
+    with pytest.raises(ValueError, match=message) as info:
+        read_query_list(path)
+    assert str(info.value).startswith(f"{path}:2: invalid camera for 'bad.png': field")
+
+
+def test_query_list_accepts_real_cameras(tmp_path):
+    path = tmp_path / "q.txt"
+    path.write_text(  # Aachen day (SIMPLE_RADIAL), CMU (OPENCV), a 0.3-wide crop of a phone
+        "a.jpg SIMPLE_RADIAL 1600 1200 1469.2 800 600 -0.0353\n"
+        "b.jpg OPENCV 1024 768 868.99 866.06 525.94 420.04 -0.399431 0.188924 0.000153 0.000571\n"
+        "c.jpg PINHOLE 480 640 1530 1530 240 320\n"
+    )
+    assert len(read_query_list(path)) == 3
+
+
+def test_binary_file_as_list_names_the_file(tmp_path):
+    png = tmp_path / "image.png"
+    png.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)))
+    with pytest.raises(ValueError, match=r"image\.png: not a UTF-8 text file \(byte 0x89"):
+        read_query_list(png)
+    nul = tmp_path / "nul.txt"
+    nul.write_bytes(b"a.png 1 0 0 0 0 0 0\n\0\0\0\n")
+    with pytest.raises(ValueError, match=r"nul\.txt:2: not a text file"):
+        read_poses(nul)
+    with pytest.raises(IsADirectoryError, match="is a directory, not a list file"):
+        read_query_list(tmp_path)
