@@ -1,14 +1,23 @@
 """Image files: OpenCV decoding to RGB float32 in [0, 1], resizing, and writing.
 
 Arrays are HWC numpy arrays: ``(H, W, 3)`` RGB (or ``(H, W)`` for grayscale), float32 in [0, 1].
+
+EXIF orientation is ignored: pixels are read as stored, for map keyframes and queries alike,
+as COLMAP reads them, so that an image's size and intrinsics (the COLMAP model's camera, a query
+list's ``W H params``) refer to the same pixels. A JPEG whose EXIF says it is rotated or flipped
+is reported once per folder (a warning); rotate the files themselves to change how they are seen.
 """
 
 from __future__ import annotations
 
+import logging
+import struct
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+logger = logging.getLogger(__name__)
 
 _INTERPOLATIONS = {
     "nearest": cv2.INTER_NEAREST,
@@ -38,14 +47,68 @@ def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
     flags = cv2.IMREAD_ANYDEPTH | (cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
     # np.fromfile + imdecode also handles non-ASCII paths, which cv2.imread does not everywhere.
     data = np.fromfile(str(path), dtype=np.uint8)
-    image = cv2.imdecode(data, flags) if data.size else None
+    image = cv2.imdecode(data, flags | cv2.IMREAD_IGNORE_ORIENTATION) if data.size else None
     if image is None:
         raise ValueError(f"cannot decode image file {path} ({data.size} bytes): empty or corrupt")
+    orientation = exif_orientation(data.tobytes()[:_EXIF_SCAN])
+    if orientation not in (None, 1):
+        _report_orientation(path, orientation)
     if not grayscale:
         image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
     if np.issubdtype(image.dtype, np.integer):
         return image.astype(np.float32) / np.float32(np.iinfo(image.dtype).max)
     return np.clip(image.astype(np.float32), 0.0, 1.0)
+
+
+_EXIF_SCAN = 1 << 17  # JPEG metadata segments precede the image data
+
+
+def exif_orientation(data: bytes) -> int | None:
+    """The EXIF orientation (1-8) of JPEG bytes, None without one (or for other formats)."""
+    if data[:2] != b"\xff\xd8":
+        return None
+    pos = 2
+    while pos + 4 <= len(data) and data[pos] == 0xFF:
+        marker, length = data[pos + 1], struct.unpack_from(">H", data, pos + 2)[0]
+        if marker == 0xDA:  # start of scan: no metadata after it
+            return None
+        segment = data[pos + 4 : pos + 2 + length]
+        if marker == 0xE1 and segment[:6] == b"Exif\0\0":
+            return _tiff_orientation(segment[6:])
+        pos += 2 + length
+    return None
+
+
+def _tiff_orientation(tiff: bytes) -> int | None:
+    order = {b"II": "<", b"MM": ">"}.get(tiff[:2])
+    if order is None or len(tiff) < 8:
+        return None
+    ifd = struct.unpack_from(order + "I", tiff, 4)[0]
+    if ifd + 2 > len(tiff):
+        return None
+    for i in range(struct.unpack_from(order + "H", tiff, ifd)[0]):
+        entry = ifd + 2 + 12 * i
+        if entry + 12 > len(tiff):
+            return None
+        tag, kind = struct.unpack_from(order + "HH", tiff, entry)
+        if tag == 0x0112 and kind == 3:
+            return struct.unpack_from(order + "H", tiff, entry + 8)[0]
+    return None
+
+
+_REPORTED: set[Path] = set()  # folders whose EXIF orientations were reported
+
+
+def _report_orientation(path: Path, orientation: int) -> None:
+    if path.parent in _REPORTED:
+        return
+    _REPORTED.add(path.parent)
+    logger.warning(
+        "%s has EXIF orientation %d: its pixels are used as stored, as COLMAP does (EXIF "
+        "orientations are ignored; reported once per folder)",
+        path,
+        orientation,
+    )
 
 
 def resize_image(

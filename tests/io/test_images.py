@@ -1,8 +1,11 @@
+import logging
+import struct
+
 import cv2
 import numpy as np
 import pytest
 
-from dran_lightning.io.images import read_image, resize_image, write_image
+from dran_lightning.io.images import exif_orientation, read_image, resize_image, write_image
 
 
 def _rgb(h=12, w=16):
@@ -59,3 +62,34 @@ def test_resize_image_size_and_scale():
         resize_image(image)
     with pytest.raises(ValueError, match="interpolation"):
         resize_image(image, scale=2.0, interpolation="bogus")
+
+
+def with_exif_orientation(jpeg: bytes, orientation: int, order: str = "<") -> bytes:
+    """JPEG bytes with an EXIF APP1 segment holding only an orientation tag."""
+    mark = b"II" if order == "<" else b"MM"
+    tiff = mark + struct.pack(order + "HI", 42, 8) + struct.pack(order + "H", 1)
+    tiff += struct.pack(order + "HHIHH", 0x0112, 3, 1, orientation, 0) + struct.pack(order + "I", 0)
+    app1 = b"\xff\xe1" + struct.pack(">H", 8 + len(tiff)) + b"Exif\0\0" + tiff
+    return jpeg[:2] + app1 + jpeg[2:]
+
+
+@pytest.mark.parametrize("order", ["<", ">"])
+def test_exif_orientation_is_ignored_and_reported_once_per_folder(tmp_path, caplog, order):
+    rgb = _rgb(12, 16)
+    jpeg = cv2.imencode(".jpg", rgb[..., ::-1])[1].tobytes()
+    for name in ("a.jpg", "b.jpg"):
+        (tmp_path / name).write_bytes(with_exif_orientation(jpeg, 6, order))
+    assert exif_orientation((tmp_path / "a.jpg").read_bytes()) == 6
+    assert exif_orientation(jpeg) is None and exif_orientation(b"\x89PNG\r\n") is None
+    with caplog.at_level(logging.WARNING):
+        a, b = read_image(tmp_path / "a.jpg"), read_image(tmp_path / "b.jpg")
+    # as stored (OpenCV alone would turn it to 16x12), as COLMAP reads it
+    assert a.shape == b.shape == (12, 16, 3)
+    assert read_image(tmp_path / "a.jpg", grayscale=True).shape == (12, 16)
+    np.testing.assert_allclose(a, read_image(_write(tmp_path / "plain.jpg", jpeg)), atol=0)
+    assert caplog.text.count("EXIF orientation 6") == 1
+
+
+def _write(path, data: bytes):
+    path.write_bytes(data)
+    return path

@@ -300,3 +300,25 @@ def test_waiting_for_a_lock_holder(tmp_path, small_map, monkeypatch, caplog):
     thread.join()
     assert time.monotonic() - start > 3 and len(db) == 4
     assert "is being built by process" in caplog.text
+
+
+def test_exif_orientation_ignored_for_map_and_queries(tmp_path, small_map, stub_model):
+    from dran_lightning.io.lists import QueryEntry
+    from tests.io.test_images import with_exif_orientation
+
+    sfm, images, model = small_map
+    for i, name in ((2, model.image_names[2]), (2, "query/rotated.jpg")):
+        rgb = (255 * smooth_texture((320, 240), i)).astype(np.uint8)[..., ::-1]
+        jpeg = cv2.imencode(".jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, 98])[1].tobytes()
+        (images / name).parent.mkdir(parents=True, exist_ok=True)
+        (images / name).write_bytes(with_exif_orientation(jpeg, 6))
+    loc = Localizer(stub_model, LocalizerOptions(num_candidates=2, lm_iters=10))
+    loc.load_map(sfm, images, tmp_path / "db.h5", progress=False)  # the keyframe fits its camera
+    entry = QueryEntry("query/rotated.jpg", "PINHOLE", 320, 240, (200.0, 200.0, 160.0, 120.0))
+    (result,) = loc.localize_list([entry], images)
+    assert result.status != "failed", result.message  # before: "image is 240x320 but ..."
+    assert result.keyframe == model.image_names[2]
+    dR, dt = (result.q_from_world.inv() @ database_module.Pose(
+        torch.from_numpy(model.R_cam_from_world[2]), torch.from_numpy(model.t_cam_from_world[2])
+    )).magnitude()  # fmt: skip
+    assert float(dR) < 1.0 and float(dt) < 0.1
