@@ -4,16 +4,24 @@
 (``dran_lightning.commands.lightning``); every other sub-command is an argparse command registered
 by a module of ``dran_lightning.commands`` (each exposes ``register(subparsers)`` and sets
 ``func`` on its parser).
+
+Errors: every sub-command runs inside one wrapper, :func:`main`. An exception becomes one line on
+stderr, ``dran <command>: error: <message>`` (the messages name the file and the problem), and
+exit status 2, the status of argparse's usage errors; Ctrl-C ends with status 130. ``--debug``
+(anywhere on the line) or ``DRAN_DEBUG=1`` lets the exception through with its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
 COMMAND_MODULES = ("dran_lightning.commands.weights", "dran_lightning.commands.localize")
+#: Exceptions whose message is the whole story (bad input, files, environment).
+USER_ERRORS = (OSError, ValueError)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -22,6 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="DRAN visual localization. Training: dran fit|validate|test|predict --config "
         "FILE (LightningCLI; see `dran fit --help`).",
     )
+    parser.add_argument(
+        "--debug", action="store_true", help="show the traceback of an error (or DRAN_DEBUG=1)"
+    )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     subparsers.required = True
     for name in COMMAND_MODULES:
@@ -29,15 +40,37 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def error_line(err: BaseException) -> str:
+    """One line for the user: the message, prefixed by the type for unexpected exceptions."""
+    message = " ".join(str(err).split()) or repr(err)
+    if isinstance(err, USER_ERRORS):
+        return message
+    return f"{type(err).__name__}: {message} (unexpected: rerun with --debug for the traceback)"
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in LIGHTNING_SUBCOMMANDS:
-        from dran_lightning.commands.lightning import run_lightning_cli
+    debug = "--debug" in argv or os.environ.get("DRAN_DEBUG", "0") not in ("", "0")
+    argv = [a for a in argv if a != "--debug"]
+    command = argv[0] if argv else ""
+    try:
+        if command in LIGHTNING_SUBCOMMANDS:
+            from dran_lightning.commands.lightning import run_lightning_cli
 
-        run_lightning_cli(argv)
-        return 0
-    args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+            run_lightning_cli(argv)
+            return 0
+        args = build_parser().parse_args(argv)
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print(f"dran {command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as err:
+        if debug:
+            raise
+        print(f"dran {command}: error: {error_line(err)}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -13,6 +13,8 @@ the prediction module and any datamodule are all selectable without registering 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from pytorch_lightning import LightningDataModule, LightningModule
 from pytorch_lightning.cli import LightningCLI
 
@@ -32,7 +34,36 @@ def run_lightning_cli(args: list[str], run: bool = True) -> LightningCLI:
             model, datamodule and trainer are instantiated and returned without running.
     Returns:
         the LightningCLI (``.model``, ``.datamodule``, ``.trainer``).
+
+    Raises:
+        ValueError: a ``--config`` file that is not YAML text (naming the file, which
+            jsonargparse's own message does not).
     """
+    check_config_files(args)
     return LightningCLI(
         LightningModule, LightningDataModule, args=list(args), run=run, **CLI_KWARGS
     )
+
+
+def check_config_files(args: list[str]) -> None:
+    """Parse every ``--config FILE`` / ``-c FILE`` of ``args`` as YAML; absent files and inline
+    YAML strings are left to jsonargparse (it names the former)."""
+    import yaml
+
+    for i, arg in enumerate(args):
+        if arg in ("--config", "-c") and i + 1 < len(args):
+            value = args[i + 1]
+        elif arg.startswith("--config="):
+            value = arg.split("=", 1)[1]
+        else:
+            continue
+        path = Path(value)
+        if not path.is_file():
+            continue
+        try:
+            with open(path, encoding="utf-8") as stream:
+                yaml.safe_load(stream)
+        except UnicodeDecodeError as err:
+            raise ValueError(f"{path}: not a UTF-8 text file ({err.reason})") from None
+        except yaml.YAMLError as err:
+            raise ValueError(f"{path}: not valid YAML: {err}") from None

@@ -13,13 +13,14 @@
 from __future__ import annotations
 
 import argparse
-import functools
 import logging
-import sys
+import math
 import time
 from pathlib import Path
 
 import numpy as np
+
+from .arguments import positive_int, torch_device
 
 STATUS_ORDER = ("refined", "pnp_only", "retrieval_only", "failed")
 TIMING_STAGES = ("image", "network", "retrieval", "matching", "pnp", "refinement", "total")
@@ -31,10 +32,10 @@ def _localizer_arguments(
     p.add_argument("--checkpoint", type=Path, default=None, help="default: the embedded weights")
     p.add_argument("--retrieval-top-k", type=int, default=5, help="keyframes retrieved (K)")
     p.add_argument("--num-candidates", type=int, default=5, help="keyframes re-ranked (N)")
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ...")
+    p.add_argument("--device", type=torch_device, default="cpu", help="cpu, cuda, cuda:1, ...")
     p.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default="float32")
     p.add_argument("--resize-max", type=int, default=1024, help="longer image side (px)")
-    p.add_argument("--batch-size", type=int, default=1, help="queries per forward pass")
+    p.add_argument("--batch-size", type=positive_int, default=1, help="queries per forward pass")
     p.add_argument("--lm-iters", type=int, default=lm_iters, help="LM iterations per level")
     p.add_argument(
         "--lm-damping",
@@ -42,20 +43,6 @@ def _localizer_arguments(
         default=lm_damping,
         help=f"fixed LM damping (default: {lm_damping or 'the learned one'})",
     )
-
-
-def _guard(func):
-    """Report bad input (missing files, malformed lists, wrong checkpoints) without a traceback."""
-
-    @functools.wraps(func)
-    def run(args: argparse.Namespace) -> int:
-        try:
-            return func(args)
-        except (FileNotFoundError, ValueError) as err:
-            print(f"dran {args.command}: error: {err}", file=sys.stderr)
-            return 2
-
-    return run
 
 
 def register(subparsers) -> None:
@@ -68,7 +55,7 @@ def register(subparsers) -> None:
     loc.add_argument("--rebuild-database", action="store_true", help="even if built elsewise")
     loc.add_argument("--mode", choices=("full", "R+A", "R+P", "light"), default="full")
     _localizer_arguments(loc)
-    loc.set_defaults(func=_guard(run_localize))
+    loc.set_defaults(func=run_localize)
 
     ev = subparsers.add_parser("evaluate", help="recall of estimated poses against GT")
     ev.add_argument("--gt", type=Path, required=True, help="name qw qx qy qz tx ty tz")
@@ -76,7 +63,7 @@ def register(subparsers) -> None:
     ev.add_argument(
         "--thresholds", nargs="+", default=["0.25,2", "0.5,5", "5,10"], help="METERS,DEGREES ..."
     )
-    ev.set_defaults(func=_guard(run_evaluate))
+    ev.set_defaults(func=run_evaluate)
 
     demo = subparsers.add_parser("demo", help="procedural street: map, localize, recall, pictures")
     demo.add_argument("--output", type=Path, default=Path("outputs/demo"))
@@ -88,7 +75,7 @@ def register(subparsers) -> None:
     # The embedded model's learned damping (trained with 5 LM iterations) stalls localization's
     # 100: the demo uses a fixed one unless told otherwise.
     _localizer_arguments(demo, lm_damping=1e-2, lm_iters=30)
-    demo.set_defaults(func=_guard(run_demo))
+    demo.set_defaults(func=run_demo)
 
 
 def _thresholds(values: list[str]) -> list[tuple[float, float]]:
@@ -97,7 +84,11 @@ def _thresholds(values: list[str]) -> list[tuple[float, float]]:
         try:
             t, r = (float(x) for x in v.split(","))
         except ValueError:
-            raise SystemExit(f"dran evaluate: threshold {v!r} is not METERS,DEGREES") from None
+            t = r = math.nan
+        if not (0 < t < math.inf and 0 < r < math.inf):
+            raise ValueError(
+                f"--thresholds: {v!r} is not METERS,DEGREES with two finite positive numbers"
+            )
         out.append((t, r))
     return out
 

@@ -19,6 +19,7 @@ import inspect
 import logging
 import os
 import pickle
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -131,9 +132,16 @@ def load_checkpoint_file(path: str | os.PathLike, map_location="cpu", allow_nump
     try:
         with torch.serialization.safe_globals(_numpy_globals() if allow_numpy else []):
             return torch.load(path, map_location=map_location, weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError) as error:
+    except pickle.UnpicklingError as error:
+        # torch's message explains weights_only at length; its reason is the useful part
+        reason = re.search(r"WeightsUnpickler error: (.*?)\s*(Check the doc|$)", str(error), re.S)
         raise ValueError(
-            f"{path} cannot be read as a tensor checkpoint with weights_only=True: {error}"
+            f"{path} cannot be read as a tensor checkpoint with weights_only=True: "
+            f"{reason.group(1) if reason else error}"
+        ) from error
+    except Exception as error:  # any other file: torch.load fails with whatever it met
+        raise ValueError(
+            f"{path} is not a PyTorch checkpoint file (torch.load: {type(error).__name__}: {error})"
         ) from error
 
 

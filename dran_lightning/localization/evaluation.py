@@ -9,6 +9,7 @@ condition of a query is the directory part of its name (``query/night`` for
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -17,6 +18,8 @@ import torch
 
 from dran_lightning.geometry import Pose
 from dran_lightning.io.lists import condition_of
+
+logger = logging.getLogger(__name__)
 
 DEFAULT_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
 ALL = "all"
@@ -102,18 +105,37 @@ def evaluate_poses(
     """Compare estimated poses with ground truth (both ``{name: (qvec_wxyz, tvec)}``).
 
     Every ground-truth query is evaluated; a missing estimate is a failure. Estimates of names
-    without ground truth are ignored.
+    without ground truth are ignored, with a warning; no estimate at all is warned about too.
 
     Raises:
-        ValueError: empty ground truth or non-positive thresholds.
+        ValueError: empty ground truth, thresholds that are not finite positive pairs, or
+            estimates none of which has a name of the ground truth (mismatched name prefixes:
+            a recall of 0 would say nothing about the poses).
     """
     if not gt:
         raise ValueError("the ground truth has no poses")
     thresholds = tuple((float(t), float(r)) for t, r in thresholds)
-    if not thresholds or any(t <= 0 or r <= 0 for t, r in thresholds):
-        raise ValueError(f"thresholds must be positive (meters, degrees) pairs, got {thresholds}")
+    if not thresholds or not all(0 < v < np.inf for pair in thresholds for v in pair):
+        raise ValueError(
+            f"thresholds must be finite positive (meters, degrees) pairs, got {thresholds}"
+        )
     names = list(gt)
     found = [n for n in names if n in estimates]
+    extra = [n for n in estimates if n not in gt]
+    if estimates and not found:
+        raise ValueError(
+            f"none of the {len(estimates)} estimated poses has a name of the ground truth "
+            f"(estimates e.g. {extra[0]!r}, ground truth e.g. {names[0]!r}): the names must "
+            "be the same image paths"
+        )
+    if not estimates:
+        logger.warning("no estimated pose: all %d queries count as failed", len(names))
+    elif extra:
+        logger.warning(
+            "%d estimated poses have no ground truth and are ignored (e.g. %r)",
+            len(extra),
+            extra[0],
+        )
     dt = np.full(len(names), np.inf)
     dR = np.full(len(names), 180.0)
     if found:

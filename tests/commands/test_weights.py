@@ -52,6 +52,11 @@ def run(*argv) -> int:
     return cli.main([str(a) for a in argv])
 
 
+def run_debug(*argv) -> int:
+    """``run`` with --debug: errors propagate (their one-line form: tests/commands/test_errors)."""
+    return run(*argv, "--debug")
+
+
 def test_import_official_dran_places_every_tensor(tmp_path, capsys):
     source = official_checkpoint()
     torch.save(source, tmp_path / "checkpoint_best.tar")
@@ -163,7 +168,7 @@ def test_import_reports_bad_keys_by_name(tmp_path, damage, message):
     damage(source["model"])
     torch.save(source, tmp_path / "bad.tar")
     with pytest.raises(ValueError, match=message):
-        run("import-weights", "--dran", tmp_path / "bad.tar", "--output", tmp_path / "m.ckpt")
+        run_debug("import-weights", "--dran", tmp_path / "bad.tar", "--output", tmp_path / "m.ckpt")
     assert not (tmp_path / "m.ckpt").exists()
 
 
@@ -172,12 +177,16 @@ def test_import_rejects_foreign_keys_and_empty_calls(tmp_path):
     source["state_dict"]["features.30.weight"] = torch.zeros(1)
     torch.save(source, tmp_path / "c.pth")
     with pytest.raises(ValueError, match=r"unknown VGG16 keys: features\.30\.weight"):
-        run("import-weights", "--retrieval", tmp_path / "c.pth", "--output", tmp_path / "m.ckpt")
+        run_debug(
+            "import-weights", "--retrieval", tmp_path / "c.pth", "--output", tmp_path / "m.ckpt"
+        )
     with pytest.raises(ValueError, match="at least one of"):
-        run("import-weights", "--output", tmp_path / "m.ckpt")
+        run_debug("import-weights", "--output", tmp_path / "m.ckpt")
     with pytest.raises(ValueError, match="full-width"):
         save_dran(DRAN(width=0.125), tmp_path / "s.ckpt")
-        run("export-weights", "--checkpoint", tmp_path / "s.ckpt", "--output", tmp_path / "o.tar")
+        run_debug(
+            "export-weights", "--checkpoint", tmp_path / "s.ckpt", "--output", tmp_path / "o.tar"
+        )
 
 
 def test_extract_writes_network_outputs(tmp_path):
@@ -206,7 +215,7 @@ def test_extract_writes_network_outputs(tmp_path):
 def test_extract_without_default_checkpoint(tmp_path, monkeypatch):
     monkeypatch.setattr(checkpoint, "DEFAULT_CHECKPOINT", tmp_path / "absent.ckpt")
     with pytest.raises(FileNotFoundError, match=r"absent\.ckpt"):
-        run("extract", "--image", tmp_path / "img.png", "--output", tmp_path / "o.npz")
+        run_debug("extract", "--image", tmp_path / "img.png", "--output", tmp_path / "o.npz")
 
 
 def test_dran_overrides_retrieval_and_keeps_its_whitening(tmp_path, capsys):
