@@ -43,7 +43,8 @@ def _tiny_config(path: Path, checkpoints: Path, kill_at: int | None = None) -> P
     """synthetic_localization.yaml at a test's size, its checkpoint callback every 2 steps."""
     config = yaml.safe_load((CONFIGS / "synthetic_localization.yaml").read_text())
     trainer = config["trainer"]
-    trainer.update(max_steps=10, logger=False, num_sanity_val_steps=0, limit_val_batches=0)
+    trainer.update(max_steps=10, logger=False, num_sanity_val_steps=0, limit_val_batches=0,
+                   default_root_dir=str(path.with_suffix("")))  # fmt: skip
     (checkpoint,) = [c for c in trainer["callbacks"] if c["class_path"].endswith("ModelCheckpoint")]
     checkpoint["init_args"].update(dirpath=str(checkpoints), every_n_train_steps=2)
     trainer["callbacks"] = [checkpoint]
