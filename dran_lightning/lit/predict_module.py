@@ -25,7 +25,7 @@ class LocalizationPredictModule(pl.LightningModule):
     Args:
         sfm: COLMAP model directory; images: its image root.
         checkpoint: dran_lightning checkpoint; None = the embedded default weights.
-        database: map cache file; None = ``<sfm>/dran-<hypercolumn>.h5``.
+        database: map cache file; None = ``MapDatabase.default_path(sfm, images, kind)``.
         rebuild_database: rebuild a cache made with other weights.
         mode, retrieval_top_k, num_candidates, lm_iters, compute_dtype, whitening: see
             :class:`~dran_lightning.localization.LocalizerOptions`.

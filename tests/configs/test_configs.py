@@ -4,6 +4,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from pytorch_lightning.callbacks import ModelCheckpoint
 from pytorch_lightning.cli import LightningCLI
 
 from dran_lightning.cli import main as dran_main
@@ -17,6 +18,8 @@ OURS = {
     "synthetic_localization.yaml": DRANLocalizationModule,
     "synthetic_retrieval.yaml": DRANRetrievalModule,
 }
+LAST_EVERY = {"synthetic_localization.yaml": 50, "synthetic_retrieval.yaml": 100,
+              "dran_megadepth.yaml": 250, "dran_cmu.yaml": 250}  # fmt: skip
 TINY = {
     "synthetic_retrieval.yaml": [
         "--model.init_args.init_from=null",
@@ -73,6 +76,14 @@ def test_our_configs_instantiate(name, tmp_path):
     assert type(cli.model) is OURS[name]
     assert cli.trainer.gradient_clip_val == 1.0
     assert cli.trainer.gradient_clip_algorithm == "value"
+    # last.ckpt every N steps, so that a killed fit resumes (tests/configs/test_resume.py)
+    checkpoints = [c for c in cli.trainer.callbacks if isinstance(c, ModelCheckpoint)]
+    (last,) = [c for c in checkpoints if c.save_last]
+    assert last._every_n_train_steps == LAST_EVERY[name]
+    assert cli.trainer.max_steps % LAST_EVERY[name] == 0  # the final weights are in it too
+    if name.startswith("dran_"):  # the paper configs keep their best checkpoint by val/loss
+        best = [(c.monitor, c.mode) for c in checkpoints if not c.save_last]
+        assert best == [("val/loss", "min")]
 
 
 def test_paper_configs_hold_the_paper_set_up():

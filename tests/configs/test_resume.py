@@ -1,5 +1,5 @@
-"""Every shipped training config writes last.ckpt every N steps, and a fit killed with SIGKILL
-resumes from it with ``--ckpt_path`` to the same weights as an uninterrupted fit (issue 13.5)."""
+"""A fit killed with SIGKILL resumes from the last.ckpt that the shipped configs write every N
+steps (tests/configs/test_configs.py), to the same weights as an uninterrupted fit (issue 13.5)."""
 
 from __future__ import annotations
 
@@ -12,31 +12,11 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-from pytorch_lightning.callbacks import ModelCheckpoint
 
 from dran_lightning.commands.lightning import run_lightning_cli
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = ROOT / "configs"
-EVERY = {"synthetic_localization.yaml": 50, "synthetic_retrieval.yaml": 100,
-         "dran_megadepth.yaml": 250, "dran_cmu.yaml": 250}  # fmt: skip
-
-
-@pytest.mark.parametrize("name", sorted(EVERY))
-def test_configs_write_last_every_n_steps(name, tmp_path):
-    cli = run_lightning_cli(
-        ["--config", str(CONFIGS / name), f"--trainer.default_root_dir={tmp_path}",
-         f"--trainer.logger.init_args.save_dir={tmp_path}"],
-        run=False,
-    )  # fmt: skip
-    checkpoints = [c for c in cli.trainer.callbacks if isinstance(c, ModelCheckpoint)]
-    last = [c for c in checkpoints if c.save_last]
-    assert len(last) == 1 and last[0]._every_n_train_steps == EVERY[name]
-    assert cli.trainer.max_steps % EVERY[name] == 0  # the final weights are in last.ckpt too
-    if name.startswith("dran_"):  # the paper configs keep their best checkpoint by val/loss
-        assert [(c.monitor, c.mode) for c in checkpoints if not c.save_last] == [
-            ("val/loss", "min")
-        ]
 
 
 def _tiny_config(path: Path, checkpoints: Path, kill_at: int | None = None) -> Path:
