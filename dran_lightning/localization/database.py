@@ -398,18 +398,28 @@ class MapDatabase:
         return keyframe
 
     def _repair(self, index: int, err: DamagedDatabaseError) -> None:
-        """Rewrite the file with keyframe ``index`` recomputed (another process may have)."""
+        """Rewrite the file with keyframe ``index`` recomputed (another process may have).
+
+        Raises:
+            DamagedDatabaseError: the file cannot be rewritten (e.g. a read-only folder).
+        """
         logger.warning("%s: recomputing it and rewriting the database", err)
         self.file.close()
-        with self._job.lock():
-            source, stale = self._job.examine(rebuild=False)
-            try:
-                if source is None or index in stale or not _intact(source, index):
-                    self._job.write(source, stale | {index})
-            finally:
-                if source is not None:
-                    source.close()
-        self.file = DatabaseFile(self.path)
+        try:
+            with self._job.lock():
+                source, stale = self._job.examine(rebuild=False)
+                try:
+                    if source is None or index in stale or not _intact(source, index):
+                        self._job.write(source, stale | {index})
+                finally:
+                    if source is not None:
+                        source.close()
+        except OSError as failure:
+            raise DamagedDatabaseError(
+                err.path, f"{err.problem}; it cannot be rewritten ({failure})", index
+            ) from failure
+        finally:
+            self.file = DatabaseFile(self.path)
 
     def close(self) -> None:
         self.file.close()

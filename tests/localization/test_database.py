@@ -322,3 +322,21 @@ def test_exif_orientation_ignored_for_map_and_queries(tmp_path, small_map, stub_
         torch.from_numpy(model.R_cam_from_world[2]), torch.from_numpy(model.t_cam_from_world[2])
     )).magnitude()  # fmt: skip
     assert float(dR) < 1.0 and float(dt) < 0.1
+
+
+def test_a_record_that_cannot_be_rewritten_is_an_error(tmp_path, small_map, monkeypatch):
+    path = tmp_path / "db.h5"
+    db = _build(path, small_map)
+    with h5py.File(path, "r") as f:
+        offset = f["keyframes/2/p3d"].id.get_offset()
+    with open(path, "r+b") as f:
+        f.seek(offset)
+        f.write(b"\xff" * 16)
+
+    def read_only(self):
+        raise PermissionError(f"[Errno 13] Permission denied: '{self.path}'")
+
+    monkeypatch.setattr(BuildLock, "acquire", read_only)
+    with pytest.raises(DamagedDatabaseError, match=r"record 2: checksum .* cannot be rewritten"):
+        db.keyframe(2)
+    assert len(db.keyframe(1).p3d) > 0  # the database stays open for the intact records
