@@ -126,12 +126,16 @@ def tracking_part(loc, bench, args, folder: Path) -> None:
         previous = result.q_from_world if result.status != "failed" else None
     gt = {name: tuple(x.numpy() for x in T.to_colmap()) for name, _, T in frames}
     print(f"\n== tracking: {len(frames)} frames at {width}x{height}, 0.25 m apart")
-    print(f"recall (0.25 m, 2 deg): full pipeline {recall(full, gt):.1%}, tracking "
-          f"{recall(tracked, gt):.1%} ({fallbacks} frames fell back to the full pipeline)")  # fmt: skip
+    print(
+        f"recall (0.25 m, 2 deg): full pipeline {recall(full, gt):.1%}, tracking "
+        f"{recall(tracked, gt):.1%} ({fallbacks} frames fell back to the full pipeline)"
+    )
     per_frame = [r.timings["total"] for r in tracked[1:]]
     ratio = median_seconds(full[1:]) / float(np.median(per_frame))
-    print(f"median s/frame: full {median_seconds(full[1:]):.2f}, tracking "
-          f"{float(np.median(per_frame)):.2f} ({ratio:.1f}x; retrieval and matching skipped)")  # fmt: skip
+    print(
+        f"median s/frame: full {median_seconds(full[1:]):.2f}, tracking "
+        f"{float(np.median(per_frame)):.2f} ({ratio:.1f}x; retrieval and matching skipped)"
+    )
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import sys
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from unittest import mock
 
@@ -41,21 +42,24 @@ def packaged_config(name: str) -> Path | None:
     return None
 
 
+def _config_values(args: list[str]) -> Iterator[tuple[int, str, bool]]:
+    """``(index, value, inline)`` of every config given in ``args`` (``--config VALUE``,
+    ``-c VALUE``, or inline ``--config=VALUE``)."""
+    for i, arg in enumerate(args):
+        if arg in ("--config", "-c") and i + 1 < len(args):
+            yield i + 1, args[i + 1], False
+        elif arg.startswith("--config="):
+            yield i, arg.split("=", 1)[1], True
+
+
 def resolve_config_paths(args: list[str]) -> list[str]:
     """``--config NAME`` of a file that does not exist but is shipped -> the shipped file, so
     that ``dran fit --config synthetic_localization.yaml`` works from any directory."""
     out = list(args)
-    for i, arg in enumerate(out):
-        value = None
-        if arg in ("--config", "-c") and i + 1 < len(out):
-            value, slot = out[i + 1], i + 1
-        elif arg.startswith("--config="):
-            value, slot = arg.split("=", 1)[1], i
-        if value is None or Path(value).exists():
-            continue
-        shipped = packaged_config(value)
+    for slot, value, inline in _config_values(out):
+        shipped = None if Path(value).exists() else packaged_config(value)
         if shipped is not None:
-            out[slot] = str(shipped) if slot != i else f"--config={shipped}"
+            out[slot] = f"--config={shipped}" if inline else str(shipped)
     return out
 
 
@@ -69,16 +73,34 @@ def run_lightning_cli(args: list[str], run: bool = True) -> LightningCLI:
             ``--config`` naming a shipped config that is not a file here uses the shipped one.
     Returns:
         the LightningCLI (``.model``, ``.datamodule``, ``.trainer``).
+
+    Raises:
+        ValueError: a ``--config`` file that is not YAML text (naming the file, which
+            jsonargparse's own message does not).
     """
+    args = resolve_config_paths(args)
+    check_config_files(args)
     # LightningCLI warns when given args while sys.argv has arguments (ours are the args), and
     # Lightning itself calls jsonargparse functions that jsonargparse has deprecated (warnings
     # that name Lightning's lines, not ours)
     with mock.patch.object(sys, "argv", sys.argv[:1]), warnings.catch_warnings():
         warnings.filterwarnings("ignore", category=DeprecationWarning, module="pytorch_lightning")
-        return LightningCLI(
-            LightningModule,
-            LightningDataModule,
-            args=resolve_config_paths(args),
-            run=run,
-            **CLI_KWARGS,
-        )
+        return LightningCLI(LightningModule, LightningDataModule, args=args, run=run, **CLI_KWARGS)
+
+
+def check_config_files(args: list[str]) -> None:
+    """Parse every ``--config FILE`` / ``-c FILE`` of ``args`` as YAML; absent files and inline
+    YAML strings are left to jsonargparse (it names the former)."""
+    import yaml
+
+    for _, value, _ in _config_values(args):
+        path = Path(value)
+        if not path.is_file():
+            continue
+        try:
+            with open(path, encoding="utf-8") as stream:
+                yaml.safe_load(stream)
+        except UnicodeDecodeError as err:
+            raise ValueError(f"{path}: not a UTF-8 text file ({err.reason})") from None
+        except yaml.YAMLError as err:
+            raise ValueError(f"{path}: not valid YAML: {err}") from None

@@ -13,39 +13,19 @@
 from __future__ import annotations
 
 import argparse
-import functools
 import logging
-import sys
+import math
 import time
 from pathlib import Path
 
 import numpy as np
 
+from .arguments import positive_int, torch_device
+
 TIMING_STAGES = ("image", "network", "retrieval", "matching", "pnp", "refinement", "total")
 #: The embedded model's learned damping (trained with 5 LM iterations) stalls localization's 100:
 #: the demo uses a fixed one (and fewer iterations) unless told otherwise.
 DEMO_DEFAULTS = {"lm_damping": 1e-2, "lm_iters": 30}
-
-
-def _guard(func):
-    """Report bad input (missing files, malformed lists, wrong checkpoints) without a traceback."""
-
-    @functools.wraps(func)
-    def run(args: argparse.Namespace) -> int:
-        try:
-            return func(args)
-        except (FileNotFoundError, ValueError) as err:
-            print(f"dran {args.command}: error: {err}", file=sys.stderr)
-            return 2
-
-    return run
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def default_device() -> str:
@@ -69,9 +49,11 @@ def _localizer_parser(
     options.add_argument(
         "--checkpoint", type=Path, default=None, help="weights (default: the embedded model)"
     )
-    options.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if any)")
     options.add_argument(
-        "--batch-size", type=_positive_int, default=1, help="queries per forward pass"
+        "--device", type=torch_device, default=None, help="cpu, cuda, cuda:1 (default: cuda if any)"
+    )
+    options.add_argument(
+        "--batch-size", type=positive_int, default=1, help="queries per forward pass"
     )
     options.add_options(LocalizerOptions, exclude, defaults, "localizer options")
     options.add_options(DatabaseOptions, DatabaseOptions.DERIVED, None, "map database options")
@@ -113,7 +95,7 @@ def register(subparsers) -> None:
     options.add_argument(
         "--rebuild-database", action="store_true", help="even if built with other weights"
     )
-    loc.set_defaults(func=_guard(run_localize))
+    loc.set_defaults(func=run_localize)
 
     ev = subparsers.add_parser("evaluate", help="recall of estimated poses against GT")
     ev.add_argument("--gt", type=Path, required=True, help="name qw qx qy qz tx ty tz")
@@ -121,7 +103,7 @@ def register(subparsers) -> None:
     ev.add_argument(
         "--thresholds", nargs="+", default=["0.25,2", "0.5,5", "5,10"], help="METERS,DEGREES ..."
     )
-    ev.set_defaults(func=_guard(run_evaluate))
+    ev.set_defaults(func=run_evaluate)
 
     demo = subparsers.add_parser("demo", help="procedural street: map, localize, recall, pictures")
     options = _localizer_parser(demo, exclude=("mode",), defaults=DEMO_DEFAULTS)
@@ -131,7 +113,7 @@ def register(subparsers) -> None:
     options.add_argument("--num-db", type=int, default=None, help="default 40 (16 with --quick)")
     options.add_argument("--queries-per-condition", type=int, default=None, help="10 (4 quick)")
     options.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"))
-    demo.set_defaults(func=_guard(run_demo))
+    demo.set_defaults(func=run_demo)
 
 
 def _resolve(args: argparse.Namespace) -> argparse.Namespace:
@@ -147,7 +129,11 @@ def _thresholds(values: list[str]) -> list[tuple[float, float]]:
         try:
             t, r = (float(x) for x in v.split(","))
         except ValueError:
-            raise SystemExit(f"dran evaluate: threshold {v!r} is not METERS,DEGREES") from None
+            t = r = math.nan
+        if not (0 < t < math.inf and 0 < r < math.inf):
+            raise ValueError(
+                f"--thresholds: {v!r} is not METERS,DEGREES with two finite positive numbers"
+            )
         out.append((t, r))
     return out
 

@@ -170,7 +170,11 @@ class OptionsParser:
             action = actions.get(name)
             if action is None or name in ("config", "print_config", "help"):
                 raise ValueError(f"config file {path}: unknown option {key!r}")
-            values[name] = self._convert(action, value, f"config file {path}: {key}")
+            where = f"config file {path}: {key}"
+            if value is None and self.defaults.get(name, argparse.SUPPRESS) is None:
+                values[name] = None  # an argument whose default is None
+            else:
+                values[name] = self._convert(action, value, where)
         return values
 
     @staticmethod
@@ -224,9 +228,8 @@ class OptionsParser:
                 return [plain(v) for v in value]
             return str(value) if isinstance(value, Path) else value
 
-        keep = {
-            k: plain(v) for k, v in values.items() if k not in ("func", "command") and k[0] != "_"
-        }
+        known = set(self._actions()) - {"help", "config", "print_config"}
+        keep = {k: plain(v) for k, v in values.items() if k in known}
         sys.stdout.write(yaml.safe_dump(keep, sort_keys=False))
 
     def build(self, cls: type, args: argparse.Namespace, **overrides) -> Any:

@@ -25,7 +25,7 @@ class LocalizationPredictModule(pl.LightningModule):
     Args:
         sfm: COLMAP model directory; images: its image root.
         checkpoint: dran_lightning checkpoint; None = the embedded default weights.
-        database: map cache file; None = the default of ``Localizer.load_map``.
+        database: map cache file; None = ``MapDatabase.default_path(sfm, images, kind)``.
         rebuild_database: rebuild a cache made with other weights.
         options: :class:`~dran_lightning.localization.LocalizerOptions` (in a config:
             ``options: {mode: full, lm_iters: 100}``).
