@@ -3,8 +3,9 @@
 For each set (``gt_cameras_colmap.txt``: ``name w h fx fy cx cy qw qx qy qz tx ty tz``,
 world-to-camera, PINHOLE): images are resized to a longer side of at most ``--max-size``, every
 ``--every``-th image is held out as a query, and the map is built from the ground-truth poses of
-the others: SIFT (pycolmap) on all images, exhaustive matching with geometric verification, and
-``pycolmap.triangulate_points`` with the database images only. Then
+the others (``dran_lightning.mapping``, the builder of ``dran map --poses``): SIFT (pycolmap) on
+all images, exhaustive matching with geometric verification, and ``pycolmap.triangulate_points``
+with the database images only. Then
 
 - ours: ``Localizer`` (map database, retrieval, sparse-to-dense + PnP, LM) on that map;
 - baseline: the verified SIFT matches of the query with every database image, lifted to the
@@ -75,40 +76,28 @@ def prepare(rows: list[dict], out: Path, max_size: int) -> None:
         r["name"] = r["name"].replace(".jpg", ".png")
 
 
+def camera_entries(rows: list[dict]) -> dict:
+    """Per image name its PINHOLE intrinsics as a query-list entry."""
+    from dran_lightning.io.lists import QueryEntry
+
+    return {r["name"]: QueryEntry(r["name"], "PINHOLE", *r["size"], tuple(r["K"])) for r in rows}
+
+
 def build_map(rows, db_rows, work: Path):
-    """SIFT + exhaustive matching of all images; triangulation from the GT poses of db_rows."""
+    """SIFT + exhaustive matching of all images; triangulation from the GT poses of db_rows
+    (``dran_lightning.mapping``, as ``dran map --poses``)."""
     import pycolmap
 
+    from dran_lightning import mapping
+
     database = work / "sift.db"
-    fx, fy, cx, cy = db_rows[0]["K"]
-    reader = pycolmap.ImageReaderOptions(
-        camera_model="PINHOLE", camera_params=f"{fx},{fy},{cx},{cy}"
-    )
-    pycolmap.extract_features(
-        database,
-        work / "images",
-        image_names=[r["name"] for r in rows],
-        camera_mode=pycolmap.CameraMode.SINGLE,
-        reader_options=reader,
-        device=pycolmap.Device.cpu,
-    )
-    pycolmap.match_exhaustive(database, device=pycolmap.Device.cpu)
+    names = [r["name"] for r in rows]
+    mapping.extract_and_match(database, work / "images", names, camera_entries(rows))
+    (work / "sfm").mkdir(exist_ok=True)
+    poses = {r["name"]: (r["q"], r["t"]) for r in db_rows}
+    tri = mapping.triangulate_known_poses(database, work / "images", work / "sfm", poses)
     db = pycolmap.Database.open(str(database))
     ids = {im.name: im.image_id for im in db.read_all_images()}
-    rec = pycolmap.Reconstruction()
-    for cam in db.read_all_cameras():
-        rec.add_camera_with_trivial_rig(cam)
-    camera_id = db.read_all_cameras()[0].camera_id
-    for r in db_rows:
-        kps = db.read_keypoints(ids[r["name"]])[:, :2]
-        image = pycolmap.Image(
-            name=r["name"], keypoints=kps, camera_id=camera_id, image_id=ids[r["name"]]
-        )
-        q = r["q"]
-        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.r_[q[1:], q[0]]), r["t"])
-        rec.add_image_with_trivial_frame(image, pose)
-    (work / "sfm").mkdir(exist_ok=True)
-    tri = pycolmap.triangulate_points(rec, database, work / "images", work / "sfm")
     return db, ids, tri
 
 
@@ -145,7 +134,7 @@ def baseline(db, ids, tri, query, db_rows, camera) -> tuple[np.ndarray, np.ndarr
 def evaluate_set(key, args, localizer_factory) -> None:
     import pycolmap
 
-    from dran_lightning.io.lists import QueryEntry, write_query_list
+    from dran_lightning.io.lists import write_query_list
     from dran_lightning.localization import evaluate_poses
 
     rows = read_gt(DATA / SETS[key])
@@ -157,7 +146,8 @@ def evaluate_set(key, args, localizer_factory) -> None:
         tic = time.perf_counter()
         db, ids, tri = build_map(rows, db_rows, work)
         t_map = time.perf_counter() - tic
-        entries = [QueryEntry(r["name"], "PINHOLE", *r["size"], tuple(r["K"])) for r in queries]
+        cameras = camera_entries(queries)
+        entries = [cameras[r["name"]] for r in queries]
         write_query_list(work / "queries.txt", entries)
         gt = {r["name"]: (r["q"], r["t"]) for r in queries}
         centres = np.stack([-Pose_R(r["q"]).T @ r["t"] for r in db_rows])

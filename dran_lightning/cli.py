@@ -13,7 +13,11 @@ import importlib
 import sys
 
 LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
-COMMAND_MODULES = ("dran_lightning.commands.weights", "dran_lightning.commands.localize")
+COMMAND_MODULES = (
+    "dran_lightning.commands.weights",
+    "dran_lightning.commands.localize",
+    "dran_lightning.commands.mapping",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

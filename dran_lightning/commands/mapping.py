@@ -1,0 +1,70 @@
+"""``dran map``: a COLMAP map from a folder of images, for ``dran localize``.
+
+- ``dran map --images DIR --output MAP``: structure from motion with pycolmap (SIFT, exhaustive or
+  sequential matching, incremental mapping); intrinsics from EXIF where present.
+- ``dran map --images DIR --poses POSES.txt [--cameras CAMERAS.txt] --output MAP``: the points
+  triangulated for known poses (``name qw qx qy qz tx ty tz``, world-to-camera); the intrinsics
+  come from ``--cameras`` (``name MODEL W H params...``, the query-list format) or, without it,
+  from the images' EXIF focal length.
+
+MAP then holds the binary model (``--sfm MAP`` of ``dran localize``, with ``--images DIR``) and
+COLMAP's feature database ``database.db``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from pathlib import Path
+
+from .localize import _guard
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("map", help="build a COLMAP map from images (pycolmap SfM)")
+    p.add_argument("--images", type=Path, required=True, help="image folder (searched recursively)")
+    p.add_argument("--output", type=Path, required=True, help="model folder to write")
+    p.add_argument("--poses", type=Path, default=None, help="known poses: triangulate only")
+    p.add_argument("--cameras", type=Path, default=None, help="with --poses: name MODEL W H ...")
+    p.add_argument("--camera-model", default="SIMPLE_RADIAL", help="COLMAP model to estimate")
+    p.add_argument("--single-camera", action="store_true", help="one camera for all images")
+    p.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive")
+    p.add_argument("--max-image-size", type=int, default=3200, help="longer side for SIFT (px)")
+    p.add_argument("--verbose", action="store_true", help="show pycolmap's log")
+    p.set_defaults(func=_guard(run_map))
+
+
+def run_map(args: argparse.Namespace) -> int:
+    import pycolmap
+
+    from dran_lightning import mapping
+    from dran_lightning.io.lists import read_poses, read_query_list
+
+    if args.cameras is not None and args.poses is None:
+        raise ValueError("--cameras gives the intrinsics of --poses: give both")
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    level = pycolmap.logging.minloglevel
+    if not args.verbose:
+        pycolmap.logging.minloglevel = 2  # errors only
+    tic = time.perf_counter()
+    try:
+        if args.poses is None:
+            summary = mapping.build_map(
+                args.images, args.output, args.camera_model, args.single_camera, args.matcher,
+                args.max_image_size,
+            )  # fmt: skip
+        else:
+            cameras = None
+            if args.cameras is not None:
+                cameras = {e.name: e for e in read_query_list(args.cameras)}
+            summary = mapping.build_map_from_poses(
+                args.images, args.output, read_poses(args.poses), cameras, args.matcher,
+                args.max_image_size,
+            )  # fmt: skip
+    finally:
+        pycolmap.logging.minloglevel = level
+    print(summary.format())
+    print(f"in {time.perf_counter() - tic:.1f} s; localize with: dran localize --sfm "
+          f"{args.output} --images {args.images} ...")  # fmt: skip
+    return 0
