@@ -11,7 +11,7 @@ $(BIN)/dran: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(if $(TORCH),$(BIN)/pip install -q "$(TORCH)")
-	$(BIN)/pip install -q -e ".[dev]"
+	$(BIN)/pip install -q -e ".[dev,viz]"
 	touch $(BIN)/dran
 
 install: $(BIN)/dran

@@ -1,5 +1,5 @@
-"""Lightning callbacks: TensorBoard pictures of the training (``callbacks.tensorboard``), the pure
-drawing functions behind them (``callbacks.drawing``, reused by the demo) and the pose writer."""
+"""Lightning callbacks: TensorBoard pictures of the training (``callbacks.tensorboard``, drawn
+with ``dran_lightning.viz``) and the pose writer."""
 
 from .tensorboard import LocalizationImageLogger
 

@@ -4,13 +4,22 @@
 steps and for the first ``num_val_batches`` validation batches (never during the sanity check):
 
 * ``{stage}/matches``: query | reference with the sparse-to-dense hypercolumn matches of the
-  reference points, green within ``inlier_px`` of the ground-truth projection, red otherwise;
+  reference points, green within ``inlier_px`` of the ground-truth projection, red otherwise,
+  1400 px wide with the counts in the title (matplotlib);
 * ``{stage}/features/level{l}``: each level's query | reference features, one PCA to RGB;
 * ``{stage}/confidence/level{l}``: query | reference confidence heat maps;
-* ``{stage}/lm_trace``: mean reprojection error (px) after each LM iteration, levels 2 -> 1 -> 0.
+* ``{stage}/lm_trace``: mean reprojection error (px) after each LM iteration, levels 2 -> 1 -> 0
+  (matplotlib).
 
 Everything is computed under ``no_grad`` with the network in eval mode (BatchNorm statistics are
-left untouched), then the training mode is restored.
+left untouched), then the training mode is restored. The plots need matplotlib, the ``[viz]``
+extra: the callback says so when it is built without it.
+
+The LM trace measures the error against the ground-truth projections, which the LM does not
+see: it minimises the feature-metric cost. A coarse level can end above where it started when
+the initial pose is already closer than that level resolves (a 16-pixel cell at stride 16):
+there the feature cost's minimum is a few tenths of a cell away from the truth, and the LM
+walks to it; the finer levels then recover.
 """
 
 from __future__ import annotations
@@ -27,11 +36,10 @@ from dran_lightning.lit.losses import masked_mean, squared_reprojection
 from dran_lightning.lit.two_view import LEVELS, level_inputs, sample_hypercolumn
 from dran_lightning.localization.matching import match_sparse_to_dense
 from dran_lightning.models import NetOutput
-
-from .drawing import (
+from dran_lightning.viz import require_matplotlib
+from dran_lightning.viz.figures import lm_trace_picture, matches_picture
+from dran_lightning.viz.images import (
     confidence_to_heatmap,
-    draw_lm_trace,
-    draw_matches,
     features_to_rgb,
     hstack_images,
     to_uint8_image,
@@ -94,10 +102,12 @@ def localization_pictures(module: pl.LightningModule, batch: dict, inlier_px: fl
         inlier = (p2d_q - p2d_gt).norm(dim=-1) < inlier_px
         keep = valid[0]
         pictures = {
-            "matches": draw_matches(
-                image_q, image_ref, p2d_q[0][keep], p2d_ref[0][keep], inlier[0][keep]
+            "matches": matches_picture(
+                image_q, image_ref, p2d_q[0][keep], p2d_ref[0][keep], inlier[0][keep],
+                title=f"query | reference: sparse-to-dense matches within {inlier_px:g} px of "
+                "the true projection",
             )
-        }
+        }  # fmt: skip
         for level in range(len(NetOutput.strides)):
             fq, fr = out_q.features[level][0], out_ref.features[level][0]
             pictures[f"features/level{level}"] = hstack_images(features_to_rgb([fq, fr]))
@@ -115,7 +125,11 @@ def localization_pictures(module: pl.LightningModule, batch: dict, inlier_px: fl
             Pose.from_matrix(sample["T_r2q_init"]),
             q_from_ref_gt,
         )
-        pictures["lm_trace"] = draw_lm_trace([t[0] for t in trace], LEVELS)
+        pictures["lm_trace"] = lm_trace_picture(
+            [t[0] for t in trace],
+            LEVELS,
+            title="reprojection error to the true pose per LM iteration",
+        )
     finally:
         module.train(was_training)
     return pictures
@@ -141,6 +155,7 @@ class LocalizationImageLogger(pl.Callback):
 
     def __init__(self, every_n_steps: int = 500, num_val_batches: int = 1, inlier_px: float = 4.0):
         super().__init__()
+        require_matplotlib()
         if every_n_steps < 1 or num_val_batches < 0:
             raise ValueError(
                 f"expected every_n_steps >= 1 and num_val_batches >= 0; got {every_n_steps}, "

@@ -59,6 +59,8 @@ def _guard(func):
 
 
 def register(subparsers) -> None:
+    from dran_lightning.viz import pictures_folder
+
     loc = subparsers.add_parser("localize", help="localize query images in a COLMAP map")
     loc.add_argument("--sfm", type=Path, required=True, help="COLMAP model directory")
     loc.add_argument("--images", type=Path, required=True, help="image root of model and queries")
@@ -67,6 +69,8 @@ def register(subparsers) -> None:
     loc.add_argument("--database", type=Path, default=None, help="map cache (.h5)")
     loc.add_argument("--rebuild-database", action="store_true", help="even if built elsewise")
     loc.add_argument("--mode", choices=("full", "R+A", "R+P", "light"), default="full")
+    loc.add_argument("--pictures", type=pictures_folder, default=None,
+                     help="per query a picture, and a 3D view, into this folder")  # fmt: skip
     _localizer_arguments(loc)
     loc.set_defaults(func=_guard(run_localize))
 
@@ -163,11 +167,17 @@ def run_localize(args: argparse.Namespace) -> int:
         args.sfm, args.images, args.database, rebuild=args.rebuild_database,
         resize_max=args.resize_max,
     )  # fmt: skip
-    results = localizer.localize_list(entries, args.images, args.batch_size, progress=True)
+    results = localizer.localize_list(entries, args.images, args.batch_size, progress=True,
+                                      return_details=args.pictures is not None)  # fmt: skip
     written = write_results(args.output, results)
     print(summarize(results))
     print(timing_table(results))
     print(f"wrote {written} poses to {args.output}")
+    if args.pictures is not None:
+        from dran_lightning.viz.run import write_run_pictures
+
+        write_run_pictures(args.pictures, localizer, results, args.images, args.sfm)
+        print(f"wrote {len(results)} query pictures and the 3D view to {args.pictures}")
     return 0
 
 
@@ -217,59 +227,9 @@ def run_demo(args: argparse.Namespace) -> int:
         print(evaluate_poses(gt, estimates).format(f"== {title}: {summarize(results)}"))
         print(timing_table(results))
         if mode == "full":
-            paths = write_pictures(
-                out / "pictures", localizer, results[:: max(1, len(results) // 4)]
-            )
-    print(f"\npictures: {', '.join(p.name for p in paths)} in {out / 'pictures'}")
+            from dran_lightning.viz.run import write_run_pictures
+
+            paths = write_run_pictures(out / "pictures", localizer, results, bench.images,
+                                       bench.sfm, gt, features=True, progress=False)  # fmt: skip
+    print(f"\n{len(paths)} pictures in {out / 'pictures'} (queries/, features/, map_3d.png)")
     return 0
-
-
-def write_pictures(folder: Path, localizer, results) -> list[Path]:
-    """Per query (with details): matches to the winning keyframe (PnP inliers green), feature
-    PCA per level (query | keyframe) and confidence per level (image | levels 0, 1, 2), PNG."""
-    import cv2
-    import torch
-
-    from dran_lightning.callbacks.drawing import (
-        confidence_to_heatmap,
-        draw_matches,
-        features_to_rgb,
-        hstack_images,
-    )
-    from dran_lightning.geometry import Camera
-    from dran_lightning.io.images import read_image, write_image
-    from dran_lightning.localization.features import prepare_image
-
-    def fit(picture: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-        return cv2.resize(picture, size, interpolation=cv2.INTER_NEAREST)
-
-    db, written = localizer.database, []
-    for r in results:
-        d = r.details
-        if d is None:
-            continue
-        size = (d.image.shape[-1], d.image.shape[-2])
-        ref_image, ref_cam = prepare_image(
-            read_image(localizer.images_root / db.names[d.keyframe]),
-            Camera(db.cameras.data[d.keyframe]),
-            db.options.resize_max,
-        )
-        p2d_ref, _ = ref_cam.project(db.poses[d.keyframe].transform(torch.from_numpy(d.p3d)))
-        with torch.no_grad():
-            ref = localizer.model.extractor(
-                ref_image[None].to(localizer.device), outputs=("features",)
-            )
-        pictures = {"matches": draw_matches(d.image, ref_image, d.p2d, p2d_ref, d.inliers)}
-        for level in range(3):
-            pair = features_to_rgb([d.features[level], ref.features[level][0]])
-            pictures[f"features_l{level}"] = hstack_images([fit(p, size) for p in pair])
-        heat = [fit(confidence_to_heatmap(c), size) for c in d.confidences]
-        pictures["confidence"] = hstack_images(
-            [fit(pictures["matches"][:, : size[0]], size), *heat]
-        )
-        stem = r.name.replace("/", "_").rsplit(".", 1)[0]
-        for kind, picture in pictures.items():
-            path = folder / f"{stem}_{kind}.png"
-            write_image(path, picture)
-            written.append(path)
-    return written

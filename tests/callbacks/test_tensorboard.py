@@ -54,11 +54,13 @@ def test_event_file_holds_every_picture_with_its_shape(tmp_path):
     assert [e.step for e in events.Images("val/matches")] == [2]
     shapes = {tag: (events.Images(tag)[0].height, events.Images(tag)[0].width) for tag in tags}
     gap = 4
-    assert shapes["train/matches"] == (SIZE, 2 * SIZE + gap)
+    # the matches 1400 px wide (the images side by side, 8 px apart, scaled up) plus a title
+    height, width = shapes["train/matches"]
+    assert width == 1400 and 1400 * SIZE / (2 * SIZE + 8) < height < 1400 * SIZE / (2 * SIZE) + 80
     assert shapes["val/features/level0"] == (SIZE, 2 * SIZE + gap)
     assert shapes["val/features/level1"] == (SIZE // 4, 2 * (SIZE // 4) + gap)
     assert shapes["val/confidence/level2"] == (SIZE // 16, 2 * (SIZE // 16) + gap)
-    assert shapes["val/lm_trace"] == (300, 480)
+    assert shapes["val/lm_trace"] == (500, 900)
     scalars = set(events.Tags()["scalars"])
     assert {"train/loss", "val/loss", "val/median/reproj_px"} <= scalars
 
@@ -98,3 +100,14 @@ def test_pictures_leave_mode_and_batchnorm_statistics_alone():
     for key, value in module.state_dict().items():
         assert torch.equal(value, before[key]), key
     assert all(p.dtype.name == "uint8" and p.shape[-1] == 3 for p in pictures.values())
+
+
+def test_logger_names_the_extra_without_matplotlib(monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "matplotlib" else real(name)
+    )
+    with pytest.raises(ImportError, match=r"pip install 'dran-lightning\[viz\]'"):
+        LocalizationImageLogger()

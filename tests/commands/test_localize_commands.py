@@ -93,7 +93,9 @@ def test_demo_runs_end_to_end(tmp_path, capsys):
     for title in ("R+P+A", "R+A", "R+P"):
         assert f"== {title}: localized 2 / 2" in text
         assert (tmp_path / "demo" / f"poses_{title}.txt").is_file()
-    pictures = sorted(p.name for p in (tmp_path / "demo" / "pictures").iterdir())
-    assert any(p.endswith("_matches.png") for p in pictures)
-    assert any(p.endswith("_features_l0.png") for p in pictures)
-    assert any(p.endswith("_confidence.png") for p in pictures)
+    pictures = tmp_path / "demo" / "pictures"
+    for kind in ("queries", "features"):
+        assert sorted(p.name for p in (pictures / kind).iterdir()) == [
+            "query__day__0000.png", "query__night__0000.png"
+        ]  # fmt: skip
+    assert (pictures / "map_3d.png").is_file()
