@@ -8,23 +8,25 @@ steps and for the first ``num_val_batches`` validation batches (never during the
   1400 px wide with the counts in the title (matplotlib);
 * ``{stage}/features/level{l}``: each level's query | reference features, one PCA to RGB;
 * ``{stage}/confidence/level{l}``: query | reference confidence heat maps;
-* ``{stage}/lm_trace``: mean reprojection error (px) after each LM iteration, levels 2 -> 1 -> 0
-  (matplotlib).
+* ``{stage}/lm_trace``: per LM iteration, levels 2 -> 1 -> 0, the mean reprojection error (px)
+  against the ground truth and the LM's own cost (matplotlib).
 
 Everything is computed under ``no_grad`` with the network in eval mode (BatchNorm statistics are
 left untouched), then the training mode is restored. The plots need matplotlib, the ``[viz]``
 extra: the callback says so when it is built without it.
 
-The LM trace measures the error against the ground-truth projections, which the LM does not
-see: it minimises the feature-metric cost. A coarse level can end above where it started when
-the initial pose is already closer than that level resolves (a 16-pixel cell at stride 16):
-there the feature cost's minimum is a few tenths of a cell away from the truth, and the LM
-walks to it; the finer levels then recover.
+The LM trace shows two things per iteration: the error against the ground-truth projections,
+which the LM does not see, and the cost it minimises. A level can end with a larger error than it
+started with while its cost falls: its cost's minimum lies a little away from the truth, and an
+initial pose closer than that walks away from it; the finer levels then correct it. With the
+embedded model this happens mostly at the stride-16 level for initial errors of a few pixels
+(a fraction of one of its cells); ``scripts/doc_pictures.py`` measures it (README, Training).
 """
 
 from __future__ import annotations
 
 import copy
+from dataclasses import dataclass
 
 import numpy as np
 import pytorch_lightning as pl
@@ -46,30 +48,45 @@ from dran_lightning.viz.images import (
 )
 
 
+@dataclass(frozen=True)
+class LMTrace:
+    """The LM levels iteration by iteration, per level in ``LEVELS`` order, ``(B, num_iters + 1)``
+    each: before the first iteration and after each one.
+
+    Attributes:
+        errors: mean reprojection error (px, full-resolution query) against the ground truth.
+        costs: the LM's own objective, the mean robust feature cost over the valid points.
+    """
+
+    errors: list[torch.Tensor]
+    costs: list[torch.Tensor]
+
+
 def lm_trace(model, out_ref, out_q, camera_ref, camera_q, p3d_ref, q_from_ref_init, q_from_ref_gt):
-    """Mean reprojection error (px, full-resolution query) before and after each LM iteration.
+    """Run the levels one LM iteration at a time and record error and cost (:class:`LMTrace`).
 
-    Runs each level's optimizer one iteration at a time (a copy with ``num_iters=1``), which
-    gives the same poses as one run without early stopping.
-
-    Returns:
-        list over ``LEVELS`` of (B, num_iters + 1) tensors.
+    Each level's optimizer runs as a copy with ``num_iters=1``, which gives the same poses as one
+    run without early stopping.
     """
     p2d_gt, mask = camera_q.project(q_from_ref_gt.transform(p3d_ref))
 
     def error(pose: Pose) -> torch.Tensor:
         return masked_mean(squared_reprojection(camera_q, p3d_ref, pose, p2d_gt).sqrt(), mask)
 
-    pose, trace = q_from_ref_init, []
+    pose, trace = q_from_ref_init, LMTrace([], [])
     for level in LEVELS:
         lm = copy.deepcopy(model.optimizer[level])
         iterations, lm.num_iters = lm.num_iters, 1
         x = level_inputs(out_ref, out_q, camera_ref, camera_q, p3d_ref, level, lm.pad)
-        errors = [error(pose)]
+        errors, costs = [error(pose)], []
         for _ in range(iterations):
-            pose = lm(x.p3d, x.F_ref, x.W_ref, x.F_q, x.C_q, x.camera, pose, mask=x.mask).pose
+            result = lm(x.p3d, x.F_ref, x.W_ref, x.F_q, x.C_q, x.camera, pose, mask=x.mask)
+            costs += [result.cost[:, 0]] if not costs else []
+            pose = result.pose
             errors.append(error(pose))
-        trace.append(torch.stack(errors, -1))
+            costs.append(result.cost[:, -1])
+        trace.errors.append(torch.stack(errors, -1))
+        trace.costs.append(torch.stack(costs, -1))
     return trace
 
 
@@ -126,9 +143,7 @@ def localization_pictures(module: pl.LightningModule, batch: dict, inlier_px: fl
             q_from_ref_gt,
         )
         pictures["lm_trace"] = lm_trace_picture(
-            [t[0] for t in trace],
-            LEVELS,
-            title="reprojection error to the true pose per LM iteration",
+            [e[0] for e in trace.errors], LEVELS, costs=[c[0] for c in trace.costs]
         )
     finally:
         module.train(was_training)

@@ -145,7 +145,11 @@ def plot_lm_trace(
             ax.axvline(start - 0.5, color="0.75", linewidth=0.8)
         start += len(s)
     if all((s[np.isfinite(s)] > 0).all() for s in series):
+        from matplotlib.ticker import FuncFormatter
+
         ax.set_yscale("log")
+        for axis in (ax.yaxis.set_major_formatter, ax.yaxis.set_minor_formatter):
+            axis(FuncFormatter(lambda value, _: f"{value:.3g}"))
     ax.set_xlabel("LM iteration (each level starts from the previous level's pose)")
     ax.set_ylabel(ylabel)
     ax.grid(True, which="both", alpha=0.3)
@@ -155,13 +159,18 @@ def plot_lm_trace(
 def lm_trace_picture(
     errors: Sequence[np.ndarray | torch.Tensor],
     levels: Sequence[int],
-    title: str = "reprojection error per LM iteration",
-    size_px: tuple[int, int] = (900, 500),
+    costs: Sequence[np.ndarray | torch.Tensor] | None = None,
+    size_px: tuple[int, int] = (1200, 500),
 ) -> np.ndarray:
-    """:func:`plot_lm_trace` as an RGB array of ``size_px`` (width, height)."""
+    """:func:`plot_lm_trace` of the errors (and, beside it, of the LM's costs) as an RGB array of
+    ``size_px`` (width, height)."""
     figure = new_figure(*size_px)
-    ax = figure.add_subplot()
-    plot_lm_trace(ax, errors, levels)
-    ax.set_title(title, fontsize=12)
+    panels = [(errors, "reprojection error to the true pose [px]")]
+    if costs is not None:
+        panels.append((costs, "LM cost (mean robust feature cost)"))
+    for i, (series, label) in enumerate(panels):
+        ax = figure.add_subplot(1, len(panels), i + 1)
+        plot_lm_trace(ax, series, levels, ylabel=label)
+        ax.set_title(label + " per LM iteration", fontsize=12)
     figure.tight_layout()
     return figure_to_rgb(figure)

@@ -60,7 +60,7 @@ def test_event_file_holds_every_picture_with_its_shape(tmp_path):
     assert shapes["val/features/level0"] == (SIZE, 2 * SIZE + gap)
     assert shapes["val/features/level1"] == (SIZE // 4, 2 * (SIZE // 4) + gap)
     assert shapes["val/confidence/level2"] == (SIZE // 16, 2 * (SIZE // 16) + gap)
-    assert shapes["val/lm_trace"] == (500, 900)
+    assert shapes["val/lm_trace"] == (500, 1200)
     scalars = set(events.Tags()["scalars"])
     assert {"train/loss", "val/loss", "val/median/reproj_px"} <= scalars
 
@@ -82,12 +82,16 @@ def test_lm_trace_matches_one_full_run():
             frames["init"],
             frames["gt"],
         )
-    assert [t.shape for t in trace] == [(1, 5)] * 3
-    torch.testing.assert_close(trace[0][:, 0], loss.px_init)
-    # The last error of each level is the error of that level's single-run result.
+    assert [t.shape for t in trace.errors + trace.costs] == [(1, 5)] * 6
+    torch.testing.assert_close(trace.errors[0][:, 0], loss.px_init)
+    # The last error of each level is the error of that level's single-run result, and the
+    # costs are the single run's costs iteration by iteration.
     torch.testing.assert_close(
-        torch.stack([t[:, -1] for t in trace], -1), loss.px, atol=1e-3, rtol=1e-3
+        torch.stack([t[:, -1] for t in trace.errors], -1), loss.px, atol=1e-3, rtol=1e-3
     )
+    for level, result in zip((2, 1, 0), results):
+        torch.testing.assert_close(trace.costs[(2, 1, 0).index(level)], result.cost, atol=1e-4,
+                                   rtol=1e-3)  # fmt: skip
     assert isinstance(results[0].pose, Pose)
 
 

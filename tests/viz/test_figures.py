@@ -42,7 +42,7 @@ def test_matches_picture_is_wide_and_colours_both_kinds():
 
 def test_lm_trace_picture_draws_each_level():
     errors = [np.geomspace(40, 8, 6), torch.linspace(8, 2, 6), np.geomspace(2, 0.3, 6)]
-    picture = lm_trace_picture(errors, levels=[2, 1, 0], size_px=(800, 400))
+    picture = lm_trace_picture(errors, levels=[2, 1, 0], costs=errors, size_px=(800, 400))
     assert picture.shape == (400, 800, 3)
     for colour in LEVEL_COLOURS:
         assert pixels_near(picture, colour, tol=20) > 100

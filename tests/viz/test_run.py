@@ -57,13 +57,15 @@ def test_every_query_gets_a_picture_and_the_map_a_3d_view(bench, tmp_path):
     failed = tmp_path / "pics" / "queries" / picture_name(missing)
     for path in paths:  # the failed query's: its image (there again) and why it failed
         check_picture(path, 0.01 if path in (failed, paths[-1]) else 0.1)
-    # The initial pose shown is the localizer's own PnP pose (seeded RANSAC: the same inliers).
+    # The initial pose shown is the localizer's own PnP pose (seeded RANSAC: the same inliers),
+    # the pose of the PnP-only mode.
     located = results[0]
-    assert located.num_inliers > 0
+    assert located.status == "refined" and located.num_inliers > 0
     pose, label = initial_pose(localizer, located)
     assert label == f"PnP ({located.num_inliers} inliers)"
-    if located.status == "pnp_only":
-        np.testing.assert_allclose(pose.t.numpy(), located.q_from_world.t.numpy(), atol=1e-9)
+    pnp_only = localizer.with_options(mode="R+P").localize_list(entries[:1], bench.images)[0]
+    np.testing.assert_allclose(pose.matrix().numpy(), pnp_only.q_from_world.matrix().numpy(),
+                               atol=1e-9)  # fmt: skip
 
 
 def test_localize_pictures_flag(bench, tmp_path, capsys, monkeypatch):
