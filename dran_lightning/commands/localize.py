@@ -229,7 +229,8 @@ def run_demo(args: argparse.Namespace) -> int:
         if mode == "full":
             from dran_lightning.viz.run import write_run_pictures
 
+            some = {r.name for r in results[:: max(1, len(results) // 4)]}
             paths = write_run_pictures(out / "pictures", localizer, results, bench.images,
-                                       bench.sfm, gt, features=True, progress=False)  # fmt: skip
+                                       bench.sfm, gt, features=some, progress=False)  # fmt: skip
     print(f"\n{len(paths)} pictures in {out / 'pictures'} (queries/, features/, map_3d.png)")
     return 0

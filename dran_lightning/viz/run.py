@@ -19,7 +19,7 @@ cameras.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -384,7 +384,7 @@ def write_run_pictures(
     image_root: str | Path,
     sfm: str | Path,
     gt: Mapping[str, tuple] | None = None,
-    features: bool = False,
+    features: Collection[str] = (),
     progress: bool = True,
 ) -> list[Path]:
     """Write ``queries/*.png`` and ``map_3d.png`` (see the module docstring) into ``folder``.
@@ -395,7 +395,8 @@ def write_run_pictures(
         image_root: the query images' root (for results without details).
         sfm: the COLMAP model of the map (for the 3D view).
         gt: optional name -> (qvec, tvec) ground truth.
-        features: also ``features/*.png`` (:func:`feature_picture`) for the queries with details.
+        features: names of queries (with details) that also get ``features/*.png``
+            (:func:`feature_picture`; one more network pass over the keyframe each).
     Returns:
         the paths written, the 3D view last.
     """
@@ -411,7 +412,7 @@ def write_run_pictures(
     for result in tqdm(results, desc="pictures", unit="query", disable=not progress):
         figure = query_picture(localizer, result, image_root, (gt or {}).get(result.name))
         written.append(save_figure(figure, folder / "queries" / picture_name(result.name)))
-        if features and result.details is not None:
+        if result.name in features and result.details is not None:
             figure = feature_picture(localizer, result)
             written.append(save_figure(figure, folder / "features" / picture_name(result.name)))
     written.append(save_figure(map_view(read_model(sfm), results, gt), folder / "map_3d.png"))

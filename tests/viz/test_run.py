@@ -46,8 +46,9 @@ def test_every_query_gets_a_picture_and_the_map_a_3d_view(bench, tmp_path):
         (tmp_path / "moved.png").rename(bench.images / missing)
     assert results[1].status == "failed" and results[0].status != "failed"
     gt = read_poses(bench.gt_poses)
+    names = [r.name for r in results]
     paths = write_run_pictures(tmp_path / "pics", localizer, results, bench.images, bench.sfm, gt,
-                               features=True, progress=False)  # fmt: skip
+                               features=names, progress=False)  # fmt: skip
     names = {p.relative_to(tmp_path / "pics").as_posix() for p in paths}
     assert names == {
         "map_3d.png",
