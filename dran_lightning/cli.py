@@ -19,7 +19,11 @@ import os
 import sys
 
 LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
-COMMAND_MODULES = ("dran_lightning.commands.weights", "dran_lightning.commands.localize")
+COMMAND_MODULES = (
+    "dran_lightning.commands.weights",
+    "dran_lightning.commands.localize",
+    "dran_lightning.commands.mapping",
+)
 #: Exceptions whose message is the whole story (bad input, files, environment).
 USER_ERRORS = (OSError, ValueError)
 

@@ -62,6 +62,8 @@ def _localizer_parser(
 
 
 def register(subparsers) -> None:
+    from dran_lightning.viz import pictures_folder
+
     loc = subparsers.add_parser("localize", help="localize query images in a COLMAP map")
     options = _localizer_parser(loc)
     options.add_argument("--sfm", type=Path, required=True, help="COLMAP model directory")
@@ -95,6 +97,10 @@ def register(subparsers) -> None:
     options.add_argument(
         "--rebuild-database", action="store_true", help="even if built with other weights"
     )
+    options.add_argument(
+        "--pictures", type=pictures_folder, default=None,
+        help="a picture per query, and a 3D view of the run, into this folder",
+    )  # fmt: skip
     loc.set_defaults(func=run_localize)
 
     ev = subparsers.add_parser("evaluate", help="recall of estimated poses against GT")
@@ -194,6 +200,7 @@ def run_localize(args: argparse.Namespace) -> int:
     args = _resolve(args)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     entries = read_query_lists(args.queries)
+    query_images = args.query_images or args.images
     with ResultFiles(args.output, args.log, args.export_pairs, resume=args.resume) as files:
         skipped = sum(e.name in files.done for e in entries)
         localizer = _make_localizer(args)
@@ -202,9 +209,14 @@ def run_localize(args: argparse.Namespace) -> int:
             **_database_options(args),
         )  # fmt: skip
         candidates, priors = _candidates_and_priors(args, localizer)
+        pictures = None
+        if args.pictures is not None:
+            from dran_lightning.viz.run import RunPictures
+
+            pictures = RunPictures(args.pictures, localizer, query_images)
         run = localize_into(
-            localizer, entries, args.query_images or args.images, files, args.batch_size,
-            candidates, priors,
+            localizer, entries, query_images, files, args.batch_size, candidates, priors,
+            on_result=pictures,
         )  # fmt: skip
     report(run, len(entries), skipped, args.output)
     print(timing_table(run.results))
@@ -212,6 +224,9 @@ def run_localize(args: argparse.Namespace) -> int:
     print(
         f"wrote {written} poses to {args.output}" + (f", the log to {args.log}" if args.log else "")
     )
+    if pictures is not None:
+        pictures.finish(run.results, args.sfm)
+        print(f"wrote {len(run.results)} query pictures and the 3D view to {args.pictures}")
     return run.exit_code
 
 
@@ -259,59 +274,20 @@ def run_demo(args: argparse.Namespace) -> int:
         print(evaluate_poses(gt, estimates).format(f"== {title}: {summarize(results)}"))
         print(timing_table(results))
         if mode == "full":
-            paths = write_pictures(
-                out / "pictures", localizer, results[:: max(1, len(results) // 4)]
-            )
-    print(f"\npictures: {', '.join(p.name for p in paths)} in {out / 'pictures'}")
+            _demo_pictures(out / "pictures", localizer, results, bench, gt)
     return 0
 
 
-def write_pictures(folder: Path, localizer, results) -> list[Path]:
-    """Per query (with details): matches to the winning keyframe (PnP inliers green), feature
-    PCA per level (query | keyframe) and confidence per level (image | levels 0, 1, 2), PNG."""
-    import cv2
-    import torch
+def _demo_pictures(folder: Path, localizer, results, bench, gt) -> None:
+    """Every query's picture, a quarter of them with features, and the 3D view (skipped, with
+    a word, without matplotlib)."""
+    try:
+        from dran_lightning.viz.run import write_run_pictures
 
-    from dran_lightning.callbacks.drawing import (
-        confidence_to_heatmap,
-        draw_matches,
-        features_to_rgb,
-        hstack_images,
-    )
-    from dran_lightning.geometry import Camera
-    from dran_lightning.io.images import read_image, write_image
-    from dran_lightning.localization.features import prepare_image
-
-    def fit(picture: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-        return cv2.resize(picture, size, interpolation=cv2.INTER_NEAREST)
-
-    db, written = localizer.database, []
-    for r in results:
-        d = r.details
-        if d is None:
-            continue
-        size = (d.image.shape[-1], d.image.shape[-2])
-        ref_image, ref_cam = prepare_image(
-            read_image(localizer.images_root / db.names[d.keyframe]),
-            Camera(db.cameras.data[d.keyframe]),
-            db.options.resize_max,
-        )
-        p2d_ref, _ = ref_cam.project(db.poses[d.keyframe].transform(torch.from_numpy(d.p3d)))
-        with torch.no_grad():
-            ref = localizer.model.extractor(
-                ref_image[None].to(localizer.device), outputs=("features",)
-            )
-        pictures = {"matches": draw_matches(d.image, ref_image, d.p2d, p2d_ref, d.inliers)}
-        for level in range(3):
-            pair = features_to_rgb([d.features[level], ref.features[level][0]])
-            pictures[f"features_l{level}"] = hstack_images([fit(p, size) for p in pair])
-        heat = [fit(confidence_to_heatmap(c), size) for c in d.confidences]
-        pictures["confidence"] = hstack_images(
-            [fit(pictures["matches"][:, : size[0]], size), *heat]
-        )
-        stem = r.name.replace("/", "_").rsplit(".", 1)[0]
-        for kind, picture in pictures.items():
-            path = folder / f"{stem}_{kind}.png"
-            write_image(path, picture)
-            written.append(path)
-    return written
+        some = {r.name for r in results[:: max(1, len(results) // 4)]}
+        paths = write_run_pictures(folder, localizer, results, bench.images, bench.sfm, gt,
+                                   features=some, progress=False)  # fmt: skip
+    except ImportError as err:
+        print(f"\npictures skipped: {err}")
+        return
+    print(f"\n{len(paths)} pictures in {folder} (queries/, features/, map_3d.png)")

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import signal
 import sys
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 
@@ -61,18 +61,27 @@ def localize_into(
     batch_size: int = 1,
     candidates: Mapping[str, Sequence[str]] | None = None,
     priors: Mapping | None = None,
+    on_result: Callable | None = None,
 ) -> Run:
     """Localize the ``entries`` that ``files`` (a ``ResultFiles``) has not done yet, writing each
-    result as it comes; stops cleanly on SIGINT / SIGTERM."""
+    result as it comes; stops cleanly on SIGINT / SIGTERM.
+
+    Args:
+        on_result: called with each result, with its ``details`` (e.g. to draw it), before the
+            details are dropped (the run keeps the results without them).
+    """
     todo = [e for e in entries if e.name not in files.done]
     run = Run([], len(todo))
     try:
         with stop_on_signals():
             for result in localizer.iter_localize(
-                todo, image_root, batch_size, progress=True, candidates=candidates, priors=priors
-            ):
+                todo, image_root, batch_size, progress=True, return_details=on_result is not None,
+                candidates=candidates, priors=priors,
+            ):  # fmt: skip
                 files.add(result.name, result.colmap_pose(), result.to_record(), result.retrieved)
-                run.results.append(result)
+                if on_result is not None:
+                    on_result(result)
+                run.results.append(replace(result, details=None))
     except Interrupted as stop:
         run.interrupted = stop.signum
     return run
