@@ -1,23 +1,35 @@
-"""Absolute pose from 2D-3D matches: pycolmap LO-RANSAC P3P + nonlinear refinement.
+"""Absolute pose from 2D-3D matches: two RANSAC backends with the same result type.
 
-``pycolmap.estimate_and_refine_absolute_pose`` always returns a pose (six "inliers" on pure
-noise), so the result is gated here: at least ``min_matches`` correspondences before RANSAC and
-at least ``min_inliers`` inliers after. The reference (OpenCV P3P RANSAC, spec 4.2 step 8) uses
-more than 12 matches and at least 5 inliers; with pycolmap a gate of 5 would never fail, so the
-default inlier gate is 12.
+- :func:`estimate_pose_pnp` (ours): pycolmap LO-RANSAC P3P + nonlinear refinement.
+  ``pycolmap.estimate_and_refine_absolute_pose`` always returns a pose (six "inliers" on pure
+  noise), so the result is gated here: at least ``min_matches`` correspondences before RANSAC
+  and at least ``min_inliers`` inliers after. With pycolmap the reference's gate of 5 inliers
+  would never fail, so the default inlier gate is 12.
+- :func:`estimate_pose_opencv` (the reference, spec 4.2 step 8): OpenCV's classic
+  ``solvePnPRansac`` with ``SOLVEPNP_P3P`` (5000 iterations, 12 px, confidence 0.99), run only on
+  more than 12 matches; with at least 5 inliers the pose is refined by ``solvePnP``
+  (``SOLVEPNP_ITERATIVE``, Levenberg-Marquardt from the RANSAC pose) on the inliers. The
+  intrinsics are ``K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` of the camera as given and the
+  distortion ``[k1, k2, 0, 0]`` (its tangential terms are dropped, as the reference does).
 
-Pixels are in our convention ((0, 0) = centre of the top-left pixel); the +0.5 of COLMAP is added
-here, at the boundary, and the camera goes through ``Camera.to_colmap``.
+Pixels are in our convention ((0, 0) = centre of the top-left pixel). OpenCV's pinhole model uses
+the same convention, so ``p2d`` and ``K`` go to OpenCV unchanged; for pycolmap the +0.5 of COLMAP
+is added here, at the boundary, and the camera goes through ``Camera.to_colmap``.
+
+Both backends are seeded or deterministic: the same matches give the same pose.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
 
 from dran_lightning.geometry import Camera, Pose
+
+PnPBackend = Literal["pycolmap", "opencv"]
 
 
 @dataclass(frozen=True)
@@ -26,8 +38,8 @@ class PnPResult:
 
     Attributes:
         success: enough matches and inliers.
-        q_from_world: the estimated world-to-camera pose (float64), None when RANSAC ran on too
-            few matches.
+        q_from_world: the estimated world-to-camera pose (float64), None when RANSAC did not run
+            (too few matches) or found no pose.
         num_matches: correspondences given.
         num_inliers: RANSAC inliers (0 when not run).
         inlier_mask: ``(num_matches,)`` bool.
@@ -40,6 +52,19 @@ class PnPResult:
     inlier_mask: np.ndarray
 
 
+def _as_arrays(p2d, p3d) -> tuple[np.ndarray, np.ndarray]:
+    """``(M, 2)`` and ``(M, 3)`` float64 arrays from arrays or tensors, shapes checked."""
+    p2d = np.asarray(torch.as_tensor(p2d).detach().cpu().double(), dtype=np.float64)
+    p3d = np.asarray(torch.as_tensor(p3d).detach().cpu().double(), dtype=np.float64)
+    if p2d.ndim != 2 or p2d.shape[1] != 2 or p3d.shape != (len(p2d), 3):
+        raise ValueError(f"expected p2d (M, 2) and p3d (M, 3), got {p2d.shape} and {p3d.shape}")
+    return p2d, p3d
+
+
+def _not_run(num: int) -> PnPResult:
+    return PnPResult(False, None, num, 0, np.zeros(num, dtype=bool))
+
+
 def estimate_pose_pnp(
     p2d: np.ndarray | torch.Tensor,
     p3d: np.ndarray | torch.Tensor,
@@ -50,7 +75,7 @@ def estimate_pose_pnp(
     max_trials: int = 10000,
     seed: int = 0,
 ) -> PnPResult:
-    """Estimate a camera pose from matches.
+    """Estimate a camera pose from matches with pycolmap (our default backend).
 
     Args:
         p2d: ``(M, 2)`` pixel coordinates in the image of ``camera``.
@@ -67,14 +92,10 @@ def estimate_pose_pnp(
     """
     import pycolmap
 
-    p2d = np.asarray(torch.as_tensor(p2d).detach().cpu().double(), dtype=np.float64)
-    p3d = np.asarray(torch.as_tensor(p3d).detach().cpu().double(), dtype=np.float64)
-    if p2d.ndim != 2 or p2d.shape[1] != 2 or p3d.shape != (len(p2d), 3):
-        raise ValueError(f"expected p2d (M, 2) and p3d (M, 3), got {p2d.shape} and {p3d.shape}")
+    p2d, p3d = _as_arrays(p2d, p3d)
     num = len(p2d)
-    none = np.zeros(num, dtype=bool)
     if num < max(min_matches, 4):
-        return PnPResult(False, None, num, 0, none)
+        return _not_run(num)
     estimation = pycolmap.AbsolutePoseEstimationOptions()
     estimation.ransac.max_error = float(max_error)
     estimation.ransac.max_num_trials = int(max_trials)
@@ -84,8 +105,95 @@ def estimate_pose_pnp(
         p2d + 0.5, p3d, camera.to_colmap(), estimation, refinement
     )
     if ret is None:
-        return PnPResult(False, None, num, 0, none)
+        return _not_run(num)
     inliers = np.asarray(ret["inlier_mask"], dtype=bool)
     num_inliers = int(ret["num_inliers"])
     pose = Pose.from_pycolmap(ret["cam_from_world"])
     return PnPResult(num_inliers >= min_inliers, pose, num, num_inliers, inliers)
+
+
+def opencv_intrinsics(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """The reference's OpenCV camera of ``camera`` (unbatched): ``K`` (3, 3) and the distortion
+    ``[k1, k2, 0, 0]`` (4,), float64, principal point in our (= OpenCV's) pixel convention."""
+    if camera.shape != ():
+        raise ValueError(f"expected an unbatched camera, got shape {tuple(camera.shape)}")
+    (fx, fy), (cx, cy) = camera.f.tolist(), camera.c.tolist()
+    k1, k2 = camera.dist[:2].tolist()
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return K, np.array([k1, k2, 0.0, 0.0])
+
+
+def estimate_pose_opencv(
+    p2d: np.ndarray | torch.Tensor,
+    p3d: np.ndarray | torch.Tensor,
+    camera: Camera,
+    max_error: float = 12.0,
+    min_matches: int = 13,
+    min_inliers: int = 5,
+    max_trials: int = 5000,
+    confidence: float = 0.99,
+) -> PnPResult:
+    """Estimate a camera pose as the reference does: OpenCV P3P RANSAC, then ``solvePnP``.
+
+    The defaults are the reference's gates (spec 4.2 step 8): RANSAC runs on at least 13 (more
+    than 12) matches, a pose needs at least 5 inliers, the threshold is 12 px at the resolution
+    of ``camera`` (not scaled), 5000 iterations, confidence 0.99. The 2D points go to OpenCV as
+    float32 and the 3D points as float64, as in the reference.
+
+    Args:
+        p2d: ``(M, 2)`` pixel coordinates in the image of ``camera``.
+        p3d: ``(M, 3)`` world coordinates.
+        camera: the query camera, unbatched (see :func:`opencv_intrinsics`).
+        max_error: RANSAC reprojection threshold in pixels.
+        min_matches: fewer matches than this is a failure without RANSAC.
+        min_inliers: fewer RANSAC inliers than this is a failure (the RANSAC pose, unrefined,
+            is still returned).
+        max_trials: RANSAC iterations.
+        confidence: RANSAC confidence.
+
+    Returns:
+        :class:`PnPResult`; ``success`` also needs the refinement to succeed.
+    """
+    import cv2
+
+    p2d, p3d = _as_arrays(p2d, p3d)
+    num = len(p2d)
+    if num < max(min_matches, 4):  # OpenCV needs 4 points
+        return _not_run(num)
+    K, dist = opencv_intrinsics(camera)
+    image_points = p2d.astype(np.float32)[:, None]
+    object_points = p3d[:, None]
+    found, rvec, tvec, inliers = cv2.solvePnPRansac(
+        object_points,
+        image_points,
+        K,
+        dist,
+        iterationsCount=int(max_trials),
+        reprojectionError=float(max_error),
+        confidence=float(confidence),
+        flags=cv2.SOLVEPNP_P3P,
+    )
+    if not found or inliers is None:
+        return _not_run(num)
+    index = inliers.reshape(-1)
+    mask = np.zeros(num, dtype=bool)
+    mask[index] = True
+    success = len(index) >= min_inliers
+    if success:
+        success, rvec, tvec = cv2.solvePnP(
+            object_points[index],
+            image_points[index],
+            K,
+            dist,
+            rvec,
+            tvec,
+            useExtrinsicGuess=True,
+            flags=cv2.SOLVEPNP_ITERATIVE,
+        )
+    R = torch.from_numpy(cv2.Rodrigues(rvec)[0])
+    pose = Pose(R, torch.from_numpy(np.asarray(tvec, dtype=np.float64).reshape(3)))
+    return PnPResult(bool(success), pose, num, len(index), mask)
+
+
+#: The backends by name (same leading arguments and result type; each has its own default gates).
+PNP_BACKENDS = {"pycolmap": estimate_pose_pnp, "opencv": estimate_pose_opencv}
