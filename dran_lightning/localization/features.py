@@ -1,19 +1,38 @@
-"""Image preparation and sparse sampling of the network's maps at projected 3D points.
+"""Image preparation, sparse sampling of the network's maps at projected 3D points, and the pixel
+of a hypercolumn match.
 
-Images are resized so that the longer side is at most ``resize_max`` (the reference resizes to
-1024 "by max"), then cropped top-left to a multiple of 16 so that every level of the network has
-an exact size (stride 1: ``W``, stride 4: ``W/4``, stride 16: ``W/16``); the camera follows both
-steps (``Camera.scale`` with the effective per-axis ratio, ``Camera.crop``).
+Resizing (``prepare_image``), two modes:
 
-Sampling follows spec 4.2 step 2 and 5.8: the points are projected with the keyframe's pose and
-camera scaled to each level, features and confidences are sampled bilinearly with a border pad,
-features are then L2-normalised; the hypercolumn is sampled at the stride-4 projection. A point
-is kept only if it is valid at every level and in the hypercolumn.
+- ``"ours"``: the longer side is brought to at most ``resize_max`` with ``INTER_AREA``, then the
+  image is cropped top-left to a multiple of 16 so that every level of the network has an exact
+  size (stride 1: ``W``, stride 4: ``W/4``, stride 16: ``W/16``); the camera follows both steps
+  (``Camera.scale`` with the effective per-axis ratio ``new / old``, ``Camera.crop``).
+- ``"reference"`` (spec 8.3 step 4): only an image whose longer side exceeds ``resize_max`` is
+  resized, with ``INTER_LINEAR``, to ``round(W s) x round(H s)``, ``s = resize_max / max(H, W)``;
+  the camera is scaled by the un-rounded ``s`` on both axes (spec 10.8); no crop (the maps then
+  have the sizes the network gives a size that is not a multiple of 16).
+
+Sampling follows spec 4.2 steps 3-4 and 5.8: the points are projected with the keyframe's pose
+and camera scaled to each level, features and confidences are sampled bilinearly with a border
+pad, features are then L2-normalised; the hypercolumn is sampled at the stride-4 projection.
+The validity is kept in two parts (:class:`SparseSamples`): in the hypercolumn (the points the
+reference matches) and at every LM level (the points the reference's LM observes). Two point
+sets (:func:`select_points`): ``"all_levels"`` (ours) keeps the points valid in both;
+``"hypercolumn"`` (the reference) keeps every point valid in the hypercolumn and marks which of
+them the LM may use.
+
+The pixel of a match (:func:`match_pixels`): cell ``a`` of the stride-4 map covers pixels
+``4a .. 4a + 3``, whose centre is ``4a + 1.5`` (``"center"``, ours). The reference (spec 4.2
+step 7) takes ``a * r + r / 2`` with the ratio ``r`` of image to map size, nominally ``4a + 2``
+(0.5 px off under the pixel-centre-at-integer convention), and with the axes of ``r`` swapped: x
+gets ``H / h`` and y ``W / w`` (spec 10.3), which only matters when the two ratios differ;
+``"reference"`` reproduces it exactly.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
@@ -25,25 +44,43 @@ from dran_lightning.io.images import resize_image
 STRIDES = (1, 4, 16)
 HYPERCOLUMN_STRIDE = 4
 MULTIPLE = 16
+MIN_SIZE = 16
+
+ResizeMode = Literal["ours", "reference"]
+PointSet = Literal["all_levels", "hypercolumn"]
+MatchPixel = Literal["center", "reference"]
+RESIZE_MODES = ("ours", "reference")
+POINT_SETS = ("all_levels", "hypercolumn")
+MATCH_PIXELS = ("center", "reference")
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
 
 
 def prepare_image(
-    image: np.ndarray, camera: Camera, resize_max: int | None = 1024
+    image: np.ndarray,
+    camera: Camera,
+    resize_max: int | None = 1024,
+    resize: ResizeMode = "ours",
 ) -> tuple[torch.Tensor, Camera]:
-    """Resize (longer side <= ``resize_max``) and crop to a multiple of 16.
+    """Resize (longer side <= ``resize_max``) and, in our mode, crop to a multiple of 16.
 
     Args:
         image: ``(H, W, 3)`` float32 RGB in [0, 1].
         camera: the unbatched camera of ``image`` (its size must match).
         resize_max: bound on the longer side; None keeps the size.
+        resize: "ours" or "reference" (see the module docstring).
 
     Returns:
         ``(3, H', W')`` float32 tensor and the camera of that tensor (float64).
 
     Raises:
-        ValueError: wrong image shape, camera size different from the image size, or an image
-            smaller than 16 pixels after resizing.
+        ValueError: wrong image shape, camera size different from the image size, an unknown
+            mode, or an image smaller than 16 pixels after resizing.
     """
+    _check_choice("resize", resize, RESIZE_MODES)
     if image.ndim != 3 or image.shape[2] != 3:
         raise ValueError(f"expected an (H, W, 3) RGB image, got shape {image.shape}")
     h, w = image.shape[:2]
@@ -54,12 +91,17 @@ def prepare_image(
     if resize_max is not None and max(h, w) > resize_max:
         s = resize_max / max(h, w)
         new_w, new_h = round(w * s), round(h * s)
-        image = resize_image(image, size=(new_w, new_h))
-        camera = camera.scale(torch.tensor([new_w / w, new_h / h], dtype=torch.float64))
+        if resize == "reference":
+            image = resize_image(image, size=(new_w, new_h), interpolation="linear")
+            camera = camera.scale(s)
+        else:
+            image = resize_image(image, size=(new_w, new_h))
+            camera = camera.scale(torch.tensor([new_w / w, new_h / h], dtype=torch.float64))
         h, w = new_h, new_w
-    crop_w, crop_h = (w // MULTIPLE) * MULTIPLE, (h // MULTIPLE) * MULTIPLE
-    if crop_w == 0 or crop_h == 0:
-        raise ValueError(f"image of {w}x{h} pixels is smaller than {MULTIPLE} pixels")
+    multiple = MULTIPLE if resize == "ours" else 1
+    crop_w, crop_h = (w // multiple) * multiple, (h // multiple) * multiple
+    if min(crop_w, crop_h) < MIN_SIZE:
+        raise ValueError(f"image of {w}x{h} pixels is smaller than {MIN_SIZE} pixels")
     if (crop_w, crop_h) != (w, h):
         image = image[:crop_h, :crop_w]
         camera = camera.crop(torch.zeros(2), torch.tensor([crop_w, crop_h]))
@@ -72,15 +114,23 @@ class SparseSamples:
     """Samples of one image's maps at N points.
 
     Attributes:
-        valid: ``(N,)`` bool, valid at every level and in the hypercolumn.
+        hypercolumn_valid: ``(N,)`` bool, valid in the stride-4 hypercolumn: in front of the
+            camera, distortion-valid, inside the image and inside the pad of that map.
+        levels_valid: ``(N,)`` bool, valid (the same tests) at every feature level.
         hypercolumn: ``(N, Ch)``; features: per level ``(N, C_l)`` L2-normalised;
         confidences: per level ``(N,)``. Rows of invalid points are meaningless.
     """
 
-    valid: torch.Tensor
+    hypercolumn_valid: torch.Tensor
+    levels_valid: torch.Tensor
     hypercolumn: torch.Tensor
     features: tuple[torch.Tensor, ...]
     confidences: tuple[torch.Tensor, ...]
+
+    @property
+    def valid(self) -> torch.Tensor:
+        """``(N,)`` bool, valid in the hypercolumn and at every level."""
+        return self.hypercolumn_valid & self.levels_valid
 
 
 def sample_at_points(
@@ -110,14 +160,73 @@ def sample_at_points(
         p2d, visible = camera.scale(1.0 / stride).project(p3d_cam)
         return p2d.to(dtype)[None], visible
 
-    p2d, valid = project(HYPERCOLUMN_STRIDE)
+    p2d, visible = project(HYPERCOLUMN_STRIDE)
     hc, inside, _ = interpolate(hypercolumn[None].to(dtype), p2d, pad=pad)
-    valid = valid & inside[0]
+    hypercolumn_valid = visible & inside[0]
+    levels_valid = torch.ones_like(hypercolumn_valid)
     feats, confs = [], []
     for fmap, cmap, stride in zip(features, confidences, STRIDES):
         p2d, visible = project(stride)
         values, inside, _ = interpolate(torch.cat([fmap, cmap])[None], p2d, pad=pad)
-        valid = valid & visible & inside[0]
+        levels_valid = levels_valid & visible & inside[0]
         feats.append(F.normalize(values[0, :, :-1], dim=-1))
         confs.append(values[0, :, -1])
-    return SparseSamples(valid, hc[0], tuple(feats), tuple(confs))
+    return SparseSamples(hypercolumn_valid, levels_valid, hc[0], tuple(feats), tuple(confs))
+
+
+def select_points(
+    samples: SparseSamples, point_set: PointSet = "all_levels"
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The points a keyframe keeps for matching, and which of them the LM may use.
+
+    Args:
+        samples: :class:`SparseSamples` of N points.
+        point_set: "all_levels" (ours: the points valid in the hypercolumn and at every level)
+            or "hypercolumn" (the reference: every point valid in the hypercolumn; the LM uses
+            those of them valid at every level, spec 4.2 steps 3-4).
+
+    Returns:
+        ``keep`` ``(N,)`` bool and ``lm_valid`` ``(K,)`` bool over the ``K`` kept points (all
+        True for "all_levels"), to be passed on as the LM's point mask.
+    """
+    _check_choice("point_set", point_set, POINT_SETS)
+    if point_set == "all_levels":
+        keep = samples.valid
+        return keep, torch.ones(int(keep.sum()), dtype=torch.bool, device=keep.device)
+    keep = samples.hypercolumn_valid
+    return keep, samples.levels_valid[keep]
+
+
+def match_pixels(
+    cell: torch.Tensor,
+    map_size: tuple[int, int],
+    image_size: tuple[int, int],
+    pixel: MatchPixel = "center",
+) -> torch.Tensor:
+    """Image pixels of matched cells of the stride-4 hypercolumn (see the module docstring).
+
+    Args:
+        cell: ``(...)`` int64 flat cell indices, row-major over ``map_size``
+            (``SparseToDenseMatches.cell``).
+        map_size: ``(h, w)`` of the hypercolumn.
+        image_size: ``(H, W)`` of the network input; ``h = H // 4`` and ``w = W // 4``.
+        pixel: "center" (``4a + 1.5``, ours) or "reference" (``a r + r / 2``, ``r = (H / h,
+            W / w)`` applied to ``(x, y)`` as the reference does; ``4a + 2`` when ``H`` and
+            ``W`` are multiples of 4).
+
+    Returns:
+        ``(..., 2)`` float32 pixel coordinates (x, y) in the network input.
+    """
+    _check_choice("pixel", pixel, MATCH_PIXELS)
+    (h, w), (H, W) = map_size, image_size
+    if (h, w) != (H // HYPERCOLUMN_STRIDE, W // HYPERCOLUMN_STRIDE):
+        raise ValueError(
+            f"a {H}x{W} (HxW) image has a {H // HYPERCOLUMN_STRIDE}x{W // HYPERCOLUMN_STRIDE} "
+            f"stride-{HYPERCOLUMN_STRIDE} map, got map size {h}x{w}"
+        )
+    index = torch.stack([cell % w, torch.div(cell, w, rounding_mode="floor")], dim=-1)
+    if pixel == "center":
+        offset = (HYPERCOLUMN_STRIDE - 1) / 2.0
+        return (index * HYPERCOLUMN_STRIDE).float() + offset
+    ratio = torch.tensor([H / h, W / w], dtype=torch.float64, device=cell.device)
+    return (index.double() * ratio + ratio / 2).float()
