@@ -3,7 +3,15 @@
 from .dran import DRAN
 from .dran_net import MULTISCALE, OUTPUT_NAMES, DRANNet, NetOutput, check_image
 from .hypercolumn import build_hypercolumn, hypercolumn_channels
-from .retrieval import GeM, RetrievalHead, fit_pca_whitening, l2n, whitening_from_lw
+from .retrieval import (
+    GeM,
+    RetrievalHead,
+    apply_whitening,
+    fit_pca_lw,
+    fit_pca_whitening,
+    l2n,
+    whitening_from_lw,
+)
 
 __all__ = [
     "DRAN",
@@ -13,8 +21,10 @@ __all__ = [
     "GeM",
     "NetOutput",
     "RetrievalHead",
+    "apply_whitening",
     "build_hypercolumn",
     "check_image",
+    "fit_pca_lw",
     "fit_pca_whitening",
     "hypercolumn_channels",
     "l2n",

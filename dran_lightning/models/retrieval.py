@@ -1,10 +1,17 @@
 """Global retrieval descriptor: GeM pooling, L2 normalisation and optional whitening.
 
 GeM (spec 2.4): per channel ``(mean_pixels clamp(x, 1e-6)^p)^(1/p)`` with a learned scalar ``p``,
-then L2N ``x / (|x| + 1e-6)``. Whitening is an affine map ``W x + b`` followed by L2N again; it
-covers cirtorch's learned ``whiten.{weight,bias}``, its ``Lw`` meta (``P (x - m)``: ``W = P``,
-``b = -P m``, spec 2.12) and PCA whitening fitted on database descriptors
-(:func:`fit_pca_whitening`). It is applied after multi-scale aggregation (the ``Lw`` convention).
+then L2N ``x / (|x| + 1e-6)``. Whitening is an affine map ``W x + b`` followed by L2N again
+(:func:`apply_whitening`, cirtorch's ``whitenapply``); it covers cirtorch's learned
+``whiten.{weight,bias}``, its ``Lw`` (``P (x - m)``: ``W = P``, ``b = -P m``, spec 2.12, from a
+checkpoint's meta or a file such as ``sfm120k_whiten_ms.pth``: ``io.whitening_file``) and PCA
+whitening learned on database descriptors (:func:`fit_pca_lw`, :func:`fit_pca_whitening`). It
+is applied after multi-scale aggregation (the ``Lw`` convention).
+
+Multi-scale descriptors (spec 8.1) are ``DRANNet(image, scales=MULTISCALE)``: each scale of
+(1, 1/sqrt 2, 1/2) through the encoder (the image bilinearly resized, align_corners=False, after
+the input normalisation), GeM and L2N per scale, the mean of the three L2-normalised, then the
+whitening.
 """
 
 from __future__ import annotations
@@ -67,7 +74,7 @@ class RetrievalHead(nn.Module):
         """descriptor: (B, C) -> (B, whitening_dim) whitened, L2-normalised (identity if none)."""
         if self.whiten is None:
             return descriptor
-        return l2n(F.linear(descriptor, self.whiten.weight.float(), self.whiten.bias.float()))
+        return apply_whitening(descriptor, self.whiten.weight, self.whiten.bias)
 
     def set_whitening(self, weight: torch.Tensor | None, bias: torch.Tensor | None = None) -> None:
         """Install ``W x + b`` (weight (D_out, C), bias (D_out,)), or remove it with None."""
@@ -91,6 +98,12 @@ class RetrievalHead(nn.Module):
         self.whiten = linear
 
 
+def apply_whitening(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """cirtorch's ``whitenapply``: ``l2n(W x + b)``; x (..., D), weight (D_out, D), bias (D_out,)
+    -> (..., D_out) in the dtype of ``x``."""
+    return l2n(F.linear(x, weight.to(x.dtype), bias.to(x.dtype)))
+
+
 def whitening_from_lw(m: torch.Tensor, P: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """cirtorch ``Lw`` m (D, 1), P (D_out, D): ``P (x - m)`` as weight (D_out, D), bias (D_out,)."""
     m = torch.as_tensor(m, dtype=torch.float64).reshape(-1)
@@ -100,25 +113,28 @@ def whitening_from_lw(m: torch.Tensor, P: torch.Tensor) -> tuple[torch.Tensor, t
     return P.float(), (-(P @ m)).float()
 
 
-def fit_pca_whitening(
+def fit_pca_lw(
     descriptors: torch.Tensor, dim: int | None = None, shrinkage: float = 0.0
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """PCA whitening learned on database descriptors (cirtorch ``pcawhitenlearn``, fixed).
+    """PCA whitening learned on database descriptors (cirtorch ``pcawhitenlearn``), as an ``Lw``.
 
-    ``P = diag(lambda + s)^(-1/2) E^T`` on the top ``dim`` eigenpairs of the covariance (``eigh`` in
-    float64, descending), ``m`` the mean; returned as ``W = P``, ``b = -P m``. The reference uses
-    ``eig`` (complex output possible) and keeps all dimensions, which is singular when there are
-    fewer images than dimensions (spec 10.5): here ``dim`` defaults to ``min(D, N - 1)`` (the rank
-    of the centred data) and ``shrinkage`` adds ``shrinkage * mean(lambda)`` to every eigenvalue.
-    Fit on unwhitened descriptors (remove an installed whitening first), then install the result
-    with ``net.embedding.set_whitening(weight, bias)``.
+    ``m`` is the mean and ``P = diag(lambda + s)^(-1/2) E^T`` on the top ``dim`` eigenpairs of the
+    covariance ``(Xc Xc^T + (Xc Xc^T)^T) / 2N``, sorted by descending eigenvalue. With
+    ``dim = D`` and ``shrinkage = 0`` this is the reference's whitening (spec 8.1), computed with
+    ``eigh`` in float64 instead of ``eig`` (which can return complex values; the eigenvectors
+    agree up to sign, which changes no dot product of whitened descriptors). The reference keeps
+    all dimensions, which is singular when there are fewer images than dimensions (spec 10.5):
+    ``dim`` defaults to ``min(D, N - 1)`` (the rank of the centred data), ``shrinkage`` adds
+    ``shrinkage * mean(lambda)`` to every eigenvalue, and eigenvalues are floored at float64
+    precision relative to the largest.
 
     Args:
-        descriptors: (N, D) database descriptors, N >= 2.
+        descriptors: (N, D) database descriptors, N >= 2 (unwhitened: remove an installed
+            whitening first).
         dim: number of output dimensions, 1 <= dim <= D.
         shrinkage: non-negative eigenvalue regulariser, relative to the mean eigenvalue.
     Returns:
-        weight (dim, D) and bias (dim,), float32.
+        m (D, 1) and P (dim, D), float64 (the layout of cirtorch's ``Lw``).
     """
     if descriptors.ndim != 2 or descriptors.shape[0] < 2:
         raise ValueError(
@@ -139,4 +155,12 @@ def fit_pca_whitening(
     eigvals = eigvals.clamp_min(0) + shrinkage * eigvals.clamp_min(0).mean()
     floor = torch.finfo(torch.float64).eps * max(float(eigvals[0]), 1e-300)
     P = eigvecs.T / eigvals.clamp_min(floor).sqrt()[:, None]
-    return P.float(), (-(P @ mean)).float()
+    return mean[:, None], P
+
+
+def fit_pca_whitening(
+    descriptors: torch.Tensor, dim: int | None = None, shrinkage: float = 0.0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`fit_pca_lw` as weight (dim, D) and bias (dim,), float32, ready to install with
+    ``net.embedding.set_whitening(weight, bias)`` or to use with :func:`apply_whitening`."""
+    return whitening_from_lw(*fit_pca_lw(descriptors, dim, shrinkage))

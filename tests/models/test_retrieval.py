@@ -1,11 +1,24 @@
-"""GeM, whitening (cirtorch Lw, PCA fitted on database descriptors) and its use in DRANNet."""
+"""GeM, whitening (cirtorch Lw, PCA fitted on database descriptors), multi-scale descriptors."""
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import pytest
 import torch
 
-from dran_lightning.models import DRANNet, GeM, fit_pca_whitening, l2n, whitening_from_lw
+from dran_lightning.io.whitening_file import read_whitening_file
+from dran_lightning.models import (
+    MULTISCALE,
+    DRANNet,
+    GeM,
+    apply_whitening,
+    fit_pca_lw,
+    fit_pca_whitening,
+    l2n,
+    whitening_from_lw,
+)
 
 
 def test_gem_limits():
@@ -75,3 +88,54 @@ def test_network_applies_installed_whitening():
         net.embedding.set_whitening(torch.randn(16, 32))
     net.embedding.set_whitening(None)
     assert net.descriptor_dim == 64 and "embedding.whiten.weight" not in net.state_dict()
+
+
+def reference_pcawhitenlearn(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Spec 8.1: m = mean; eig of ((Xc Xc^T + its transpose) / 2N), descending; P = L^-1/2 E^T."""
+    m = x.mean(axis=0, keepdims=True).T
+    centred = x.T - m
+    cov = centred @ centred.T
+    cov = (cov + cov.T) / (2 * x.shape[0])
+    eigvals, eigvecs = np.linalg.eig(cov)
+    order = np.argsort(eigvals)[::-1]
+    eigvals, eigvecs = eigvals[order], eigvecs[:, order]
+    return m, np.diag(eigvals**-0.5) @ eigvecs.T
+
+
+def test_pca_whitening_with_all_dimensions_is_the_reference_formula():
+    generator = torch.Generator().manual_seed(4)
+    mixing = torch.randn(12, 12, generator=generator, dtype=torch.float64)
+    x = torch.randn(400, 12, generator=generator, dtype=torch.float64) @ mixing + 0.5
+    m_ref, P_ref = reference_pcawhitenlearn(x.numpy())
+    m, P = fit_pca_lw(x, dim=12)
+    assert m.shape == (12, 1) and P.shape == (12, 12) and P.dtype == torch.float64
+    np.testing.assert_allclose(m.numpy(), m_ref, rtol=1e-12, atol=1e-12)
+    signs = np.sign((P.numpy() * P_ref).sum(axis=1, keepdims=True))  # eigenvectors up to sign
+    np.testing.assert_allclose(P.numpy() * signs, P_ref, rtol=1e-7, atol=1e-9)
+    # the whitened, L2-normalised descriptors have the reference's dot products
+    queries = torch.randn(5, 12, generator=generator, dtype=torch.float64) @ mixing
+    ours = apply_whitening(torch.cat([x[:20], queries]), *whitening_from_lw(m, P))
+    white = (P_ref @ (np.concatenate([x[:20], queries]).T - m_ref)).T
+    white /= np.linalg.norm(white, axis=1, keepdims=True) + 1e-6
+    np.testing.assert_allclose((ours @ ours.T).numpy(), white @ white.T, rtol=0, atol=1e-5)
+    weight, bias = fit_pca_whitening(x, dim=12)
+    torch.testing.assert_close((weight, bias), whitening_from_lw(m, P))
+
+
+def test_multiscale_descriptor_with_an_lw_whitening_from_a_file(tmp_path):
+    assert MULTISCALE == (1, 1 / math.sqrt(2), 1 / 2)  # cirtorch's list, bit for bit
+    net = DRANNet(width=0.125).eval()
+    x = torch.rand(2, 3, 48, 64, generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        plain = net(x, outputs=("global",), scales=MULTISCALE).global_descriptor.double()
+    rng = np.random.default_rng(6)
+    m, P = rng.normal(size=(64, 1)), rng.normal(size=(64, 64))
+    torch.save({"m": m, "P": P}, tmp_path / "sfm120k_whiten_ms.pth")  # the cirtorch file layout
+    net.embedding.set_whitening(
+        *whitening_from_lw(*read_whitening_file(tmp_path / "sfm120k_whiten_ms.pth"))
+    )
+    with torch.no_grad():
+        white = net(x, outputs=("global",), scales=MULTISCALE).global_descriptor
+    expected = (P @ (plain.numpy().T - m)).T  # spec 2.12: whitenapply = P (x - m), then L2N
+    expected /= np.linalg.norm(expected, axis=1, keepdims=True) + 1e-6
+    np.testing.assert_allclose(white.numpy(), expected, rtol=0, atol=2e-6)
