@@ -21,6 +21,7 @@ from dran_lightning.io.checkpoint import (
     check_state_dict,
     load_checkpoint_file,
     load_dran,
+    official_localization,
     save_dran,
 )
 
@@ -83,7 +84,7 @@ def run_import(args: argparse.Namespace) -> int:
     given = (("--dran", args.dran), ("--retrieval", args.retrieval), ("--vgg", args.vgg))
     source = ", ".join(f"{flag} {path}" for flag, path in given if path)
     state, sources, report = {}, {}, []
-    whitening, pad, num_iters = None, 2, 15
+    whitening, pad, num_iters, localization = None, 2, 15, None
     for name, path, convert in (
         ("--vgg", args.vgg, cv.from_torchvision_vgg16),
         ("--retrieval", args.retrieval, cv.from_cirtorch),
@@ -91,8 +92,11 @@ def run_import(args: argparse.Namespace) -> int:
     ):
         if path is None:
             continue
-        imported = convert(load_checkpoint_file(path, allow_numpy=True), what=str(path))
+        checkpoint = load_checkpoint_file(path, allow_numpy=True)
+        imported = convert(checkpoint, what=str(path))
         _merge(state, sources, imported, name, report)
+        if name == "--dran" and (localization := official_localization(checkpoint, imported.pad)):
+            report.append(f"{path}: localization settings of the reference: {localization}")
         whitening = imported.whitening or whitening
         pad, num_iters = imported.pad or pad, imported.num_iters or num_iters
     model = DRAN(width=args.width, head_init=args.head_init, num_iters=num_iters, pad=pad)
@@ -108,7 +112,7 @@ def run_import(args: argparse.Namespace) -> int:
         model.extractor.init_head_from_conv5()
         report.append("extractor.head.*: copied from extractor.encoder.4 (--head-init conv5)")
         missing = [k for k in missing if not k.startswith("extractor.head.")]
-    save_dran(model, args.output, source=source)
+    save_dran(model, args.output, localization, source=source)
     print(f"wrote {args.output}: {len(state)} tensors imported ({source})")
     for line in report:
         print(f"  note: {line}")

@@ -4,12 +4,21 @@ Layout written by :func:`save_dran`::
 
     {"state_dict": {"model.<reference key>": tensor},     # e.g. model.extractor.encoder.0.0.weight
      "hyper_parameters": DRAN kwargs (+ metadata),          # DRAN(**kwargs) rebuilds the network
-     "dran_lightning": {"format": 1, "kind": "dran", "head_init": ..., "source": ...},
+     "dran_lightning": {"format": 1, "kind": "dran", "head_init": ..., "source": ...,
+                        "localization": {...}},             # only when known, see below
      "pytorch-lightning_version": ..., "epoch": 0, "global_step": 0}
 
 so a LightningModule whose ``__init__`` takes the DRAN kwargs and sets ``self.model = DRAN(**kw)``
 loads it with ``load_from_checkpoint``, and :func:`load_dran` reads both these files and Lightning
 training checkpoints of such a module. Everything is loaded with ``weights_only=True``.
+
+Localization settings (:class:`LocalizationSettings`): the reference trains and localizes with
+different LM settings (spec 5.2, 5.6, 8.2): the MegaDepth model is trained with pad 2 and
+localizes Aachen with pad 1 and 150 iterations; the CMU model is trained with pad 3 and localizes
+CMU (and RobotCar) with pad 2 and 100 iterations. The network's ``DRAN.pad`` / ``num_iters`` are
+the training values; the localization values of the benchmark a checkpoint was trained for are
+recorded in the ``localization`` block when known (:func:`official_localization` at the import
+of an official checkpoint) and read back with :func:`read_localization_settings`.
 """
 
 from __future__ import annotations
@@ -20,8 +29,9 @@ import logging
 import os
 import pickle
 from collections.abc import Mapping
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import torch
@@ -58,12 +68,104 @@ def _check_primitive(name: str, value) -> None:
     )
 
 
-def save_dran(model: DRAN, path: str | os.PathLike, **meta) -> Path:
+Benchmark = Literal["aachen", "cmu", "robotcar"]
+
+#: The reference's localization settings per benchmark: (pad, LM iterations per level).
+REFERENCE_LOCALIZATION: dict[str, tuple[int, int]] = {
+    "aachen": (1, 150),
+    "cmu": (2, 100),
+    "robotcar": (2, 100),
+}
+#: The benchmark the reference localizes with a model trained on each data set (``conf.data.name``).
+TRAINING_BENCHMARK = {"megadepth": "aachen", "cmu": "cmu"}
+
+
+def _check_benchmark(benchmark: str) -> None:
+    if benchmark not in REFERENCE_LOCALIZATION:
+        raise ValueError(
+            f"benchmark must be one of {sorted(REFERENCE_LOCALIZATION)}, got {benchmark!r}"
+        )
+
+
+@dataclass(frozen=True)
+class LocalizationSettings:
+    """The reference's LM settings for localizing one benchmark with a checkpoint.
+
+    Attributes:
+        benchmark: "aachen", "cmu" or "robotcar".
+        pad: interpolation border of the LM at localization (spec 5.2).
+        num_iters: LM iterations per level at localization (spec 5.6).
+        training_pad: the pad the checkpoint was trained with (None when unknown).
+    """
+
+    benchmark: Benchmark
+    pad: int
+    num_iters: int
+    training_pad: int | None = None
+
+    def __post_init__(self):
+        _check_benchmark(self.benchmark)
+        if self.pad < 0 or self.num_iters < 1 or (self.training_pad or 0) < 0:
+            raise ValueError(
+                f"need pad >= 0, num_iters >= 1 and training_pad >= 0, got {self.pad}, "
+                f"{self.num_iters}, {self.training_pad}"
+            )
+
+
+def reference_localization(benchmark: str, training_pad: int | None = None) -> LocalizationSettings:
+    """The reference's :class:`LocalizationSettings` for ``benchmark``."""
+    _check_benchmark(benchmark)
+    pad, num_iters = REFERENCE_LOCALIZATION[benchmark]
+    return LocalizationSettings(benchmark, pad, num_iters, training_pad)
+
+
+def official_localization(
+    checkpoint, training_pad: int | None = None
+) -> LocalizationSettings | None:
+    """The localization settings of an official DRAN ``checkpoint_best.tar`` (loaded), or None.
+
+    The benchmark follows the training data set named in ``conf['data']['name']`` (MegaDepth:
+    Aachen; CMU: CMU); None when that name is absent or another data set. ``training_pad`` (the
+    checkpoint's LM pad, read by ``models.conversion.from_official_dran``) is recorded with it.
+    """
+    conf = checkpoint.get("conf") if isinstance(checkpoint, Mapping) else None
+    data = conf.get("data") if isinstance(conf, Mapping) else None
+    name = data.get("name") if isinstance(data, Mapping) else None
+    benchmark = TRAINING_BENCHMARK.get(str(name).lower())
+    return None if benchmark is None else reference_localization(benchmark, training_pad)
+
+
+def read_localization_settings(
+    path: str | os.PathLike | None = None,
+) -> LocalizationSettings | None:
+    """The :class:`LocalizationSettings` recorded in a dran_lightning checkpoint, or None.
+
+    ``path`` None reads the embedded default weights (trained on the procedural world: None).
+    """
+    checkpoint = load_checkpoint_file(DEFAULT_CHECKPOINT if path is None else path)
+    info = checkpoint.get("dran_lightning") if isinstance(checkpoint, Mapping) else None
+    values = info.get("localization") if isinstance(info, Mapping) else None
+    if values is None:
+        return None
+    try:
+        return LocalizationSettings(**values)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{path}: invalid localization settings {values!r}: {error}") from error
+
+
+def save_dran(
+    model: DRAN,
+    path: str | os.PathLike,
+    localization: LocalizationSettings | None = None,
+    **meta,
+) -> Path:
     """Write ``model`` as a dran_lightning checkpoint; returns the path.
 
     Args:
         model: the network with its per-level optimizers.
         path: output file (parent folders are created).
+        localization: the localization settings of the benchmark the weights were trained for,
+            recorded in the ``dran_lightning`` block (see the module docstring).
         meta: primitive metadata added to ``hyper_parameters``; ``source`` (where the weights came
             from) is also recorded in the ``dran_lightning`` block.
     """
@@ -80,6 +182,7 @@ def save_dran(model: DRAN, path: str | os.PathLike, **meta) -> Path:
             "kind": KIND,
             "head_init": config["head_init"],
             "source": meta.get("source", "dran_lightning"),
+            **({"localization": asdict(localization)} if localization else {}),
         },
         "pytorch-lightning_version": importlib.metadata.version("pytorch-lightning"),
         "epoch": 0,

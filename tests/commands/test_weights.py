@@ -224,3 +224,37 @@ def test_dran_overrides_retrieval_and_keeps_its_whitening(tmp_path, capsys):
     assert torch.equal(
         state["extractor.embedding.whiten.bias"], retrieval["state_dict"]["whiten.bias"]
     )
+
+
+@pytest.mark.parametrize("data, pad, expected", [("cmu", 3, (2, 100)), ("megadepth", 2, (1, 150))])
+def test_import_official_dran_records_the_localization_settings(
+    tmp_path, capsys, data, pad, expected
+):
+    from dran_lightning.io.checkpoint import read_localization_settings
+
+    source = official_checkpoint()
+    source["conf"]["model"]["optimizer"]["interpolation"]["pad"] = pad
+    source["conf"]["data"] = {"name": data}
+    torch.save(source, tmp_path / "checkpoint_best.tar")
+    run(
+        "import-weights",
+        "--dran",
+        tmp_path / "checkpoint_best.tar",
+        "--output",
+        tmp_path / "m.ckpt",
+    )
+    settings = read_localization_settings(tmp_path / "m.ckpt")
+    assert (settings.pad, settings.num_iters, settings.training_pad) == (*expected, pad)
+    assert load_dran(tmp_path / "m.ckpt").config["pad"] == pad  # training pad kept for training
+    assert "localization settings of the reference" in capsys.readouterr().out
+    # without the data set in the conf nothing is recorded
+    del source["conf"]["data"]
+    torch.save(source, tmp_path / "checkpoint_best.tar")
+    run(
+        "import-weights",
+        "--dran",
+        tmp_path / "checkpoint_best.tar",
+        "--output",
+        tmp_path / "m.ckpt",
+    )
+    assert read_localization_settings(tmp_path / "m.ckpt") is None

@@ -135,3 +135,52 @@ def test_missing_and_misshaped_keys_are_named(tmp_path):
 def test_metadata_must_be_primitive(tmp_path):
     with pytest.raises(ValueError, match="'note'"):
         save_dran(DRAN(**SMALL), tmp_path / "m.ckpt", note=object())
+
+
+def test_localization_settings_are_recorded_and_read_back(tmp_path):
+    from dran_lightning.io.checkpoint import (
+        LocalizationSettings,
+        read_localization_settings,
+        reference_localization,
+    )
+
+    # spec 5.2 / 5.6 / 8.2: localization pad and LM iterations per benchmark
+    assert reference_localization("aachen", 2) == LocalizationSettings("aachen", 1, 150, 2)
+    assert reference_localization("cmu", 3) == LocalizationSettings("cmu", 2, 100, 3)
+    assert reference_localization("robotcar") == LocalizationSettings("robotcar", 2, 100)
+    model = DRAN(**SMALL, pad=3)
+    path = save_dran(model, tmp_path / "m.ckpt", reference_localization("cmu", 3), source="x")
+    assert read_localization_settings(path) == LocalizationSettings("cmu", 2, 100, 3)
+    assert load_dran(path).config["pad"] == 3  # the network keeps its training pad
+    assert read_localization_settings(save_dran(model, tmp_path / "none.ckpt")) is None
+    assert read_localization_settings(None) is None  # the embedded procedural model
+    raw = torch.load(path, weights_only=True)
+    raw["dran_lightning"]["localization"]["benchmark"] = "kitti"
+    torch.save(raw, path)
+    with pytest.raises(ValueError, match=r"m\.ckpt: invalid localization settings.*'kitti'"):
+        read_localization_settings(path)
+    with pytest.raises(ValueError, match="benchmark must be one of"):
+        reference_localization("kitti")
+    with pytest.raises(ValueError, match="pad >= 0"):
+        LocalizationSettings("cmu", -1, 100)
+
+
+@pytest.mark.parametrize(
+    "conf, expected",
+    [
+        ({"data": {"name": "cmu"}}, ("cmu", 2, 100)),
+        ({"data": {"name": "megadepth"}}, ("aachen", 1, 150)),
+        ({"data": {"name": "7scenes"}}, None),
+        ({"model": {}}, None),
+        (None, None),
+    ],
+)
+def test_official_localization_follows_the_training_data(conf, expected):
+    from dran_lightning.io.checkpoint import official_localization
+
+    settings = official_localization({"model": {}, "conf": conf}, training_pad=3)
+    if expected is None:
+        assert settings is None
+    else:
+        assert (settings.benchmark, settings.pad, settings.num_iters) == expected
+        assert settings.training_pad == 3
