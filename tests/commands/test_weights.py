@@ -232,29 +232,18 @@ def test_import_official_dran_records_the_localization_settings(
 ):
     from dran_lightning.io.checkpoint import read_localization_settings
 
+    def imported(source):
+        torch.save(source, tmp_path / "checkpoint_best.tar")
+        run("import-weights", "--dran", tmp_path / "checkpoint_best.tar",
+            "--output", tmp_path / "m.ckpt")  # fmt: skip
+        return read_localization_settings(tmp_path / "m.ckpt")
+
     source = official_checkpoint()
     source["conf"]["model"]["optimizer"]["interpolation"]["pad"] = pad
     source["conf"]["data"] = {"name": data}
-    torch.save(source, tmp_path / "checkpoint_best.tar")
-    run(
-        "import-weights",
-        "--dran",
-        tmp_path / "checkpoint_best.tar",
-        "--output",
-        tmp_path / "m.ckpt",
-    )
-    settings = read_localization_settings(tmp_path / "m.ckpt")
+    settings = imported(source)
     assert (settings.pad, settings.num_iters, settings.training_pad) == (*expected, pad)
     assert load_dran(tmp_path / "m.ckpt").config["pad"] == pad  # training pad kept for training
     assert "localization settings of the reference" in capsys.readouterr().out
-    # without the data set in the conf nothing is recorded
-    del source["conf"]["data"]
-    torch.save(source, tmp_path / "checkpoint_best.tar")
-    run(
-        "import-weights",
-        "--dran",
-        tmp_path / "checkpoint_best.tar",
-        "--output",
-        tmp_path / "m.ckpt",
-    )
-    assert read_localization_settings(tmp_path / "m.ckpt") is None
+    del source["conf"]["data"]  # without the data set in the conf nothing is recorded
+    assert imported(source) is None
