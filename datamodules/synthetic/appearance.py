@@ -3,7 +3,8 @@
 A condition is a frozen `Appearance`; `appearance(name, rng)` gives the presets (optionally
 jittered per view): ``day``, ``overcast``, ``dusk``, ``night``, ``winter``, ``autumn``,
 ``overexposed``, ``underexposed``. ``season`` is an alias of ``winter`` and ``exposure`` of
-``underexposed``.
+``underexposed``. `photographic` adds the variation of real cameras on top of a condition
+(auto-exposure error, white balance, ISO noise, defocus, vignetting, JPEG compression).
 """
 
 from __future__ import annotations
@@ -21,7 +22,9 @@ class Appearance:
     sun_elevation); lamps: scale of the scene's point lights; emission: scale of lit windows/signs;
     sky_top/sky_horizon: sky colours; tint: per-channel gain; saturation: 1 keeps colours, 0 grey;
     snow: fraction of upward-facing surfaces covered by snow; exposure: global gain; gamma: output
-    power; noise_std: read noise; shot_noise: photon noise scale; blur_sigma: Gaussian blur (px).
+    power; noise_std: read noise; shot_noise: photon noise scale; blur_sigma: Gaussian blur (px);
+    vignetting: relative darkening at the image corners; jpeg_quality: JPEG compression quality
+    (1-100; 0 = none).
     """
 
     name: str
@@ -41,6 +44,8 @@ class Appearance:
     noise_std: float = 0.004
     shot_noise: float = 0.0
     blur_sigma: float = 0.0
+    vignetting: float = 0.0
+    jpeg_quality: int = 0
 
     @property
     def sun_direction(self) -> np.ndarray:
@@ -123,4 +128,27 @@ def appearance(name: str, rng: np.random.Generator | None = None) -> Appearance:
         sun_elevation=float(np.clip(preset.sun_elevation + rng.uniform(-10.0, 10.0), 3.0, 80.0)),
         exposure=preset.exposure * float(rng.uniform(0.85, 1.15)),
         tint=tint,
+    )
+
+
+def photographic(look: Appearance, rng: np.random.Generator) -> Appearance:
+    """``look`` as a real camera might record it, drawn from ``rng``: exposure off by a factor
+    exp(N(0, 0.3)) in [0.5, 2]; white balance off along the colour temperature (red and blue gains
+    exp(+-u), u ~ U(-0.15, 0.15)) and the green-magenta axis; an ISO factor k ~ logU(0.5, 4) that
+    adds 0.01 k shot and 0.002 k read noise; defocus blur of 0.3-1.2 px in half of the views;
+    vignetting up to 0.35; JPEG compression at quality 35-95 in 80 % of the views."""
+    u = rng.uniform(-0.15, 0.15)
+    balance = np.exp([u, rng.normal(0.0, 0.03), -u])
+    k = float(np.exp(rng.uniform(np.log(0.5), np.log(4.0))))
+    blur = float(rng.uniform(0.3, 1.2)) if rng.random() < 0.5 else 0.0
+    quality = int(rng.integers(35, 96)) if rng.random() < 0.8 else 0
+    return replace(
+        look,
+        exposure=look.exposure * float(np.clip(np.exp(rng.normal(0.0, 0.3)), 0.5, 2.0)),
+        tint=tuple(float(c) for c in np.asarray(look.tint) * balance),
+        shot_noise=look.shot_noise + 0.01 * k,
+        noise_std=look.noise_std + 0.002 * k,
+        blur_sigma=max(look.blur_sigma, blur),
+        vignetting=float(rng.uniform(0.0, 0.35)),
+        jpeg_quality=quality,
     )

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..base import EpochDataModule
-from .datasets import SyntheticPairs, SyntheticTuples, WorldConfig
+from .datasets import SyntheticPairs, SyntheticTuples, TextureSource, WorldConfig
 from .trajectory import QueryPerturbation
 
 
@@ -19,6 +19,10 @@ def _world(h) -> WorldConfig:
         jitter=h.jitter,
         supersample=h.supersample,
         perturbation=QueryPerturbation(lateral=(0.0, h.max_lateral)),
+        textures=h.textures,
+        photo_fraction=h.photo_fraction,
+        photo_root=h.photo_root,
+        camera_effects=h.camera_effects,
     )
 
 
@@ -41,6 +45,11 @@ class SyntheticPairsDataModule(EpochDataModule):
         max_num_points3D: reference points per pair.
         min_overlap, max_overlap: accepted overlap range (fraction of reference pixels seen).
         init_pose: initial-pose interval of spec 6.6, or None for the identity.
+        textures: "procedural" or "photos": about ``photo_fraction`` of the surfaces textured
+            with real photographs (`synthetic.photos`), from ``photo_root`` (None = the staged
+            ``../shared/data``; without it, scikit-image's bundled photos, with a warning).
+        camera_effects: real-camera variation of every view (exposure, white balance, ISO noise,
+            defocus, vignetting, JPEG; `appearance.photographic`).
     """
 
     def __init__(
@@ -62,6 +71,10 @@ class SyntheticPairsDataModule(EpochDataModule):
         min_overlap: float = 0.3,
         max_overlap: float = 1.0,
         init_pose: tuple[float, float] | None = (0.75, 1.0),
+        textures: TextureSource = "procedural",
+        photo_fraction: float = 0.75,
+        photo_root: str | None = None,
+        camera_effects: bool = False,
         augment: bool = False,
         augment_strength: float = 1.0,
         seed: int = 0,
@@ -90,7 +103,8 @@ class SyntheticRetrievalDataModule(EpochDataModule):
     num_negatives)}`` (index 0 the query, 1 the positive, the rest negatives) from the procedural
     world. Arguments as `SyntheticPairsDataModule`, plus ``num_negatives``,
     ``min_negative_distance`` (m along the path for negatives from the query's own scene) and the
-    overlap limits of positives and same-scene negatives (see `SyntheticTuples`)."""
+    overlap limits of positives and same-scene negatives (see `SyntheticTuples`) and the texture
+    and camera options."""
 
     augment_key = ("images",)
 
@@ -112,6 +126,10 @@ class SyntheticRetrievalDataModule(EpochDataModule):
         min_negative_distance: float = 12.0,
         min_positive_overlap: float = 0.3,
         max_negative_overlap: float = 0.05,
+        textures: TextureSource = "procedural",
+        photo_fraction: float = 0.75,
+        photo_root: str | None = None,
+        camera_effects: bool = False,
         augment: bool = False,
         augment_strength: float = 1.0,
         seed: int = 0,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -18,12 +19,14 @@ from torch.utils.data import Dataset
 from dran_lightning.geometry import Camera
 
 from ..sampling import PreparedView, initial_pose, pair_sample
-from .appearance import appearance
+from .appearance import appearance, photographic
+from .photos import assign_photos, photo_bank
 from .render import RenderedView, camera_pose, pinhole_K, raycast, render
 from .scene import Scene, make_scene
 from .trajectory import QueryPerturbation, path_frame, path_length, query_pose
 
 _SPLIT_SEEDS = {"train": 0, "val": 1_000_003, "test": 2_000_003}
+TextureSource = Literal["procedural", "photos"]
 
 
 @dataclass(frozen=True)
@@ -35,7 +38,11 @@ class WorldConfig:
     conditions: appearance conditions of the queries; reference_conditions: of the references;
     jitter: random per-view variation of the conditions (sun direction, exposure, tint);
     supersample: shading samples per pixel and axis (anti-aliasing, see `render`);
-    perturbation: offsets of a query from its reference's path position.
+    perturbation: offsets of a query from its reference's path position;
+    textures: "procedural" (the materials of `textures`) or "photos" (about ``photo_fraction`` of
+    the surfaces textured with real photographs, see `photos`; ``photo_root`` None = the staged
+    ``../shared/data``); camera_effects: every view also gets the variation of real cameras
+    (`appearance.photographic`: exposure, white balance, ISO noise, defocus, vignetting, JPEG).
     """
 
     scene_kinds: tuple[str, ...] = ("street", "courtyard", "room")
@@ -47,11 +54,18 @@ class WorldConfig:
     jitter: bool = True
     supersample: int = 1
     perturbation: QueryPerturbation = field(default_factory=lambda: QueryPerturbation((0.0, 1.5)))
+    textures: TextureSource = "procedural"
+    photo_fraction: float = 0.75
+    photo_root: str | None = None
+    camera_effects: bool = False
 
 
 @lru_cache(maxsize=64)
-def _scene(kind: str, seed: int) -> Scene:
-    return make_scene(kind, seed)
+def _scene(kind: str, seed: int, textures: str, photo_fraction: float, photo_root) -> Scene:
+    scene = make_scene(kind, seed)
+    if textures == "photos":
+        scene = assign_photos(scene, photo_bank(photo_root), photo_fraction)
+    return scene
 
 
 class _WorldDataset(Dataset):
@@ -62,6 +76,10 @@ class _WorldDataset(Dataset):
             raise ValueError(f"length must be >= 1, got {length}")
         for name in config.conditions + config.reference_conditions:
             appearance(name)
+        if config.textures not in ("procedural", "photos"):
+            raise ValueError(f"textures must be 'procedural' or 'photos', got {config.textures!r}")
+        if not 0 <= config.photo_fraction <= 1:
+            raise ValueError(f"photo_fraction must be in [0, 1], got {config.photo_fraction}")
         self.config, self.length, self.split, self.seed = config, length, split, seed
         self.K = pinhole_K(*config.image_size, config.fov_deg)
         width, height = config.image_size
@@ -78,10 +96,17 @@ class _WorldDataset(Dataset):
     def _pick_scene(self, i: int, rng: np.random.Generator) -> tuple[str, int, Scene]:
         kind = self.config.scene_kinds[i % len(self.config.scene_kinds)]
         scene_seed = _SPLIT_SEEDS[self.split] + int(rng.integers(self.config.num_scenes))
-        return kind, scene_seed, _scene(kind, scene_seed)
+        return kind, scene_seed, self.scene(kind, scene_seed)
+
+    def scene(self, kind: str, seed: int) -> Scene:
+        """The scene ``kind`` of ``seed`` with this world's textures (cached per process)."""
+        c = self.config
+        return _scene(kind, seed, c.textures, c.photo_fraction, c.photo_root)
 
     def _render(self, scene: Scene, T: np.ndarray, condition: str, rng) -> RenderedView:
         look = appearance(condition, rng if self.config.jitter else None)
+        if self.config.camera_effects:
+            look = photographic(look, rng)
         noise_seed = int(rng.integers(2**31))
         size, supersample = self.config.image_size, self.config.supersample
         return render(scene, T, self.K, size, look, noise_seed, supersample)
@@ -292,7 +317,7 @@ class SyntheticTuples(_WorldDataset):
                 seed_neg = _SPLIT_SEEDS[self.split] + int(rng.integers(self.config.num_scenes))
                 if seed_neg == scene_seed:
                     continue
-                scene_neg = _scene(kind, seed_neg)
+                scene_neg = self.scene(kind, seed_neg)
                 s_neg = rng.uniform(0.0, path_length(scene_neg))
                 offset_neg = float(rng.choice(scene_neg.yaw_offsets_deg))
                 point, heading = path_frame(scene_neg, s_neg)

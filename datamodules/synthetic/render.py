@@ -191,15 +191,21 @@ def shade(
     a = hits.a.reshape(-1)[idx] + scene.tex_offsets[m, 0]
     b = hits.b.reshape(-1)[idx] + scene.tex_offsets[m, 1]
     albedo = np.empty((len(idx), 3), np.float32)
-    emission = np.empty((len(idx), 3), np.float32)
+    emission = np.zeros((len(idx), 3), np.float32)
     materials = scene.materials[m]
+    photo = np.zeros(len(idx), bool) if scene.photos is None else scene.photos.seed[m] >= 0
+    # photo surfaces keep the lights of their material (lit windows, signs) where there are any
+    procedural = ~photo | (look.emission > 0)
     for kind, fn in MATERIALS.items():
-        sel = np.flatnonzero(materials == kind)
+        sel = np.flatnonzero((materials == kind) & procedural)
         if sel.size:
             ms = m[sel]
             albedo[sel], emission[sel] = fn(
                 a[sel], b[sel], scene.seeds[ms], scene.colors[ms], scene.params[ms], footprint[sel]
             )
+    if photo.any():
+        p = np.flatnonzero(photo)
+        albedo[p] = scene.photos.sample(m[p], a[p], b[p], footprint[p])
     if look.snow > 0:
         up = n_world[:, 2] > 0.7
         patches = fbm(a[up], b[up], scene.seeds[m[up]] + 999, footprint[up], 1.5, 6, gain=0.6)
@@ -223,8 +229,14 @@ def shade(
 
 
 def sensor(image: np.ndarray, look: Appearance, seed: int = 0) -> np.ndarray:
-    """Gamma, blur and noise of the condition ``look`` applied to an image (H, W, 3) in [0, 1];
-    ``seed`` seeds the noise."""
+    """Vignetting, gamma, blur, noise and JPEG compression of the condition ``look`` applied to
+    an image (H, W, 3) in [0, 1]; ``seed`` seeds the noise."""
+    if look.vignetting > 0:
+        height, width = image.shape[:2]
+        y, x = np.ogrid[-1.0 : 1.0 : height * 1j, -1.0 : 1.0 : width * 1j]
+        image = (
+            image * (1.0 - 0.5 * look.vignetting * (x * x + y * y)).astype(np.float32)[..., None]
+        )
     if look.gamma != 1.0:
         image **= look.gamma
     if look.blur_sigma > 0:
@@ -236,7 +248,15 @@ def sensor(image: np.ndarray, look: Appearance, seed: int = 0) -> np.ndarray:
         )
     if look.noise_std > 0:
         image = image + look.noise_std * rng.standard_normal(image.shape, np.float32)
-    return np.clip(image, 0.0, 1.0).astype(np.float32)
+    image = np.clip(image, 0.0, 1.0).astype(np.float32)
+    if look.jpeg_quality > 0:
+        encoded = cv2.imencode(
+            ".jpg",
+            np.round(image[..., ::-1] * 255).astype(np.uint8),
+            [cv2.IMWRITE_JPEG_QUALITY, int(look.jpeg_quality)],
+        )[1]
+        image = cv2.imdecode(encoded, cv2.IMREAD_COLOR)[..., ::-1].astype(np.float32) / 255
+    return image
 
 
 def render(

@@ -5,17 +5,21 @@ orthonormal in-plane axes ``u, v (M, 3)``, extents ``sizes (M, 2)`` along them, 
 ``u x v``, and a material with its per-quad seed, palette and parameters (see `textures`). The
 texture coordinates of a point ``origin + a u + b v`` are ``(a, b) + tex_offsets``. Scenes also
 carry point lights (street lamps, ceiling lights: used at night) and a camera path with the yaw
-offsets that reference views cycle through. Everything is deterministic from the seed.
+offsets that reference views cycle through. Everything is deterministic from the seed. A scene
+may also carry photo textures for some quads (``photos``, added by `photos.assign_photos`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
 from .textures import Material
+
+if TYPE_CHECKING:
+    from .photos import PhotoLayer
 
 SceneKind = Literal["street", "room", "courtyard"]
 
@@ -40,6 +44,7 @@ class Scene:
     light_colors: np.ndarray  # (L, 3)
     path: np.ndarray  # (K, 3) camera-centre waypoints (polyline; closed if first == last)
     yaw_offsets_deg: tuple[float, ...]  # headings relative to the path tangent, cycled by db views
+    photos: PhotoLayer | None = None  # photo textures of some quads (`photos.assign_photos`)
 
     @property
     def num_quads(self) -> int:
