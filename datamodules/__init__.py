@@ -1,13 +1,16 @@
-"""Training data: the embedded procedural world, MegaDepth and Extended CMU Seasons, and the
-two-view / retrieval sampling they share. Batch layouts are documented in `datamodules.sampling`
-(pairs) and `SyntheticRetrievalDataModule` (tuples)."""
+"""Training data: the embedded procedural world, MegaDepth, Extended CMU Seasons and any COLMAP
+model with its images, and the two-view / retrieval sampling they share. Batch layouts are
+documented in `datamodules.sampling` (pairs) and `SyntheticRetrievalDataModule` (tuples)."""
 
 from .cmu import CMUDataModule, preprocess_cmu
+from .colmap import ColmapPairsDataModule, ColmapRetrievalDataModule
 from .megadepth import MegaDepthDataModule, preprocess_megadepth
 from .synthetic.datamodule import SyntheticPairsDataModule, SyntheticRetrievalDataModule
 
 __all__ = [
     "CMUDataModule",
+    "ColmapPairsDataModule",
+    "ColmapRetrievalDataModule",
     "MegaDepthDataModule",
     "SyntheticPairsDataModule",
     "SyntheticRetrievalDataModule",
