@@ -1,7 +1,9 @@
 """Speed of the procedural world: frames per second of `render` at 640x480 per condition and scene
 (and with 2x2 supersampling), the ray-casting stage against a brute-force baseline (every quad
-against every pixel, measured in the same run, checked to give the same depth), and the time of a
-small `export_benchmark`.
+against every pixel, measured in the same run, checked to give the same depth), the photo textures
+(`synthetic.photos`, every surface photo-textured, with the real-camera effects) against the
+procedural textures of the same views in the same run, the one-off build of the photo bank, and
+the time of a small `export_benchmark`.
 
     .venv/bin/python benchmarks/bench_world.py [--quick] [--size 640 480] [--repeats 3]
 """
@@ -20,6 +22,8 @@ from dran_lightning.datamodules.synthetic import (
     raycast,
     render,
 )
+from dran_lightning.datamodules.synthetic.appearance import appearance, photographic
+from dran_lightning.datamodules.synthetic.photos import assign_photos, photo_bank
 from dran_lightning.datamodules.synthetic.trajectory import db_arc_positions, db_pose
 
 
@@ -47,6 +51,11 @@ def raycast_brute_force(scene, cam_from_world, K, size):
     return depth
 
 
+def db_poses(scene, num_views):
+    """World-to-camera (4, 4) of ``num_views`` database views 3 m apart along the path."""
+    return [db_pose(scene, i, s) for i, s in enumerate(db_arc_positions(scene, num_views, 3.0))]
+
+
 def best_of(repeats, fn):
     times = []
     for _ in range(repeats):
@@ -70,9 +79,7 @@ def main() -> None:
     print(f"render {size[0]}x{size[1]}, best of {repeats}, {num_views} views per scene")
     for kind in scenes:
         scene = make_scene(kind, seed=0)
-        poses = [
-            db_pose(scene, i, s) for i, s in enumerate(db_arc_positions(scene, num_views, 3.0))
-        ]
+        poses = db_poses(scene, num_views)
         t_fast = t_brute = 0.0
         for T in poses:
             dt, hits = best_of(repeats, lambda T=T, scene=scene: raycast(scene, T, K, size))
@@ -92,6 +99,28 @@ def main() -> None:
             print(
                 f"  {kind:9s} {condition:12s} {num_views / total:5.2f} frames/s"
                 f" ({1e3 * total / num_views:6.1f} ms/frame)"
+            )
+    start = time.perf_counter()
+    bank = photo_bank()
+    print(f"photo bank: {bank.num_tiles} tiles built in {time.perf_counter() - start:.2f} s (once)")
+    for kind in scenes:
+        scene = make_scene(kind, seed=0)
+        textured = assign_photos(scene, bank, fraction=1.0)
+        poses = db_poses(scene, num_views)
+        for condition in ("day", "night"):
+            rng = np.random.default_rng(0)
+            camera = photographic(appearance(condition), rng)
+            t_plain = t_photo = 0.0
+            for T in poses:
+                t_plain += best_of(
+                    repeats, lambda T=T, sc=scene, c=condition: render(sc, T, K, size, c)
+                )[0]
+                t_photo += best_of(
+                    repeats, lambda T=T, sc=textured, c=camera: render(sc, T, K, size, c)
+                )[0]
+            print(
+                f"  {kind:9s} {condition:5s} photos + camera effects {num_views / t_photo:5.2f}"
+                f" frames/s vs procedural {num_views / t_plain:5.2f}: {t_plain / t_photo:4.2f}x"
             )
     scene = make_scene("street", seed=0)
     T = db_pose(scene, 0, 3.0)

@@ -19,6 +19,7 @@ queries are those images, matched against the others; training uses the others o
 from __future__ import annotations
 
 from collections import OrderedDict
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -256,6 +257,11 @@ class ColmapTuples(Dataset):
         }
 
 
+def _colmap_map(h) -> ColmapMap:
+    """The `ColmapMap` of a datamodule's hyperparameters."""
+    return ColmapMap(h.sfm, h.images, h.min_common, h.val_every, h.cache_images)
+
+
 class ColmapPairsDataModule(EpochDataModule):
     """Two-view pairs from a COLMAP model and its images (batch keys: see `datamodules.sampling`):
     fine-tune a trained model on one's own map (`configs/finetune_colmap.yaml`).
@@ -304,24 +310,17 @@ class ColmapPairsDataModule(EpochDataModule):
 
     def setup(self, stage: str | None = None) -> None:
         h = self.hparams
-        colmap = ColmapMap(h.sfm, h.images, h.min_common, h.val_every, h.cache_images)
-        self.datasets = {}
-        for split, num, random_crop in (
-            ("train", h.train_pairs, True),
-            ("val", h.val_pairs, False),
-        ):
-            options = PairOptions(
-                h.resize,
-                h.crop,
-                h.resize_by,
-                h.max_num_points3D,
-                h.force_num_points3D,
-                h.init_pose,
-                random_crop,
-            )
-            self.datasets[split] = ColmapPairs(
-                colmap, split, options, num, h.min_overlap, h.max_overlap, h.seed
-            )
+        colmap = _colmap_map(h)
+        train = PairOptions(
+            h.resize, h.crop, h.resize_by, h.max_num_points3D, h.force_num_points3D, h.init_pose
+        )
+        limits = (h.min_overlap, h.max_overlap, h.seed)
+        self.datasets = {
+            "train": ColmapPairs(colmap, "train", train, h.train_pairs, *limits),
+            "val": ColmapPairs(
+                colmap, "val", replace(train, random_crop=False), h.val_pairs, *limits
+            ),
+        }
 
 
 class ColmapRetrievalDataModule(EpochDataModule):
@@ -359,7 +358,7 @@ class ColmapRetrievalDataModule(EpochDataModule):
 
     def setup(self, stage: str | None = None) -> None:
         h = self.hparams
-        colmap = ColmapMap(h.sfm, h.images, h.min_common, h.val_every, h.cache_images)
+        colmap = _colmap_map(h)
         common = (
             h.image_size,
             h.num_negatives,
