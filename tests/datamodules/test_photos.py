@@ -38,7 +38,10 @@ def _bank(**kwargs) -> PhotoBank:
     """The default bank; without ../shared/data its fallback warning is expected."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return photo_bank(**kwargs)
+        bank = photo_bank(**kwargs)
+    if not bank.num_tiles:
+        pytest.skip("no photographs: neither ../shared/data nor scikit-image")
+    return bank
 
 
 def test_benchmark_sets_cover_what_bench_real_evaluates():
