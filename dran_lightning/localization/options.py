@@ -18,9 +18,10 @@ class LocalizerOptions:
     """Knobs of the pipeline.
 
     The defaults are the reference's Aachen/CMU settings (N = 5, ratio 0.9 at k = 0.12 h w, 12 px
-    RANSAC threshold, 100 LM iterations) except four choices of ours, each documented below:
-    ``center_hypercolumns``, ``unique_cells``, the PnP gates (``pnp_min_inliers`` 12, the
-    reference's 5) and the PnP threshold's scaling with the image size.
+    RANSAC threshold, 100 LM iterations) except choices of ours, each documented below:
+    ``center_hypercolumns``, ``unique_cells``, the PnP gates (``pnp_min_inliers`` 12 where the
+    reference has 5, ``pnp_min_inlier_ratio``) and the PnP threshold's scaling with the image
+    size.
 
     Attributes:
         mode: "full" (R+P+A), "R+A", "R+P" or "light".
@@ -37,6 +38,9 @@ class LocalizerOptions:
             reference; see ``matching.best_per_cell``).
         pnp_max_error: RANSAC threshold in pixels at a longer image side of 1024 (scaled).
         pnp_min_matches, pnp_min_inliers: PnP gates (see ``pnp``).
+        pnp_min_inlier_ratio: a PnP whose inliers are a smaller share of its matches fails (not
+            in the reference): on junk queries (noise, mirrored images) RANSAC still finds tens
+            of consistent matches, but among thousands.
         refine_candidates: candidates (best inlier counts first) whose features the LM uses.
         lm_iters: LM iterations per level (reference: 100 CMU, 150 Aachen).
         lm_damping: None = the checkpoint's learned per-level damping (the reference); a number
@@ -63,6 +67,7 @@ class LocalizerOptions:
     pnp_max_error: float = 12.0
     pnp_min_matches: int = 12
     pnp_min_inliers: int = 12
+    pnp_min_inlier_ratio: float = 0.1
     refine_candidates: int = 1
     lm_iters: int = 100
     lm_damping: float | None = None

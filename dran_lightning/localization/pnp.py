@@ -74,6 +74,7 @@ def estimate_pose_pnp(
     min_inliers: int = 12,
     max_trials: int = 10000,
     seed: int = 0,
+    min_inlier_ratio: float = 0.0,
 ) -> PnPResult:
     """Estimate a camera pose from matches with pycolmap (our default backend).
 
@@ -86,6 +87,8 @@ def estimate_pose_pnp(
         min_inliers: fewer inliers than this is a failure (the pose is still returned).
         max_trials: RANSAC iteration cap.
         seed: RANSAC seed (fixed so that runs are reproducible; -1 = random).
+        min_inlier_ratio: a smaller share of inliers among the matches is a failure too (the
+            pose is still returned).
 
     Returns:
         :class:`PnPResult`.
@@ -109,7 +112,8 @@ def estimate_pose_pnp(
     inliers = np.asarray(ret["inlier_mask"], dtype=bool)
     num_inliers = int(ret["num_inliers"])
     pose = Pose.from_pycolmap(ret["cam_from_world"])
-    return PnPResult(num_inliers >= min_inliers, pose, num, num_inliers, inliers)
+    success = num_inliers >= min_inliers and num_inliers >= min_inlier_ratio * num
+    return PnPResult(success, pose, num, num_inliers, inliers)
 
 
 def opencv_intrinsics(camera: Camera) -> tuple[np.ndarray, np.ndarray]:

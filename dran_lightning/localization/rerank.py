@@ -117,6 +117,7 @@ def rerank(
             max_error=max_error,
             min_matches=options.pnp_min_matches,
             min_inliers=options.pnp_min_inliers,
+            min_inlier_ratio=options.pnp_min_inlier_ratio,
         )
 
     # pycolmap releases the GIL: the keyframes' RANSACs run side by side (seeded: the same

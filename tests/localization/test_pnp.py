@@ -162,3 +162,17 @@ def test_backends_agree_on_clean_matches_and_check_input(backend):
     with pytest.raises(ValueError, match="expected p2d"):
         PNP_BACKENDS[backend](np.zeros((20, 3)), np.ones((20, 3)), camera)
     assert PNP_BACKENDS["pycolmap"] is estimate_pose_pnp
+
+
+def test_the_inlier_ratio_gate_fails_a_pose_its_matches_barely_support():
+    camera = Camera.from_model("PINHOLE", 640, 480, [500.0, 500.0, 320.0, 240.0])
+    p2d, p3d = scene(camera, 40, seed=3)
+    rng = np.random.default_rng(4)
+    outliers = rng.uniform([0, 0], [640, 480], (160, 2))  # 40 inliers among 200 matches
+    far = rng.uniform([-4, -3, 6], [4, 3, 12], (160, 3))
+    p2d, p3d = np.concatenate([p2d, outliers]), np.concatenate([p3d, far])
+    kept = estimate_pose_pnp(p2d, p3d, camera, max_error=2.0, min_inlier_ratio=0.15)
+    assert kept.success and 40 <= kept.num_inliers < 50
+    refused = estimate_pose_pnp(p2d, p3d, camera, max_error=2.0, min_inlier_ratio=0.3)
+    assert not refused.success and refused.num_inliers == kept.num_inliers
+    np.testing.assert_allclose(refused.q_from_world.matrix(), kept.q_from_world.matrix())
