@@ -146,11 +146,12 @@ def _thresholds(values: list[str]) -> list[tuple[float, float]]:
 
 def _make_localizer(args: argparse.Namespace, **changes):
     """The Localizer of resolved ``args`` (``changes``: LocalizerOptions fields, e.g. the mode)."""
-    from dran_lightning.io.checkpoint import load_dran
+    from dran_lightning.io.checkpoint import load_dran, read_localization_settings
     from dran_lightning.localization import Localizer, LocalizerOptions
 
     options = args._options.build(LocalizerOptions, args, **changes)
-    return Localizer(load_dran(args.checkpoint), options, args.device)
+    settings = read_localization_settings(args.checkpoint)
+    return Localizer(load_dran(args.checkpoint), options, args.device, settings)
 
 
 def _database_options(args: argparse.Namespace) -> dict:

@@ -207,7 +207,8 @@ class OptionsParser:
         namespace a command runs with; ``--print_config`` prints it and exits."""
         given = {k: v for k, v in vars(args).items() if k not in ("config", "preset")}
         config = self._load_config(args.config) if getattr(args, "config", None) else {}
-        preset_name = given.pop("preset", None) or config.pop("preset", None)
+        preset_name = getattr(args, "preset", None) or config.pop("preset", None)
+        config.pop("preset", None)  # the command line's wins
         preset = dict(self.presets.get(preset_name, {})) if preset_name else {}
         values = {**self.defaults, **preset, **config, **given}
         print_config = values.pop("print_config", False)

@@ -1,6 +1,6 @@
 """On-disk cache of a map database (HDF5): per keyframe, what localization needs.
 
-Layout of ``DB.h5`` (format 2)::
+Layout of ``DB.h5`` (format 3)::
 
     attrs: format (int), fingerprint (JSON), model_signatures (JSON), complete (bool),
            checksum (of the six arrays below)
@@ -10,6 +10,7 @@ Layout of ``DB.h5`` (format 2)::
     keyframes/<index>/                             (one group per keyframe, index = row above)
         point_index (N,) i64 into the model's points; p3d (N, 3) f64 world coordinates
         hypercolumn (N, Ch); features_<l> (N, C_l) L2-normalised; confidences_<l> (N,)
+        lm_valid (N,) bool: the points the LM may use (valid at every level)
         global_descriptor (D,)
         attrs: complete (bool), checksum (of its datasets), image (JSON signature)
 
@@ -50,7 +51,7 @@ import torch
 
 logger = logging.getLogger(__name__)
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 NUM_LEVELS = 3
 #: HDF5 1.8 object formats and later carry metadata checksums; capped at 1.10 for old readers.
 LIBVER = ("v108", "v110")
@@ -59,6 +60,7 @@ RECORD_DATASETS = (
     "p3d",
     "hypercolumn",
     "global_descriptor",
+    "lm_valid",
     *(f"features_{level}" for level in range(NUM_LEVELS)),
     *(f"confidences_{level}" for level in range(NUM_LEVELS)),
 )
@@ -145,6 +147,9 @@ class KeyframeRecord:
         features: per level fine to coarse, ``(N, C_l)`` L2-normalised samples.
         confidences: per level, ``(N,)`` confidence samples.
         global_descriptor: ``(D,)``.
+        lm_valid: ``(N,)`` bool, the points whose features the LM may use (valid at every
+            level; a subset when the database keeps every hypercolumn-valid point); None =
+            all of them.
     """
 
     point_index: np.ndarray
@@ -153,6 +158,7 @@ class KeyframeRecord:
     features: tuple[np.ndarray, ...]
     confidences: tuple[np.ndarray, ...]
     global_descriptor: np.ndarray
+    lm_valid: np.ndarray | None = None
 
     def arrays(self, dtype=np.float32) -> dict[str, np.ndarray]:
         """The record's datasets as stored (hypercolumn, features, confidences in ``dtype``)."""
@@ -161,6 +167,11 @@ class KeyframeRecord:
             "p3d": self.p3d.astype(np.float64, copy=False),
             "hypercolumn": self.hypercolumn.astype(dtype, copy=False),
             "global_descriptor": self.global_descriptor.astype(np.float32, copy=False),
+            "lm_valid": (
+                np.ones(len(self.p3d), dtype=bool)
+                if self.lm_valid is None
+                else self.lm_valid.astype(bool, copy=False)
+            ),
         }
         for level in range(NUM_LEVELS):
             out[f"features_{level}"] = self.features[level].astype(dtype, copy=False)
@@ -176,6 +187,7 @@ class KeyframeRecord:
             features=tuple(arrays[f"features_{level}"] for level in range(NUM_LEVELS)),
             confidences=tuple(arrays[f"confidences_{level}"] for level in range(NUM_LEVELS)),
             global_descriptor=arrays["global_descriptor"],
+            lm_valid=arrays["lm_valid"],
         )
 
 

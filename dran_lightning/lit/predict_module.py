@@ -14,7 +14,7 @@ from dataclasses import fields
 
 import pytorch_lightning as pl
 
-from dran_lightning.io.checkpoint import load_dran
+from dran_lightning.io.checkpoint import load_dran, read_localization_settings
 from dran_lightning.io.lists import QueryEntry
 from dran_lightning.localization import DatabaseOptions, Localizer, LocalizerOptions, QueryResult
 
@@ -57,6 +57,7 @@ class LocalizationPredictModule(pl.LightningModule):
             )
         self.save_hyperparameters(ignore=["options", "database_options"])
         self.model = load_dran(checkpoint)
+        self.localization = read_localization_settings(checkpoint)
         self.options = options
         self.database_options = {
             f.name: getattr(database_options, f.name)
@@ -67,7 +68,7 @@ class LocalizationPredictModule(pl.LightningModule):
 
     def _load_map(self, device, progress: bool) -> Localizer:
         hp = self.hparams
-        localizer = Localizer(self.model, self.options, device)
+        localizer = Localizer(self.model, self.options, device, self.localization)
         localizer.load_map(
             hp.sfm, hp.images, hp.database, rebuild=hp.rebuild_database, progress=progress,
             **self.database_options,

@@ -1,14 +1,15 @@
 """Localization: map database, retrieval, sparse-to-dense matching, PnP, LM refinement.
 
-Entry point: :class:`Localizer` (``Localizer.from_checkpoint(path=None, device="cpu", **options)``,
-then ``load_map(sfm, images)`` and ``localize`` / ``localize_list``).
+Entry point: :class:`Localizer` (``Localizer.from_checkpoint(path=None, device="cpu",
+preset="ours", **options)``, then ``load_map(sfm, images)`` and ``localize`` / ``localize_list``);
+the presets are ``options.PRESETS`` (ours and the reference's per benchmark).
 """
 
 from .database import DatabaseOptions, MapDatabase
 from .evaluation import DEFAULT_THRESHOLDS, Evaluation, evaluate_poses, pose_errors
 from .localizer import Localizer
 from .matching import SparseToDenseMatches, match_sparse_to_dense
-from .options import MODES, LocalizerOptions
+from .options import MODES, PRESETS, LocalizerOptions, preset_options
 from .pnp import PnPResult, estimate_pose_pnp
 from .refine import Refinement, refine_pose
 from .results import QueryDetails, QueryResult, QueryStatus, summarize
@@ -16,6 +17,7 @@ from .results import QueryDetails, QueryResult, QueryStatus, summarize
 __all__ = [
     "DEFAULT_THRESHOLDS",
     "MODES",
+    "PRESETS",
     "DatabaseOptions",
     "Evaluation",
     "Localizer",
@@ -31,6 +33,7 @@ __all__ = [
     "evaluate_poses",
     "match_sparse_to_dense",
     "pose_errors",
+    "preset_options",
     "refine_pose",
     "summarize",
 ]

@@ -3,7 +3,9 @@
 For every registered image ("keyframe") :meth:`MapDatabase.build` runs the network once and stores
 its global descriptor and, for the 3D points it observes (track length >= ``min_track_length``,
 3 as the reference), the hypercolumn samples used for sparse-to-dense matching and the alignment
-features and confidences of the 3 levels used by the LM refinement (``features.sample_at_points``).
+features and confidences of the 3 levels used by the LM refinement (``features.sample_at_points``);
+which points are kept, and which of them the LM may use, is ``DatabaseOptions.point_set``
+(``features.select_points``).
 
 The cache file (``io.database_file``: resumable, written atomically, checksummed, signed):
 
@@ -52,8 +54,17 @@ from dran_lightning.io.database_file import (
 )
 from dran_lightning.io.file_lock import BuildLock
 from dran_lightning.io.images import read_image
+from dran_lightning.models import MULTISCALE
 
-from .features import prepare_image, sample_at_points
+from .features import (
+    POINT_SETS,
+    RESIZE_MODES,
+    PointSet,
+    ResizeMode,
+    prepare_image,
+    sample_at_points,
+    select_points,
+)
 from .native import _cache_dir
 
 logger = logging.getLogger(__name__)
@@ -71,6 +82,15 @@ class DatabaseOptions:
         hypercolumn: "full" (2048 * width channels) or "light" (1280 * width).
         min_track_length: points seen by fewer images of the whole model are dropped.
         resize_max: longer image side before the network (None = native size).
+        resize: "ours" (``INTER_AREA``, crop to a multiple of 16) or "reference" (``INTER_LINEAR``
+            only above ``resize_max``, no crop; ``features.prepare_image``), for keyframes and
+            queries alike.
+        point_set: the points kept per keyframe: "ours" (valid in the hypercolumn and at the 3
+            LM levels) or "reference" (every point valid in the hypercolumn; the LM uses those
+            valid at every level; ``features.select_points``).
+        multiscale: global descriptors as the mean of scales 1, 1/sqrt 2 and 1/2 (cirtorch's
+            multi-scale, as the reference's retrieval; ``DRANNet(scales=MULTISCALE)``), for
+            keyframes and queries alike; else one scale (ours).
         pad: border in pixels at every level inside which samples are invalid.
         half: store hypercolumns and features as float16 (half the disk and memory).
     """
@@ -82,12 +102,20 @@ class DatabaseOptions:
     hypercolumn: Literal["full", "light"] = "full"
     min_track_length: int = 3
     resize_max: int | None = 1024
+    resize: ResizeMode = "ours"
+    point_set: PointSet = "ours"
+    multiscale: bool = False
     pad: int = 2
     half: bool = False
 
     def __post_init__(self):
-        if self.hypercolumn not in ("full", "light"):
-            raise ValueError(f"hypercolumn must be 'full' or 'light', got {self.hypercolumn!r}")
+        for name, choices in (
+            ("hypercolumn", ("full", "light")),
+            ("resize", RESIZE_MODES),
+            ("point_set", POINT_SETS),
+        ):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
         if self.min_track_length < 1 or self.pad < 0:
             raise ValueError(
                 f"need min_track_length >= 1 and pad >= 0, got {self.min_track_length}, {self.pad}"
@@ -104,6 +132,7 @@ class Keyframe:
     hypercolumn: torch.Tensor  # (N, Ch)
     features: tuple[torch.Tensor, ...]  # per level (N, C_l), L2-normalised
     confidences: tuple[torch.Tensor, ...]  # per level (N,)
+    lm_valid: torch.Tensor | None = None  # (N,) bool, the points the LM may use; None = all
 
 
 def default_database_path(sfm: str | Path, images: str | Path, hypercolumn: str) -> Path:
@@ -391,11 +420,13 @@ class MapDatabase:
         def tensor(x: np.ndarray) -> torch.Tensor:
             return torch.from_numpy(x).to(self.device, torch.float32)
 
+        lm_valid = torch.from_numpy(np.asarray(record.lm_valid, dtype=bool))
         keyframe = Keyframe(
             p3d=torch.from_numpy(record.p3d).to(self.device),
             hypercolumn=tensor(record.hypercolumn),
             features=tuple(tensor(f) for f in record.features),
             confidences=tuple(tensor(c) for c in record.confidences),
+            lm_valid=None if bool(lm_valid.all()) else lm_valid.to(self.device),
         )
         self._cache[index] = keyframe
         if len(self._cache) > self.cache_size:
@@ -503,6 +534,11 @@ class MapDatabase:
         return db
 
 
+def descriptor_scales(options: DatabaseOptions) -> tuple[float, ...]:
+    """The image scales of the global descriptors of a database (and of its queries)."""
+    return MULTISCALE if options.multiscale else (1.0,)
+
+
 @torch.no_grad()
 def process_keyframe(
     model, index, images, net, options, device, compute_dtype, channels_last: bool = True
@@ -513,7 +549,7 @@ def process_keyframe(
     try:
         image = read_image(images / name)
         camera = Camera(torch.from_numpy(model.cameras[index]), model.camera_models[index])
-        tensor, camera = prepare_image(image, camera, options.resize_max)
+        tensor, camera = prepare_image(image, camera, options.resize_max, options.resize)
     except (FileNotFoundError, ValueError) as err:
         raise type(err)(f"keyframe {name!r} of the model {model.path}: {err}") from err
     layout = torch.channels_last if channels_last else torch.contiguous_format
@@ -521,6 +557,7 @@ def process_keyframe(
         tensor[None].to(device).contiguous(memory_format=layout),
         outputs=("global", "hypercolumn", "features"),
         hypercolumn=options.hypercolumn,
+        scales=descriptor_scales(options),
         compute_dtype=compute_dtype,
     )
     point_index = model.observed_points(index, options.min_track_length)
@@ -538,7 +575,7 @@ def process_keyframe(
         p3d,
         options.pad,
     )
-    keep = samples.valid.cpu().numpy()
+    keep, lm_valid = (x.cpu().numpy() for x in select_points(samples, options.point_set))
 
     def array(x: torch.Tensor) -> np.ndarray:
         return x.float().cpu().numpy()[keep]
@@ -550,4 +587,5 @@ def process_keyframe(
         features=tuple(array(f) for f in samples.features),
         confidences=tuple(array(c) for c in samples.confidences),
         global_descriptor=out.global_descriptor[0].float().cpu().numpy(),
+        lm_valid=lm_valid,
     )

@@ -17,9 +17,8 @@ and camera scaled to each level, features and confidences are sampled bilinearly
 pad, features are then L2-normalised; the hypercolumn is sampled at the stride-4 projection.
 The validity is kept in two parts (:class:`SparseSamples`): in the hypercolumn (the points the
 reference matches) and at every LM level (the points the reference's LM observes). Two point
-sets (:func:`select_points`): ``"all_levels"`` (ours) keeps the points valid in both;
-``"hypercolumn"`` (the reference) keeps every point valid in the hypercolumn and marks which of
-them the LM may use.
+sets (:func:`select_points`): ``"ours"`` keeps the points valid in both; ``"reference"`` keeps
+every point valid in the hypercolumn and marks which of them the LM may use.
 
 The pixel of a match (:func:`match_pixels`): cell ``a`` of the stride-4 map covers pixels
 ``4a .. 4a + 3``, whose centre is ``4a + 1.5`` (``"center"``, ours). The reference (spec 4.2
@@ -47,10 +46,10 @@ MULTIPLE = 16
 MIN_SIZE = 16
 
 ResizeMode = Literal["ours", "reference"]
-PointSet = Literal["all_levels", "hypercolumn"]
+PointSet = Literal["ours", "reference"]
 MatchPixel = Literal["center", "reference"]
 RESIZE_MODES = ("ours", "reference")
-POINT_SETS = ("all_levels", "hypercolumn")
+POINT_SETS = ("ours", "reference")
 MATCH_PIXELS = ("center", "reference")
 
 
@@ -175,22 +174,22 @@ def sample_at_points(
 
 
 def select_points(
-    samples: SparseSamples, point_set: PointSet = "all_levels"
+    samples: SparseSamples, point_set: PointSet = "ours"
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The points a keyframe keeps for matching, and which of them the LM may use.
 
     Args:
         samples: :class:`SparseSamples` of N points.
-        point_set: "all_levels" (ours: the points valid in the hypercolumn and at every level)
-            or "hypercolumn" (the reference: every point valid in the hypercolumn; the LM uses
-            those of them valid at every level, spec 4.2 steps 3-4).
+        point_set: "ours" (the points valid in the hypercolumn and at every level) or
+            "reference" (every point valid in the hypercolumn; the LM uses those of them valid
+            at every level, spec 4.2 steps 3-4).
 
     Returns:
         ``keep`` ``(N,)`` bool and ``lm_valid`` ``(K,)`` bool over the ``K`` kept points (all
-        True for "all_levels"), to be passed on as the LM's point mask.
+        True for "ours"), to be passed on as the LM's point mask.
     """
     _check_choice("point_set", point_set, POINT_SETS)
-    if point_set == "all_levels":
+    if point_set == "ours":
         keep = samples.valid
         return keep, torch.ones(int(keep.sum()), dtype=torch.bool, device=keep.device)
     keep = samples.hypercolumn_valid

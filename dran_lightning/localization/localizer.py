@@ -2,13 +2,15 @@
 
 Per query (spec 4 and 8.3, with the database cache of ``database``):
 
-1. one forward pass of the network (global descriptor, hypercolumn, 3 feature levels);
-2. retrieval of the top-K keyframes by descriptor dot product (optional PCA whitening fitted on
-   the database descriptors);
+1. one forward pass of the network (global descriptor, at one or three scales as the database's,
+   hypercolumn, 3 feature levels) on the image resized as the database's keyframes;
+2. retrieval of the top-K keyframes by descriptor dot product (optionally whitened: PCA learned
+   on the database descriptors, or a cirtorch ``Lw`` file);
 3. the points of the top-N candidates matched against the query hypercolumn in one batched
    product with the ratio test (``matching``);
-4. PnP + RANSAC per candidate (``pnp``, the threshold scaled from 12 px at 1024 px to the query
-   resolution); the candidate with most inliers wins (first on ties, candidates in retrieval order);
+4. PnP + RANSAC per candidate (``pnp``: pycolmap with the threshold scaled from 12 px at 1024 px
+   to the query resolution, or the reference's OpenCV); the candidate with most inliers wins
+   (first on ties, candidates in retrieval order);
 5. coarse-to-fine feature-metric LM from the PnP pose against the winner's cached features (or
    the ``refine_candidates`` best candidates'); without a PnP success, from the top-1 keyframe's
    pose against all candidates' observations (the reference's fallback).
@@ -17,6 +19,12 @@ Modes (the paper's Table II): ``full`` (R+P+A), ``R+A`` (refine the top-1 keyfra
 its features, no PnP), ``R+P`` (PnP only) and ``light`` (light hypercolumns, 512 points per
 candidate, the two finest levels; needs a database built with ``hypercolumn="light"``).
 Every query returns a :class:`QueryResult` with a pose and a status; nothing raises mid-list.
+
+Options: :class:`LocalizerOptions` and the database's :class:`DatabaseOptions`; a preset
+(``options.PRESETS``: ``ours``, ``reference`` and ``reference-{cmu,aachen,robotcar}``) sets both,
+e.g. ``Localizer.from_checkpoint(path, preset="reference-cmu")``. The LM's border pad is
+``LocalizerOptions.pad``, else the checkpoint's recorded localization settings, else its
+training pad; the LM optimizers and the database use the same one.
 """
 
 from __future__ import annotations
@@ -27,23 +35,29 @@ import math
 import re
 import time
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from dran_lightning.geometry import Camera, Pose
-from dran_lightning.io.checkpoint import load_dran
+from dran_lightning.io.checkpoint import (
+    LocalizationSettings,
+    load_dran,
+    read_localization_settings,
+)
 from dran_lightning.io.images import read_image
 from dran_lightning.io.lists import QueryEntry
+from dran_lightning.io.whitening_file import read_whitening_file
+from dran_lightning.models import apply_whitening, fit_pca_whitening, whitening_from_lw
 from dran_lightning.optim import FixedDamping
 
 from .checks import map_extent, refinement_problem
-from .database import DatabaseOptions, MapDatabase
+from .database import DatabaseOptions, MapDatabase, descriptor_scales
 from .features import prepare_image
-from .options import LocalizerOptions
+from .options import LocalizerOptions, preset_database_options, preset_options
 from .refine import Refinement, refine_pose
 from .rerank import Candidate, candidate_matches, pnp_threshold
 from .rerank import rerank as rerank_candidates
@@ -111,6 +125,10 @@ class Localizer:
         model: a :class:`~dran_lightning.models.DRAN` (network + per-level LM optimizers).
         options: :class:`LocalizerOptions`.
         device: where everything runs.
+        localization: the checkpoint's recorded localization settings (their pad is the LM's
+            when ``options.pad`` is None), None when it records none.
+        database_options: :class:`DatabaseOptions` fields :meth:`load_map` uses unless told
+            otherwise (a preset's).
 
     Example::
 
@@ -119,32 +137,75 @@ class Localizer:
         results = loc.localize_list(read_query_list("queries.txt"), "images/")
     """
 
-    def __init__(self, model, options: LocalizerOptions | None = None, device="cpu"):
+    def __init__(
+        self,
+        model,
+        options: LocalizerOptions | None = None,
+        device="cpu",
+        localization: LocalizationSettings | None = None,
+        database_options: dict[str, Any] | None = None,
+    ):
         self.options = options or LocalizerOptions()
         self.device = torch.device(device)
         self.model = model.eval().to(self.device)
+        self.localization = localization
+        self.default_database_options = dict(database_options or {})
+        if self.options.pad is not None:
+            self.pad = self.options.pad
+        else:
+            self.pad = localization.pad if localization is not None else int(model.pad)
         # Own copies of the (tiny) per-level optimizers, so that options never leak between
         # localizers sharing a model.
         self.optimizers = copy.deepcopy(self.model.optimizer)
         for optimizer in self.optimizers:
             optimizer.num_iters = self.options.lm_iters
+            optimizer.pad = self.pad
             if self.options.lm_damping is not None:
                 optimizer.dampingnet = FixedDamping(self.options.lm_damping)
         self.database: MapDatabase | None = None
         self.images_root: Path | None = None
         self._whitening: tuple[torch.Tensor, torch.Tensor] | None = None
+        # an Lw file is read now: a missing or bad file fails before any map is built
+        self._lw_file = None
+        if self.options.whitening == "file":
+            self._lw_file = whitening_from_lw(*read_whitening_file(self.options.whitening_file))
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path | None = None, device="cpu", **options) -> Localizer:
+    def from_checkpoint(
+        cls, path: str | Path | None = None, device="cpu", preset: str = "ours", **options
+    ) -> Localizer:
         """Load a checkpoint of ours (``dran import-weights`` / training); None = embedded default.
 
-        ``options`` are :class:`LocalizerOptions` fields.
+        Args:
+            path: the checkpoint; its recorded localization settings are used (see the class).
+            device: where everything runs.
+            preset: a name of ``options.PRESETS`` (e.g. "reference-cmu"): its option values.
+            options: :class:`LocalizerOptions` and :class:`DatabaseOptions` fields (over the
+                preset's), e.g. ``lm_iters=30`` or ``whitening_file=...``.
         """
-        return cls(load_dran(path), LocalizerOptions(**options), device)
+        localizer_fields = set(LocalizerOptions.__dataclass_fields__)
+        database_fields = {f.name for f in fields(DatabaseOptions)} - set(DatabaseOptions.DERIVED)
+        unknown = set(options) - localizer_fields - database_fields
+        if unknown:
+            raise TypeError(f"unknown options {sorted(unknown)}")
+        database = {k: v for k, v in options.items() if k in database_fields}
+        return cls(
+            load_dran(path),
+            preset_options(preset, **{k: v for k, v in options.items() if k in localizer_fields}),
+            device,
+            read_localization_settings(path),
+            {**preset_database_options(preset), **database},
+        )
 
     def database_options(self, **overrides) -> DatabaseOptions:
-        """The :class:`DatabaseOptions` matching this localizer (hypercolumn kind, LM pad)."""
-        values = {"hypercolumn": self.options.hypercolumn, "pad": self.model.pad, **overrides}
+        """The :class:`DatabaseOptions` matching this localizer (hypercolumn kind, LM pad, the
+        defaults it was given), with ``overrides``."""
+        values = {
+            "hypercolumn": self.options.hypercolumn,
+            "pad": self.pad,
+            **self.default_database_options,
+            **overrides,
+        }
         return DatabaseOptions(**values)
 
     def load_map(
@@ -182,19 +243,38 @@ class Localizer:
                 f"mode {self.options.mode!r} needs a {self.options.hypercolumn} hypercolumn "
                 f"database, {path} has {self.database.options.hypercolumn}"
             )
-        descriptors, whitening = self.database.global_descriptors, None
-        if self.options.whitening and len(descriptors) > 2:
-            from dran_lightning.models import fit_pca_whitening
-
-            whitening = tuple(t.to(self.device) for t in fit_pca_whitening(descriptors))
-        self._attach(self.database, images, whitening)
+        self._attach(self.database, images)
         return self.database
 
-    def _attach(self, database: MapDatabase, images: str | Path, whitening) -> None:
-        """Use ``database`` (its image root, a fitted whitening or None) and derive what queries
-        read of it: the whitened descriptors, name -> index, keyframe centres, the retrieval mask
-        of ``options.retrieval_filter``."""
-        self.database, self.images_root, self._whitening = database, Path(images), whitening
+    def _whitening_of(self, descriptors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The ``options.whitening`` of ``(M, D)`` database descriptors: weight ``(D_out, D)``
+        and bias ``(D_out,)`` on the device, None for "none"."""
+        kind = self.options.whitening
+        if kind == "none":
+            return None
+        if kind == "pca":
+            if len(descriptors) < 2:
+                raise ValueError(
+                    f"whitening 'pca' is learned on the map's descriptors: it needs at least 2 "
+                    f"keyframes, the map has {len(descriptors)}"
+                )
+            weight, bias = fit_pca_whitening(descriptors)
+        else:
+            weight, bias = self._lw_file
+            if weight.shape[1] != descriptors.shape[1]:
+                raise ValueError(
+                    f"{self.options.whitening_file}: the whitening takes {weight.shape[1]}-"
+                    f"dimensional descriptors, the network's are {descriptors.shape[1]}-"
+                    "dimensional"
+                )
+        return weight.to(self.device), bias.to(self.device)
+
+    def _attach(self, database: MapDatabase, images: str | Path) -> None:
+        """Use ``database`` (with its image root) and derive what queries read of it: the
+        whitening of ``options.whitening`` and the whitened descriptors, name -> index, keyframe
+        centres, the retrieval mask of ``options.retrieval_filter``."""
+        self.database, self.images_root = database, Path(images)
+        self._whitening = self._whitening_of(database.global_descriptors)
         self._db_descriptors = self._whiten(database.global_descriptors)
         self._keyframe_index = {name: i for i, name in enumerate(database.names)}
         world_from_keyframe = database.poses.inv().to("cpu", torch.float64)
@@ -216,8 +296,7 @@ class Localizer:
     def _whiten(self, x: torch.Tensor) -> torch.Tensor:
         if self._whitening is None:
             return x
-        weight, bias = self._whitening
-        return F.normalize(x @ weight.T + bias, dim=-1)
+        return apply_whitening(x, *self._whitening)
 
     def _require_map(self) -> MapDatabase:
         if self.database is None:
@@ -247,9 +326,11 @@ class Localizer:
         return PreparedQuery(entry.name, tensor, camera, time.perf_counter() - tic, *hints)
 
     def _prepare_image(self, image: np.ndarray, camera: Camera) -> tuple[torch.Tensor, Camera]:
-        """``features.prepare_image`` at the database's size; a blank image (no texture at all:
-        black, white, one grey) is refused, since any pose found for it would be a guess."""
-        tensor, camera = prepare_image(image, camera, self.database.options.resize_max)
+        """``features.prepare_image`` at the database's size and resize mode; a blank image (no
+        texture at all: black, white, one grey) is refused, since any pose found for it would be
+        a guess."""
+        options = self.database.options
+        tensor, camera = prepare_image(image, camera, options.resize_max, options.resize)
         spread = float(tensor.std())
         if spread < MIN_IMAGE_STD:
             raise ValueError(f"the image is blank (pixel standard deviation {spread:.2g})")
@@ -345,6 +426,7 @@ class Localizer:
             images,  # channels-last: see DRANNet.forward
             outputs=("global", "hypercolumn", "features"),
             hypercolumn=self.options.hypercolumn,
+            scales=descriptor_scales(self.database.options),
             compute_dtype=self.options.torch_dtype,
         )
         synchronize(self.device)  # queued kernels belong to the network's seconds
@@ -462,7 +544,9 @@ class Localizer:
         seconds = {"network": network_seconds, "refinement": time.perf_counter() - tic}
         if opts.mode == "R+A" and refinement.pose is not None:  # matches to check it against
             tic = time.perf_counter()
-            evidence["support"] = candidate_matches(db, [top1], maps.hypercolumn, opts, subset)
+            evidence["support"] = candidate_matches(
+                db, [top1], maps.hypercolumn, query.camera, opts, subset
+            )
             seconds["matching"] = time.perf_counter() - tic
         return self._result(
             query, maps, T_init, status, message, refinement, evidence,
@@ -578,12 +662,19 @@ class Localizer:
     def with_options(self, **changes) -> Localizer:
         """A localizer sharing this model and map with some options changed (e.g. the mode)."""
         options = replace(self.options, **changes)
+        other = Localizer(
+            self.model, options, self.device, self.localization, self.default_database_options
+        )
         if options.hypercolumn != self.options.hypercolumn:
             raise ValueError(
                 f"mode {options.mode!r} needs another database ({options.hypercolumn} "
                 "hypercolumns): build a new Localizer and call load_map"
             )
-        other = Localizer(self.model, options, self.device)
+        if other.pad != self.pad:
+            raise ValueError(
+                f"pad {other.pad} needs another database (this one samples with pad {self.pad}): "
+                "build a new Localizer and call load_map"
+            )
         if self.database is not None:
-            other._attach(self.database, self.images_root, self._whitening)
+            other._attach(self.database, self.images_root)
         return other

@@ -8,20 +8,24 @@ from typing import Any, Literal, get_args
 
 import torch
 
+from .features import MATCH_PIXELS, MatchPixel
+from .pnp import PNP_BACKENDS, PnPBackend
+
 Mode = Literal["full", "R+A", "R+P", "light"]
 MODES: tuple[str, ...] = get_args(Mode)
 ComputeDtype = Literal["float32", "bfloat16"]
+Whitening = Literal["none", "pca", "file"]
 
 
 @dataclass(frozen=True)
 class LocalizerOptions:
     """Knobs of the pipeline.
 
-    The defaults are the reference's Aachen/CMU settings (N = 5, ratio 0.9 at k = 0.12 h w, 12 px
-    RANSAC threshold, 100 LM iterations) except choices of ours, each documented below:
-    ``center_hypercolumns``, ``unique_cells``, the PnP gates (``pnp_min_inliers`` 12 where the
-    reference has 5, ``pnp_min_inlier_ratio``) and the PnP threshold's scaling with the image
-    size.
+    The defaults are ours; :data:`PRESETS` holds the reference's settings per benchmark
+    (``reference-cmu``, ``reference-aachen``, ``reference-robotcar``). Where ours differ from the
+    reference's (N = 5, ratio 0.9 at k = 0.12 h w on raw cosines, OpenCV PnP gated at more than
+    12 matches and 5 inliers with 12 px, 4a + 2 match pixels, the benchmark's pad and LM
+    iterations), each field below says so.
 
     Attributes:
         mode: "full" (R+P+A), "R+A", "R+P" or "light".
@@ -30,14 +34,22 @@ class LocalizerOptions:
             be retrieved, e.g. ``/rear/`` for one camera of a multi-camera map; None = all.
         num_candidates: keyframes re-ranked by matching + PnP (the reference's ``num_dbs`` = 5).
         ratio_factor, ratio: the ratio test (``k = int(factor * h * w)``, accept ``ratio**2 *
-            best >= k-th best``).
+            best >= k-th best``; the reference's factor is 0.12, 0.006 for RobotCar).
         center_hypercolumns: subtract the query map's mean hypercolumn before the correlation
             (``matching``; not in the reference, which is ``False``): without it the ratio test
             rejects nearly every point for networks whose hypercolumns are not sparse.
         unique_cells: per candidate, keep only the best match of each query cell (not in the
             reference; see ``matching.best_per_cell``).
-        pnp_max_error: RANSAC threshold in pixels at a longer image side of 1024 (scaled).
-        pnp_min_matches, pnp_min_inliers: PnP gates (see ``pnp``).
+        match_pixel: the pixel of a matched stride-4 cell: "center" (4a + 1.5, ours) or
+            "reference" (4a + 2, ``features.match_pixels``).
+        pnp_backend: "pycolmap" (LO-RANSAC + refinement, ours) or "opencv" (the reference's P3P
+            RANSAC + iterative ``solvePnP``; ``pnp.PNP_BACKENDS``).
+        pnp_max_error: RANSAC threshold in pixels (at a longer image side of 1024 when
+            ``pnp_scale_error``).
+        pnp_scale_error: scale ``pnp_max_error`` from 1024 px to the query's longer side (ours;
+            the reference takes 12 px at the resolution of the network input).
+        pnp_min_matches, pnp_min_inliers: PnP gates (see ``pnp``; the reference's are 13, i.e.
+            more than 12, and 5).
         pnp_min_inlier_ratio: a PnP whose inliers are a smaller share of its matches fails (not
             in the reference): on junk queries (noise, mirrored images) RANSAC still finds tens
             of consistent matches, but among thousands.
@@ -46,8 +58,17 @@ class LocalizerOptions:
         lm_damping: None = the checkpoint's learned per-level damping (the reference); a number
             = that fixed damping for every level and DoF (for a model whose damping, learned
             with few training iterations, stalls the many iterations of localization).
+        pad: border in pixels inside which the LM and the map database's samples are invalid;
+            None = the pad of the checkpoint's localization settings when it records them
+            (``io.checkpoint.read_localization_settings``: Aachen 1, CMU 2), else its training
+            pad.
         light_points: points per candidate in light mode (sampled with a fixed seed).
-        whitening: PCA-whiten descriptors, fitted on the database.
+        whitening: of the global descriptors before retrieval: "none" (ours), "pca" (learned on
+            the map database's descriptors, the reference's ``pcawhitenlearn`` for CMU and
+            RobotCar, all dimensions when there are more keyframes than dimensions) or "file"
+            (a cirtorch ``Lw`` file, ``whitening_file``: the reference's
+            ``sfm120k_whiten_ms.pth`` for Aachen).
+        whitening_file: the ``Lw`` file of ``whitening`` "file" (read only then).
         compute_dtype: "float32" or "bfloat16" (network under autocast + channels-last, and the
             correlation; LM and PnP stay float32/float64).
         match_screen: in float32, take the matching decisions of the float32 correlation from a
@@ -64,15 +85,20 @@ class LocalizerOptions:
     ratio: float = 0.9
     center_hypercolumns: bool = True
     unique_cells: bool = True
+    match_pixel: MatchPixel = "center"
+    pnp_backend: PnPBackend = "pycolmap"
     pnp_max_error: float = 12.0
+    pnp_scale_error: bool = True
     pnp_min_matches: int = 12
     pnp_min_inliers: int = 12
     pnp_min_inlier_ratio: float = 0.1
     refine_candidates: int = 1
     lm_iters: int = 100
     lm_damping: float | None = None
+    pad: int | None = None
     light_points: int = 512
-    whitening: bool = False
+    whitening: Whitening = "none"
+    whitening_file: str | None = None
     compute_dtype: ComputeDtype = "float32"
     match_screen: bool = True
     match_chunk_bytes: int = 128 * 2**20
@@ -80,8 +106,27 @@ class LocalizerOptions:
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.compute_dtype not in get_args(ComputeDtype):
-            raise ValueError(f"compute_dtype must be float32 or bfloat16, got {self.compute_dtype}")
+        for name, choices in (
+            ("compute_dtype", get_args(ComputeDtype)),
+            ("match_pixel", MATCH_PIXELS),
+            ("pnp_backend", tuple(PNP_BACKENDS)),
+            ("whitening", get_args(Whitening)),
+        ):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
+        if self.whitening == "file" and not self.whitening_file:
+            raise ValueError(
+                "whitening 'file' needs whitening_file (--whitening-file PATH): a cirtorch Lw "
+                "file such as sfm120k_whiten_ms.pth, the learned whitening of the reference's "
+                "Aachen set-up (preset reference-aachen), which cannot be shipped here"
+            )
+        if self.whitening_file and self.whitening != "file":
+            raise ValueError(
+                f"whitening_file {self.whitening_file!r} is read only with whitening 'file', "
+                f"not {self.whitening!r}"
+            )
+        if self.pad is not None and self.pad < 0:
+            raise ValueError(f"pad must be >= 0 or None, got {self.pad}")
         if self.retrieval_filter is not None:
             try:
                 re.compile(self.retrieval_filter)
@@ -104,15 +149,76 @@ class LocalizerOptions:
         return torch.bfloat16 if self.compute_dtype == "bfloat16" else None
 
 
+#: The reference's choices common to its benchmarks (spec 4.1, 4.2, 8.1-8.3): fields of
+#: :class:`LocalizerOptions` and of the database's ``DatabaseOptions``.
+_REFERENCE: dict[str, Any] = {
+    "num_candidates": 5,
+    "ratio": 0.9,
+    "ratio_factor": 0.12,
+    "center_hypercolumns": False,
+    "unique_cells": False,
+    "match_pixel": "reference",
+    "pnp_backend": "opencv",
+    "pnp_max_error": 12.0,
+    "pnp_scale_error": False,
+    "pnp_min_matches": 13,
+    "pnp_min_inliers": 5,
+    "pnp_min_inlier_ratio": 0.0,
+    "refine_candidates": 1,
+    "lm_damping": None,
+    # DatabaseOptions
+    "resize": "reference",
+    "resize_max": 1024,
+    "point_set": "reference",
+    "multiscale": True,
+    "min_track_length": 3,
+}
+_REFERENCE_CMU = {
+    **_REFERENCE,
+    "retrieval_top_k": 10,
+    "pad": 2,
+    "lm_iters": 100,
+    "whitening": "pca",
+}
+
 #: Named sets of option values (fields of :class:`LocalizerOptions` and of the database's
-#: ``DatabaseOptions``), for ``--preset`` and :func:`preset_options`. ``ours`` is the defaults.
-PRESETS: dict[str, dict[str, Any]] = {"ours": {}}
+#: ``DatabaseOptions``), for ``--preset``, ``preset:`` in config files, :func:`preset_options`
+#: and ``Localizer.from_checkpoint(preset=...)``. ``ours`` is the defaults; ``reference-*`` are
+#: the reference's settings per benchmark (spec 8.2): CMU (pad 2, 100 LM iterations, PCA
+#: whitening learned on the database, top 10 retrieved), Aachen (pad 1, 150 iterations, the
+#: learned ``sfm120k_whiten_ms.pth`` whitening, which the user gives as ``whitening_file``: the
+#: options refuse the preset without it, top 50) and RobotCar (as CMU with the ratio-test
+#: factor 0.006, top 20); ``reference`` is the CMU variant.
+PRESETS: dict[str, dict[str, Any]] = {
+    "ours": {},
+    "reference": _REFERENCE_CMU,
+    "reference-cmu": _REFERENCE_CMU,
+    "reference-aachen": {
+        **_REFERENCE,
+        "retrieval_top_k": 50,
+        "pad": 1,
+        "lm_iters": 150,
+        "whitening": "file",
+    },
+    "reference-robotcar": {**_REFERENCE_CMU, "retrieval_top_k": 20, "ratio_factor": 0.006},
+}
+
+
+def _preset(name: str) -> dict[str, Any]:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {tuple(PRESETS)}")
+    return PRESETS[name]
 
 
 def preset_options(name: str, **changes) -> LocalizerOptions:
-    """The :class:`LocalizerOptions` of preset ``name`` (its localizer fields), with ``changes``."""
-    if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; choose one of {tuple(PRESETS)}")
+    """The :class:`LocalizerOptions` of preset ``name`` (its localizer fields), with ``changes``
+    (e.g. ``whitening_file=`` for ``reference-aachen``)."""
     fields = LocalizerOptions.__dataclass_fields__
-    values = {k: v for k, v in PRESETS[name].items() if k in fields}
+    values = {k: v for k, v in _preset(name).items() if k in fields}
     return LocalizerOptions(**{**values, **changes})
+
+
+def preset_database_options(name: str) -> dict[str, Any]:
+    """The map database fields (``DatabaseOptions``) of preset ``name``, for ``load_map``."""
+    fields = LocalizerOptions.__dataclass_fields__
+    return {k: v for k, v in _preset(name).items() if k not in fields}

@@ -136,6 +136,7 @@ def estimate_pose_opencv(
     min_inliers: int = 5,
     max_trials: int = 5000,
     confidence: float = 0.99,
+    min_inlier_ratio: float = 0.0,
 ) -> PnPResult:
     """Estimate a camera pose as the reference does: OpenCV P3P RANSAC, then ``solvePnP``.
 
@@ -154,6 +155,8 @@ def estimate_pose_opencv(
             is still returned).
         max_trials: RANSAC iterations.
         confidence: RANSAC confidence.
+        min_inlier_ratio: a smaller share of inliers among the matches is a failure too (not
+            in the reference, whose value is 0; the RANSAC pose is still returned).
 
     Returns:
         :class:`PnPResult`; ``success`` also needs the refinement to succeed.
@@ -182,7 +185,7 @@ def estimate_pose_opencv(
     index = inliers.reshape(-1)
     mask = np.zeros(num, dtype=bool)
     mask[index] = True
-    success = len(index) >= min_inliers
+    success = len(index) >= min_inliers and len(index) >= min_inlier_ratio * num
     if success:
         success, rvec, tvec = cv2.solvePnP(
             object_points[index],

@@ -46,6 +46,18 @@ class Refinement:
     num_valid: int
 
 
+def _lm_points(keyframe: Keyframe, subset: Callable[[int], np.ndarray] | None):
+    """The keyframe's points the LM uses: those it may use (``Keyframe.lm_valid``) among the
+    ``subset`` of them (light mode), as indices, or a slice when that is every point."""
+    if subset is None and keyframe.lm_valid is None:
+        return slice(None)
+    n = len(keyframe.p3d)
+    index = np.arange(n) if subset is None else subset(n)
+    if keyframe.lm_valid is not None:
+        index = index[keyframe.lm_valid.cpu().numpy()[index]]
+    return torch.from_numpy(index).to(keyframe.p3d.device)
+
+
 def _level_inputs(level, p3d, keyframes, picks, features, confidences, camera) -> LMLevel:
     """The LM inputs of one level: the picked points (in the initial camera frame, ``(1, N, 3)``)
     with the keyframes' cached samples, the query's maps and the camera at that level."""
@@ -83,13 +95,15 @@ def refine_pose(
         camera: the query camera at the network input resolution, unbatched.
         q_from_world_init: initial world-to-query pose, unbatched.
         levels: levels in execution order (coarse to fine).
-        subset: optional ``n -> indices`` selecting points of each keyframe (light mode).
+        subset: optional ``n -> indices`` selecting points of each keyframe (light mode); of
+            those, the LM uses the points a keyframe marks valid at every level
+            (``Keyframe.lm_valid``, a database of the reference's point set).
 
     Returns:
         :class:`Refinement` (``pose`` None when a level failed).
     """
     device, dtype = features[0].device, features[0].dtype
-    picks = [subset(len(kf.p3d)) if subset else slice(None) for kf in keyframes]
+    picks = [_lm_points(kf, subset) for kf in keyframes]
     p3d_world = torch.cat([kf.p3d[s] for kf, s in zip(keyframes, picks)]).to(device)
     init = q_from_world_init.to(device, torch.float64)
     p3d = init.transform(p3d_world).to(dtype)[None]

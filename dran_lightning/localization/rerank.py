@@ -1,5 +1,7 @@
 """Re-ranking of the retrieved keyframes: their points matched into the query in one batched
-product (``matching``), then PnP + RANSAC per keyframe (``pnp``), side by side on threads."""
+product (``matching``), each match at the pixel of ``LocalizerOptions.match_pixel``
+(``features.match_pixels``), then PnP + RANSAC per keyframe with the backend of
+``LocalizerOptions.pnp_backend`` (``pnp``), side by side on threads."""
 
 from __future__ import annotations
 
@@ -14,11 +16,13 @@ import torch
 from dran_lightning.geometry import Camera
 
 from .database import MapDatabase
+from .features import match_pixels
 from .matching import best_per_cell, match_sparse_to_dense
 from .options import LocalizerOptions
-from .pnp import PnPResult, estimate_pose_pnp
+from .pnp import PNP_BACKENDS, PnPResult
 
-#: The image size (longer side, pixels) at which ``LocalizerOptions.pnp_max_error`` holds.
+#: The image size (longer side, pixels) at which a scaled ``LocalizerOptions.pnp_max_error``
+#: holds.
 PNP_REFERENCE_SIZE = 1024
 
 
@@ -48,7 +52,10 @@ class Reranking:
 
 
 def pnp_threshold(options: LocalizerOptions, camera: Camera) -> float:
-    """The RANSAC inlier threshold in pixels of ``camera``'s image (scaled from 1024 px)."""
+    """The RANSAC inlier threshold in pixels of ``camera``'s image: ``pnp_max_error``, scaled
+    from 1024 px to the image's longer side when ``pnp_scale_error``."""
+    if not options.pnp_scale_error:
+        return options.pnp_max_error
     return options.pnp_max_error * float(camera.size.max()) / PNP_REFERENCE_SIZE
 
 
@@ -56,12 +63,14 @@ def candidate_matches(
     database: MapDatabase,
     keyframes: Sequence[int],
     hypercolumn: torch.Tensor,
+    camera: Camera,
     options: LocalizerOptions,
     subset: Callable[[int], np.ndarray] | None = None,
 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Per keyframe, the ratio-test matches of its points (``subset`` of them, e.g. light mode)
-    in the ``(C, h, w)`` query hypercolumn: ``(p2d (M, 2), p3d (M, 3))`` on the CPU, one match per
-    query cell when ``options.unique_cells``. All keyframes share one batched product."""
+    in the ``(C, h, w)`` query hypercolumn of the image of ``camera``: ``(p2d (M, 2), p3d (M,
+    3))`` on the CPU, one match per query cell when ``options.unique_cells``. All keyframes
+    share one batched product."""
     cached = [database.keyframe(i) for i in keyframes]
     picks = [subset(len(kf.p3d)) if subset else None for kf in cached]
     # without a subset every point is taken: no indexed copy of the hypercolumns
@@ -78,9 +87,11 @@ def candidate_matches(
         compute_dtype=options.torch_dtype,
         screen=options.match_screen and options.torch_dtype is None,
     )
-    p2d_all, valid_all, cells_all, scores_all = (
-        x[0].cpu() for x in (matches.p2d, matches.valid, matches.cell, matches.score)
+    valid_all, cells_all, scores_all = (
+        x[0].cpu() for x in (matches.valid, matches.cell, matches.score)
     )
+    width, height = (round(v) for v in camera.size.tolist())
+    p2d_all = match_pixels(cells_all, hypercolumn.shape[-2:], (height, width), options.match_pixel)
     out, start = [], 0
     for kf, pick in zip(cached, picks):
         p3d = kf.p3d.cpu() if pick is None else kf.p3d[pick].cpu()
@@ -105,13 +116,14 @@ def rerank(
 ) -> Reranking:
     """Match the ``keyframes``' points into the query, then PnP per keyframe."""
     tic = time.perf_counter()
-    problems = candidate_matches(database, keyframes, hypercolumn, options, subset)
+    problems = candidate_matches(database, keyframes, hypercolumn, camera, options, subset)
     seconds_matching = time.perf_counter() - tic
     tic = time.perf_counter()
     max_error = pnp_threshold(options, camera)
+    estimate = PNP_BACKENDS[options.pnp_backend]
 
     def solve(problem):
-        return estimate_pose_pnp(
+        return estimate(
             *problem,
             camera,
             max_error=max_error,
@@ -120,8 +132,8 @@ def rerank(
             min_inlier_ratio=options.pnp_min_inlier_ratio,
         )
 
-    # pycolmap releases the GIL: the keyframes' RANSACs run side by side (seeded: the same
-    # results as one after the other)
+    # pycolmap and OpenCV release the GIL: the keyframes' RANSACs run side by side (seeded or
+    # deterministic: the same results as one after the other)
     with ThreadPoolExecutor(max(1, min(len(problems), torch.get_num_threads()))) as pool:
         results = list(pool.map(solve, problems))
     candidates = tuple(

@@ -79,6 +79,7 @@ def _keyframe_view(localizer, index: int):
         read_image(localizer.images_root / db.names[index]),
         Camera(db.cameras.data[index]),
         db.options.resize_max,
+        db.options.resize,
     )
     return image, camera, db.poses[index].double()
 

@@ -90,6 +90,7 @@ def test_defaults_agree_everywhere(tmp_path, checkpoint):
 
 def test_every_option_from_flags_config_and_predict(tmp_path, checkpoint):
     options = changed(LocalizerOptions, dataclasses.fields(LocalizerOptions))
+    options["whitening"] = "file"  # the one value that reads the whitening_file given
     database = changed(DatabaseOptions, USER_DATABASE_FIELDS)
     expected = dataclasses.replace(LocalizerOptions(), **options)
     assert len(options) == len(dataclasses.fields(LocalizerOptions)) - 1

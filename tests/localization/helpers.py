@@ -100,7 +100,7 @@ class TextureNet(torch.nn.Module):
         self.register_buffer("filters", filters - filters.mean(dim=(2, 3), keepdim=True))
         self.config = {"channels": channels, "seed": seed}
 
-    def forward(self, image, outputs=(), hypercolumn="full", compute_dtype=None):
+    def forward(self, image, outputs=(), hypercolumn="full", scales=(1.0,), compute_dtype=None):
         import torch.nn.functional as F
 
         from dran_lightning.models import NetOutput
@@ -111,9 +111,12 @@ class TextureNet(torch.nn.Module):
         hc = F.normalize(F.avg_pool2d(response, 4), dim=1)
         if hypercolumn == "light":
             hc = hc[:, : hc.shape[1] // 2]
-        pooled = F.adaptive_avg_pool2d(image - image.mean(), (4, 4)).flatten(1)
+        pooled = [
+            F.normalize(F.adaptive_avg_pool2d(x - x.mean(), (4, 4)).flatten(1), dim=-1)
+            for x in (F.interpolate(image, scale_factor=s, mode="bilinear") for s in scales)
+        ]
         return NetOutput(
-            global_descriptor=F.normalize(pooled, dim=-1),
+            global_descriptor=F.normalize(torch.stack(pooled).mean(0), dim=-1),
             hypercolumn=hc,
             features=levels,
             confidences=[torch.full_like(f[:, :1], 0.5) for f in levels],

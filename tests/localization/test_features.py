@@ -112,7 +112,7 @@ def test_point_sets_hypercolumn_valid_and_lm_valid():
     only_hc = expected_hc & ~expected_levels
     assert only_hc.sum() > 0.2 * expected_hc.sum() and not (expected_levels & ~expected_hc).any()
 
-    keep, lm_valid = select_points(samples, "hypercolumn")
+    keep, lm_valid = select_points(samples, "reference")
     assert torch.equal(keep, expected_hc) and torch.equal(lm_valid, expected_levels[expected_hc])
     keep, lm_valid = select_points(samples)
     assert torch.equal(keep, expected_hc & expected_levels) and lm_valid.all()
