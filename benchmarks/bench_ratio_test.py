@@ -1,10 +1,11 @@
 """Study of the ratio test of the sparse-to-dense matching on the demo benchmark (issue 15).
 
 Our default centres the hypercolumns by the query map's mean before the correlation and then
-applies the reference's test (accept when ``0.81 * best >= k-th best``, ``k = int(0.12 h w)``).
-This script measures, with the embedded model on the benchmark ``dran demo`` renders (40 day
-keyframes, 10 day + 10 night queries, 640x480, the same seed), what that test and alternatives
-accept and reject, and what each gives end to end:
+applies the reference's test (accept when ``0.81 * best >= k-th best``) at a smaller rank,
+``k = int(0.003 h w)`` where the reference has ``int(0.12 h w)``. This script measures, with
+the embedded model on the benchmark ``dran demo`` renders (40 day keyframes, 10 day + 10 night
+queries, 640x480, the same seed), what that test and alternatives accept and reject, and what
+each gives end to end:
 
 - per test, over every point of the 5 retrieved candidates of every query: the acceptance rate,
   the precision (accepted matches that are correct), the sensitivity (correct matches accepted)
@@ -36,21 +37,20 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
+import demo_benchmark
 import numpy as np
 import torch
 import torch.nn.functional as F
+from demo_benchmark import DAY, NIGHT
 from tqdm import tqdm
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(demo_benchmark.ROOT))
 
 RATIO2 = 0.9**2
 FACTORS = (0.12, 0.01, 0.006, 0.003, 0.001)
 RADII = (2,)
 NUM_CANDIDATES = 5
-DAY, NIGHT = "query/day", "query/night"
 
 
 @dataclass(frozen=True)
@@ -104,7 +104,7 @@ TESTS: dict[str, tuple[str, Callable[[Rows], torch.Tensor]]] = {
     "none (accept every point)": ("centred", lambda r: torch.ones_like(r.mutual)),
     "reference: raw cosines, k = 0.12 hw": ("raw", lambda r: RATIO2 * r.best >= r.kth[0.12]),
     **{
-        f"{'ours: ' if f == 0.12 else ''}centred, k = {f:g} hw": (
+        f"{'ours: ' if f == 0.003 else ''}centred, k = {f:g} hw": (
             "centred",
             lambda r, f=f: RATIO2 * r.best >= r.kth[f],
         )
@@ -119,17 +119,6 @@ TESTS: dict[str, tuple[str, Callable[[Rows], torch.Tensor]]] = {
     },
     "centred, mutual nearest neighbours": ("centred", lambda r: r.mutual),
 }
-
-
-def recall_row(evaluation) -> dict:
-    return {
-        condition: {
-            "recall": [round(100 * r, 1) for r in stats.recall],
-            "median_t": stats.median_t,
-            "median_R": stats.median_R,
-        }
-        for condition, stats in evaluation.stats.items()
-    }
 
 
 def table(report: dict) -> str:
@@ -165,39 +154,25 @@ def table(report: dict) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--output", type=Path, default=ROOT / "outputs" / "bench_ratio_test")
-    parser.add_argument("--quick", action="store_true", help="16 keyframes, 4 + 4 queries")
-    parser.add_argument("--seed", type=int, default=0, help="benchmark seed (the demo's: 0)")
+    demo_benchmark.add_arguments(parser, "bench_ratio_test", "ratio_test.json")
     parser.add_argument("--tolerance", type=float, default=8.0, help="correct match, pixels")
-    parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument("--table", type=Path, help="only print the table of a ratio_test.json")
     args = parser.parse_args()
-    if args.table:
-        print(table(json.loads(args.table.read_text())))
+    if demo_benchmark.printed_table(args, table):
         return 0
-    if args.threads:
-        torch.set_num_threads(args.threads)
-
-    from dran_lightning.datamodules.synthetic import export_benchmark
 
     from dran_lightning.geometry import Pose
     from dran_lightning.io.images import read_image
     from dran_lightning.io.lists import read_poses, read_query_list
     from dran_lightning.localization import Localizer, evaluate_poses
     from dran_lightning.localization.features import prepare_image
-    from dran_lightning.localization.localizer import PNP_REFERENCE_SIZE
     from dran_lightning.localization.matching import best_per_cell
     from dran_lightning.localization.pnp import estimate_pose_pnp
     from dran_lightning.localization.refine import refine_pose
+    from dran_lightning.localization.rerank import PNP_REFERENCE_SIZE
 
     out = args.output
-    size = (320, 240) if args.quick else (640, 480)
     tic = time.perf_counter()
-    bench = export_benchmark(
-        out / "benchmark", seed=args.seed, num_db=16 if args.quick else 40,
-        queries_per_condition=4 if args.quick else 10, conditions=("day", "night"),
-        image_size=size,
-    )  # fmt: skip
+    bench = demo_benchmark.render(args)
     print(f"benchmark rendered in {time.perf_counter() - tic:.0f} s: {bench.root}")
     loc = Localizer.from_checkpoint(None, mode="full", lm_iters=30, lm_damping=1e-2)
     loc.load_map(bench.sfm, bench.images, out / "database.h5")
@@ -288,7 +263,7 @@ def main() -> int:
         }
         for setting, poses in estimates[name].items():
             colmap = {n: tuple(x.numpy() for x in p.to_colmap()) for n, p in poses.items()}
-            row[setting] = recall_row(evaluate_poses(gt, colmap))
+            row[setting] = demo_benchmark.recall_row(evaluate_poses(gt, colmap))
         report["tests"][name] = row
     report["correct"] = int(counts["none (accept every point)"][0])
     report["tolerance_px"] = args.tolerance

@@ -34,7 +34,8 @@ class LocalizerOptions:
             be retrieved, e.g. ``/rear/`` for one camera of a multi-camera map; None = all.
         num_candidates: keyframes re-ranked by matching + PnP (the reference's ``num_dbs`` = 5).
         ratio_factor, ratio: the ratio test (``k = int(factor * h * w)``, accept ``ratio**2 *
-            best >= k-th best``; the reference's factor is 0.12, 0.006 for RobotCar).
+            best >= k-th best``). Ours: 0.003 on centred hypercolumns (it accepts about half the
+            points; the reference's 0.12, 0.006 for RobotCar, accepts all of them once centred).
         center_hypercolumns: subtract the query map's mean hypercolumn before the correlation
             (``matching``; not in the reference, which is ``False``): without it the ratio test
             rejects nearly every point for networks whose hypercolumns are not sparse.
@@ -81,7 +82,7 @@ class LocalizerOptions:
     retrieval_top_k: int = 5
     retrieval_filter: str | None = None
     num_candidates: int = 5
-    ratio_factor: float = 0.12
+    ratio_factor: float = 0.003
     ratio: float = 0.9
     center_hypercolumns: bool = True
     unique_cells: bool = True

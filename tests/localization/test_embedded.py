@@ -1,5 +1,7 @@
 """The pipeline with the embedded default weights on a tiny procedural benchmark."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -10,6 +12,7 @@ from dran_lightning.io.images import read_image
 from dran_lightning.io.lists import QueryEntry, read_poses, read_query_list
 from dran_lightning.localization import Localizer, refine_pose
 from dran_lightning.localization.features import prepare_image
+from dran_lightning.localization.rerank import candidate_matches
 
 pytestmark = pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no embedded weights")
 
@@ -82,3 +85,21 @@ def test_junk_queries_are_never_refined(embedded, mode):
     params[:2] = [1e9, 1e9]  # a focal length that puts the camera absurdly far away
     far = QueryEntry(entry.name, entry.model, entry.width, entry.height, tuple(params))
     assert loc.localize(image, far.camera(), entry.name).status != "refined"
+
+
+def test_our_ratio_test_filters_where_the_reference_factor_accepts_everything(embedded):
+    """With centred hypercolumns the reference's k = 0.12 h w accepts every point; our default
+    k = 0.003 h w rejects most of the wrong ones and keeps enough for PnP (the test above)."""
+    bench, loc = embedded
+    db, keyframes = loc.database, list(range(len(loc.database)))
+    points = sum(len(db.keyframe(i).p3d) for i in keyframes)
+    for entry in read_query_list(bench.queries):
+        image, camera = loc._prepare_image(read_image(bench.images / entry.name), entry.camera())
+        hypercolumn = loc._network(image[None])[0].hypercolumn
+        accepted = {}
+        for factor in (loc.options.ratio_factor, 0.12):
+            options = replace(loc.options, ratio_factor=factor, unique_cells=False)
+            matches = candidate_matches(db, keyframes, hypercolumn, camera, options)
+            accepted[factor] = sum(len(p2d) for p2d, _ in matches) / points
+        assert loc.options.ratio_factor == 0.003
+        assert accepted[0.12] > 0.99 and 0.1 < accepted[0.003] < 0.6, (entry.name, accepted)

@@ -9,6 +9,12 @@ from dran_lightning.localization import Localizer, LocalizerOptions, refine_pose
 from dran_lightning.localization.features import prepare_image
 
 
+#: TextureNet's hypercolumns are smooth (neighbouring cells nearly equal), so our default rank
+#: factor 0.003 (k = 14 of its 80x60 cells, all within about two cells of the best) rejects
+#: most points; these tests are about the pipeline and take the reference's factor.
+STUB = {"ratio_factor": 0.12}
+
+
 def gt_pose(model, i):
     return Pose(
         torch.from_numpy(model.R_cam_from_world[i]), torch.from_numpy(model.t_cam_from_world[i])
@@ -27,7 +33,7 @@ def errors(pose, gt):
 @pytest.fixture
 def localizer(tmp_path, small_map, stub_model):
     sfm, images, _ = small_map
-    loc = Localizer(stub_model, LocalizerOptions(num_candidates=3, lm_iters=20))
+    loc = Localizer(stub_model, LocalizerOptions(num_candidates=3, lm_iters=20, **STUB))
     loc.load_map(sfm, images, tmp_path / "db.h5", progress=False)
     return loc
 
@@ -160,7 +166,9 @@ def test_options_validation(localizer, small_map):
 
 def test_light_mode_and_bfloat16(tmp_path, small_map, stub_model):
     sfm, images, model = small_map
-    light = Localizer(stub_model, LocalizerOptions(mode="light", num_candidates=2, lm_iters=10))
+    light = Localizer(
+        stub_model, LocalizerOptions(mode="light", num_candidates=2, lm_iters=10, **STUB)
+    )
     db = light.load_map(sfm, images, tmp_path / "light.h5", progress=False)
     assert db.options.hypercolumn == "light"
     assert db.keyframe(0).hypercolumn.shape[1] == 12  # TextureNet's light half
@@ -172,7 +180,7 @@ def test_light_mode_and_bfloat16(tmp_path, small_map, stub_model):
     np.testing.assert_array_equal(subset, light.light_subset(2000))  # fixed seed
     np.testing.assert_array_equal(light.light_subset(100), np.arange(100))
 
-    bf16 = Localizer(stub_model, LocalizerOptions(compute_dtype="bfloat16", lm_iters=10))
+    bf16 = Localizer(stub_model, LocalizerOptions(compute_dtype="bfloat16", lm_iters=10, **STUB))
     bf16.load_map(sfm, images, tmp_path / "bf16.h5", progress=False)
     res = bf16.localize(read_image(images / name), camera(model, 1), name)
     assert res.status == "refined" and errors(res.q_from_world, gt_pose(model, 1))[1] < 0.05
@@ -190,7 +198,7 @@ def test_distorted_camera_models(tmp_path, stub_model, model_name, params):
     sfm, _, _ = make_reconstruction(tmp_path, 3, 250, model=model_name, params=params)
     sfm_model = read_model(sfm)
     write_images(tmp_path / "images", list(sfm_model.image_names), (320, 240))
-    loc = Localizer(stub_model, LocalizerOptions(num_candidates=2, lm_iters=10))
+    loc = Localizer(stub_model, LocalizerOptions(num_candidates=2, lm_iters=10, **STUB))
     loc.load_map(sfm, tmp_path / "images", progress=False)
     name = sfm_model.image_names[2]
     res = loc.localize(read_image(tmp_path / "images" / name), camera(sfm_model, 2), name)

@@ -109,7 +109,7 @@ def test_aachen_refuses_without_its_whitening_file():
 
 def test_our_defaults_where_they_differ():
     ours = LocalizerOptions()
-    assert (ours.ratio_factor, ours.center_hypercolumns, ours.unique_cells) == (0.12, True, True)
+    assert (ours.ratio_factor, ours.center_hypercolumns, ours.unique_cells) == (0.003, True, True)
     assert (ours.match_pixel, ours.pnp_backend, ours.pnp_scale_error) == (
         "center",
         "pycolmap",
