@@ -73,11 +73,14 @@ def _setup(args: argparse.Namespace):
     import torch
 
     from dran_lightning.lit import DRANLocalizationModule
+    from dran_lightning.models import DRANConfig
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     device = torch.device(args.device)
-    module = DRANLocalizationModule(width=args.width, num_iters=args.iters, lr=5e-6).to(device)
+    module = DRANLocalizationModule(
+        network=DRANConfig(width=args.width, num_iters=args.iters), lr=5e-6
+    ).to(device)
     batch = {
         k: {kk: vv.to(device) for kk, vv in v.items()} if isinstance(v, dict) else v.to(device)
         for k, v in make_batch(args.batch, args.size, args.points).items()

@@ -35,12 +35,13 @@ trainer:
 model:
   class_path: dran_lightning.lit.DRANLocalizationModule
   init_args:
-    width: 1.0
-    head_init: random
-    output_dims: [32, 128, 128]
-    decoder_dims: [64, 64, 64, 32]
-    num_iters: 15
-    pad: 3
+    network:  # DRANConfig: the network and its per-level LM
+      width: 1.0
+      head_init: random
+      output_dims: [32, 128, 128]
+      decoder_dims: [64, 64, 64, 32]
+      num_iters: 15
+      pad: 3
     lr: 1.0e-5
     damping_lr_scale: 100.0
     success_thresh: 3.0

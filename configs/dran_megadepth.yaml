@@ -41,12 +41,13 @@ trainer:
 model:
   class_path: dran_lightning.lit.DRANLocalizationModule
   init_args:
-    width: 1.0
-    head_init: random
-    output_dims: [32, 128, 128]
-    decoder_dims: [64, 64, 64, 32]
-    num_iters: 15          # per level, training (spec 5.6)
-    pad: 2                 # MegaDepth training pad (spec 5.2)
+    network:  # DRANConfig: the network and its per-level LM
+      width: 1.0
+      head_init: random
+      output_dims: [32, 128, 128]
+      decoder_dims: [64, 64, 64, 32]
+      num_iters: 15          # per level, training (spec 5.6)
+      pad: 2                 # MegaDepth training pad (spec 5.2)
     lr: 5.0e-6
     damping_lr_scale: 100.0
     success_thresh: 3.0

@@ -31,10 +31,11 @@ trainer:
 model:
   class_path: dran_lightning.lit.DRANLocalizationModule
   init_args:
-    width: 0.25
-    head_init: random
-    num_iters: 5
-    pad: 2
+    network:  # DRANConfig: the network and its per-level LM
+      width: 0.25
+      head_init: random
+      num_iters: 5
+      pad: 2
     lr: 1.0e-4
     damping_lr_scale: 100.0
     match_weight: 1.0

@@ -36,10 +36,11 @@ trainer:
 model:
   class_path: dran_lightning.lit.DRANLocalizationModule
   init_args:
-    width: 0.25
-    head_init: random
-    num_iters: 5
-    pad: 2
+    network:  # DRANConfig: the network and its per-level LM
+      width: 0.25
+      head_init: random
+      num_iters: 5
+      pad: 2
     lr: 3.0e-4
     damping_lr_scale: 100.0
     trainable: ^extractor\.(encoder\.[0-3]|head|decoder|adaptation|uncertainty)\.|^optimizer\.

@@ -26,10 +26,11 @@ trainer:
 model:
   class_path: dran_lightning.lit.DRANRetrievalModule
   init_args:
-    width: 0.25
-    head_init: random
-    num_iters: 10
-    pad: 2
+    network:  # DRANConfig: the network and its per-level LM
+      width: 0.25
+      head_init: random
+      num_iters: 10
+      pad: 2
     lr: 3.0e-4
     pool_lr_scale: 10.0
     weight_decay: 1.0e-6

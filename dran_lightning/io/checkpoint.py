@@ -3,14 +3,16 @@
 Layout written by :func:`save_dran`::
 
     {"state_dict": {"model.<reference key>": tensor},     # e.g. model.extractor.encoder.0.0.weight
-     "hyper_parameters": DRAN kwargs (+ metadata),          # DRAN(**kwargs) rebuilds the network
+     "hyper_parameters": {"network": DRANConfig fields, + metadata},  # DRAN(network) rebuilds it
      "dran_lightning": {"format": 1, "kind": "dran", "head_init": ..., "source": ...,
                         "localization": {...}},             # only when known, see below
      "pytorch-lightning_version": ..., "epoch": 0, "global_step": 0}
 
-so a LightningModule whose ``__init__`` takes the DRAN kwargs and sets ``self.model = DRAN(**kw)``
-loads it with ``load_from_checkpoint``, and :func:`load_dran` reads both these files and Lightning
-training checkpoints of such a module. Everything is loaded with ``weights_only=True``.
+so a LightningModule whose ``__init__`` takes ``network`` (a ``DRANConfig`` or its mapping) and sets
+``self.model = DRAN(network)`` loads it with ``load_from_checkpoint``, and :func:`load_dran` reads
+both these files and Lightning training checkpoints of such a module (and files that hold the
+config's fields at the top level of ``hyper_parameters``, as before ``network`` existed).
+Everything is loaded with ``weights_only=True``.
 
 Localization settings (:class:`LocalizationSettings`): the reference trains and localizes with
 different LM settings (spec 5.2, 5.6, 8.2): the MegaDepth model is trained with pad 2 and
@@ -24,7 +26,6 @@ of an official checkpoint) and read back with :func:`read_localization_settings`
 from __future__ import annotations
 
 import importlib.metadata
-import inspect
 import logging
 import os
 import pickle
@@ -177,7 +178,7 @@ def save_dran(
     config = model.config
     checkpoint = {
         "state_dict": {STATE_PREFIX + k: v.detach().cpu() for k, v in model.state_dict().items()},
-        "hyper_parameters": {**config, **meta},
+        "hyper_parameters": {"network": config, **meta},
         "dran_lightning": {
             "format": FORMAT_VERSION,
             "kind": KIND,
@@ -276,15 +277,20 @@ def check_state_dict(
     return missing
 
 
-def _model_kwargs(hyper_parameters: Mapping, state: Mapping[str, torch.Tensor]) -> dict:
-    from dran_lightning.models import DRAN
+def _model_config(hyper_parameters: Mapping, state: Mapping[str, torch.Tensor]) -> dict:
+    """The ``DRANConfig`` fields of a checkpoint: its ``network`` metadata (files written before
+    it existed hold the fields at the top level), the whitening size from the weights."""
+    from dran_lightning.models import DRANConfig
 
-    names = set(inspect.signature(DRAN.__init__).parameters) - {"self"}
-    kwargs = {k: v for k, v in hyper_parameters.items() if k in names}
+    network = hyper_parameters.get("network", hyper_parameters)
+    fields = DRANConfig.__dataclass_fields__
+    config = {}
+    if isinstance(network, Mapping):
+        config = {k: v for k, v in network.items() if k in fields}
     whiten = state.get("extractor.embedding.whiten.weight")
     if whiten is not None:
-        kwargs["whitening_dim"] = whiten.shape[0]
-    return kwargs
+        config["whitening_dim"] = whiten.shape[0]
+    return config
 
 
 def load_dran(path: str | os.PathLike | None = None, map_location="cpu") -> DRAN:
@@ -322,7 +328,7 @@ def load_dran(path: str | os.PathLike | None = None, map_location="cpu") -> DRAN
     skipped = len(state) - len(model_state)
     if skipped:
         logger.info("%s: ignoring %d state_dict entries outside 'model.'", path, skipped)
-    model = DRAN(**_model_kwargs(checkpoint.get("hyper_parameters") or {}, model_state))
+    model = DRAN(**_model_config(checkpoint.get("hyper_parameters") or {}, model_state))
     check_state_dict(model, model_state, str(path))
     model.load_state_dict(model_state)
     if isinstance(map_location, (str, torch.device)):

@@ -15,13 +15,12 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from typing import Literal
 
 import pytorch_lightning as pl
 import torch
 
 from ..geometry import Camera, Pose
-from ..models import NetOutput
+from ..models import DRANConfig, NetOutput
 from .losses import ReprojectionLoss, relative_pose_error, reprojection_loss
 from .metrics import PoseErrorSummary
 from .two_view import LEVELS, matching_loss, refine_two_view
@@ -37,8 +36,8 @@ class DRANLocalizationModule(pl.LightningModule):
     """Train DRAN's localization branch through the unrolled feature-metric LM.
 
     Args:
-        width, head_init, output_dims, decoder_dims, whitening_dim, num_iters, pad: the
-            network (``DRAN``) kwargs; ``num_iters`` and ``pad`` are the LM's per level.
+        network: the :class:`~dran_lightning.models.DRANConfig` (in a config:
+            ``network: {width: 0.25, num_iters: 5}``); ``num_iters`` and ``pad`` are the LM's.
         lr: Adam learning rate (5e-6 MegaDepth, 1e-5 CMU).
         damping_lr_scale: learning-rate factor of the ``dampingnet.const`` parameters.
         success_thresh: a level succeeds if its error < success_thresh * stride (px).
@@ -56,13 +55,7 @@ class DRANLocalizationModule(pl.LightningModule):
 
     def __init__(
         self,
-        width: float = 1.0,
-        head_init: Literal["random", "conv5"] = "random",
-        output_dims: Sequence[int] = (32, 128, 128),
-        decoder_dims: Sequence[int] = (64, 64, 64, 32),
-        whitening_dim: int = 0,
-        num_iters: int = 15,
-        pad: int = 2,
+        network: DRANConfig = DRANConfig(),  # noqa: B008 (frozen: immutable)
         lr: float = 5e-6,
         damping_lr_scale: float = 100.0,
         success_thresh: float = 3.0,
@@ -79,17 +72,11 @@ class DRANLocalizationModule(pl.LightningModule):
                 "expected lr, damping_lr_scale, match_temperature > 0 and match_weight >= 0; got "
                 f"{lr}, {damping_lr_scale}, {match_temperature}, {match_weight}"
             )
-        self.save_hyperparameters()
-        self.model = build_dran(
-            trainable,
-            width=width,
-            head_init=head_init,
-            output_dims=output_dims,
-            decoder_dims=decoder_dims,
-            whitening_dim=whitening_dim,
-            num_iters=num_iters,
-            pad=pad,
-        )
+        network = DRANConfig.of(network)  # a mapping when loaded from a checkpoint
+        self.save_hyperparameters(ignore=["network"])
+        # the config as plain data: checkpoints hold no pickled classes
+        self.save_hyperparameters({**self.hparams, "network": network.to_dict()})
+        self.model = build_dran(trainable, network)
         self.val_summary = PoseErrorSummary(MEDIAN_KEYS, pose_recall_thresholds)
 
     def setup(self, stage: str) -> None:

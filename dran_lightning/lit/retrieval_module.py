@@ -11,11 +11,11 @@ localization branch untouched), so the checkpoint initialises ``DRANLocalization
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Literal
 
 import pytorch_lightning as pl
 import torch
 
+from ..models import DRANConfig
 from .losses import contrastive_loss, hardest_negatives
 from .metrics import PlaceRecall
 from .weights import build_dran, load_model_weights
@@ -27,8 +27,8 @@ class DRANRetrievalModule(pl.LightningModule):
     """Train the VGG16 encoder and GeM ``p`` with the contrastive loss and hard negatives.
 
     Args:
-        width, head_init, output_dims, decoder_dims, whitening_dim, num_iters, pad: the
-            ``DRAN`` kwargs (the localization branch is carried along untrained).
+        network: the :class:`~dran_lightning.models.DRANConfig` (the localization branch is
+            carried along untrained).
         lr: Adam learning rate of the encoder (cirtorch: 1e-6 when fine-tuning ImageNet VGG).
         pool_lr_scale: learning-rate factor of GeM ``p`` (cirtorch: 10).
         weight_decay: Adam weight decay of the encoder (cirtorch: 1e-6; 0 for ``p``).
@@ -41,13 +41,7 @@ class DRANRetrievalModule(pl.LightningModule):
 
     def __init__(
         self,
-        width: float = 1.0,
-        head_init: Literal["random", "conv5"] = "random",
-        output_dims: Sequence[int] = (32, 128, 128),
-        decoder_dims: Sequence[int] = (64, 64, 64, 32),
-        whitening_dim: int = 0,
-        num_iters: int = 15,
-        pad: int = 2,
+        network: DRANConfig = DRANConfig(),  # noqa: B008 (frozen: immutable)
         lr: float = 1e-6,
         pool_lr_scale: float = 10.0,
         weight_decay: float = 1e-6,
@@ -63,17 +57,11 @@ class DRANRetrievalModule(pl.LightningModule):
                 f"expected num_negatives >= 1, margin > 0 and lr > 0; got {num_negatives}, "
                 f"{margin}, {lr}"
             )
-        self.save_hyperparameters()
-        self.model = build_dran(
-            trainable,
-            width=width,
-            head_init=head_init,
-            output_dims=output_dims,
-            decoder_dims=decoder_dims,
-            whitening_dim=whitening_dim,
-            num_iters=num_iters,
-            pad=pad,
-        )
+        network = DRANConfig.of(network)  # a mapping when loaded from a checkpoint
+        self.save_hyperparameters(ignore=["network"])
+        # the config as plain data: checkpoints hold no pickled classes
+        self.save_hyperparameters({**self.hparams, "network": network.to_dict()})
+        self.model = build_dran(trainable, network)
         self.val_recall = PlaceRecall(recall_ks)
 
     def setup(self, stage: str) -> None:
@@ -122,7 +110,7 @@ class DRANRetrievalModule(pl.LightningModule):
 
     def optimizer_step(self, *args, **kwargs) -> None:
         super().optimizer_step(*args, **kwargs)
-        if self.hparams.head_init == "conv5":
+        if self.hparams.network["head_init"] == "conv5":
             self.model.extractor.init_head_from_conv5()
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:

@@ -5,13 +5,13 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from ..models import DRAN
+from ..models import DRAN, DRANConfig
 
 
-def build_dran(trainable: str, **network) -> DRAN:
-    """A :class:`DRAN` (``network`` = its keyword arguments) whose parameters whose names match
-    the regular expression ``trainable`` (``re.search``) require grad; all others are frozen."""
-    model = DRAN(**network)
+def build_dran(trainable: str, network: DRANConfig) -> DRAN:
+    """A :class:`DRAN` of ``network`` whose parameters whose names match the regular expression
+    ``trainable`` (``re.search``) require grad; all others are frozen."""
+    model = DRAN(network)
     pattern = re.compile(trainable)
     for name, param in model.named_parameters():
         param.requires_grad_(bool(pattern.search(name)))

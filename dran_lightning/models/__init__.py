@@ -1,6 +1,6 @@
 """The DRAN network: VGG16 encoder, GeM retrieval head, localization head, U-Net decoder."""
 
-from .dran import DRAN
+from .dran import DRAN, DRANConfig
 from .dran_net import MULTISCALE, OUTPUT_NAMES, DRANNet, NetOutput, check_image
 from .hypercolumn import build_hypercolumn, hypercolumn_channels
 from .retrieval import (
@@ -17,6 +17,7 @@ __all__ = [
     "DRAN",
     "MULTISCALE",
     "OUTPUT_NAMES",
+    "DRANConfig",
     "DRANNet",
     "GeM",
     "NetOutput",

@@ -11,6 +11,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from dran_lightning.geometry import Camera, Pose
 from dran_lightning.lit import DRANLocalizationModule
+from dran_lightning.models import DRANConfig
 from tests.lit.stub_data import StubPairsDataModule
 
 SIZE = 96
@@ -40,7 +41,7 @@ def test_event_file_holds_every_picture_with_its_shape(tmp_path):
         log_every_n_steps=1,
         callbacks=[LocalizationImageLogger(every_n_steps=2)],
     )
-    module = DRANLocalizationModule(width=0.125, num_iters=2, lr=1e-3)
+    module = DRANLocalizationModule(network=DRANConfig(width=0.125, num_iters=2), lr=1e-3)
     trainer.fit(module, StubPairsDataModule(size=SIZE, train_length=4, val_length=2))
     events = EventAccumulator(logger.log_dir, size_guidance={"images": 0})
     events.Reload()
@@ -67,7 +68,7 @@ def test_event_file_holds_every_picture_with_its_shape(tmp_path):
 
 def test_lm_trace_matches_one_full_run():
     torch.manual_seed(0)
-    module = DRANLocalizationModule(width=0.125, num_iters=4).train()
+    module = DRANLocalizationModule(network=DRANConfig(width=0.125, num_iters=4)).train()
     batch = next(iter(StubPairsDataModule(size=SIZE, batch_size=1).train_dataloader()))
     query, ref = batch["query"], batch["ref"]
     with torch.no_grad():
@@ -96,7 +97,7 @@ def test_lm_trace_matches_one_full_run():
 
 
 def test_pictures_leave_mode_and_batchnorm_statistics_alone():
-    module = DRANLocalizationModule(width=0.125, num_iters=2).train()
+    module = DRANLocalizationModule(network=DRANConfig(width=0.125, num_iters=2)).train()
     before = {k: v.clone() for k, v in module.state_dict().items()}
     batch = next(iter(StubPairsDataModule(size=SIZE, batch_size=2).train_dataloader()))
     pictures = localization_pictures(module, batch)

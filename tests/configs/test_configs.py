@@ -10,6 +10,7 @@ from pytorch_lightning.cli import LightningCLI
 from dran_lightning.cli import main as dran_main
 from dran_lightning.commands.lightning import CLI_KWARGS, run_lightning_cli
 from dran_lightning.lit import DRANLocalizationModule, DRANRetrievalModule
+from dran_lightning.models import DRANConfig
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 OURS = {
@@ -31,7 +32,7 @@ TINY = {
     ],
     "synthetic_localization.yaml": [
         "--model.init_args.init_from=null",
-        "--model.init_args.num_iters=2",
+        "--model.init_args.network.num_iters=2",
         "--data.init_args.image_size=[96, 64]",
         "--data.init_args.max_num_points3D=64",
         "--data.init_args.batch_size=1",
@@ -94,7 +95,7 @@ def test_paper_configs_hold_the_paper_set_up():
     assert megadepth.model.model.num_iters == cmu.model.model.num_iters == 15
     assert (megadepth.trainer.max_steps, cmu.trainer.max_steps) == (20000, 40000)
     assert (megadepth.datamodule.hparams.batch_size, cmu.datamodule.hparams.batch_size) == (6, 3)
-    assert megadepth.model.hparams.width == cmu.model.hparams.width == 1.0
+    assert megadepth.model.hparams.network["width"] == cmu.model.hparams.network["width"] == 1.0
 
 
 def test_print_config_through_the_dran_command(capsys):
@@ -111,7 +112,7 @@ def test_synthetic_config_fast_dev_run_through_the_cli(name, tmp_path):
     torch.manual_seed(0)
     cli = run_lightning_cli(
         ["fit", "--config", str(CONFIGS / name), "--trainer.fast_dev_run=true",
-         "--model.init_args.width=0.125", f"--trainer.default_root_dir={tmp_path}",
+         "--model.init_args.network.width=0.125", f"--trainer.default_root_dir={tmp_path}",
          f"--trainer.logger.init_args.save_dir={tmp_path}", *TINY[name]],
     )  # fmt: skip
     assert cli.trainer.state.finished
@@ -127,7 +128,7 @@ def test_a_short_synthetic_fit_is_reproducible(tmp_path):
         cli = run_lightning_cli(
             ["fit", "--config", str(CONFIGS / "synthetic_localization.yaml"),
              "--trainer.max_steps=3", "--trainer.limit_val_batches=0",
-             "--model.init_args.width=0.125", f"--trainer.default_root_dir={folder}",
+             "--model.init_args.network.width=0.125", f"--trainer.default_root_dir={folder}",
              f"--trainer.logger.init_args.save_dir={folder}",
              "--trainer.callbacks=[]", "--trainer.enable_checkpointing=false",
              *TINY["synthetic_localization.yaml"]],
@@ -139,5 +140,5 @@ def test_a_short_synthetic_fit_is_reproducible(tmp_path):
     assert first.keys() == second.keys()
     changed = [k for k in first if not torch.equal(first[k], second[k])]
     assert not changed, changed[:5]
-    initial = DRANLocalizationModule(width=0.125).state_dict()
+    initial = DRANLocalizationModule(network=DRANConfig(width=0.125)).state_dict()
     assert any(not torch.equal(first[k], initial[k]) for k in first if "decoder" in k)

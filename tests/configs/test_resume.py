@@ -32,7 +32,8 @@ def _tiny_config(path: Path, checkpoints: Path, kill_at: int | None = None) -> P
         trainer["callbacks"].append(
             {"class_path": "tests.configs.sigkill.SigkillAtStep", "init_args": {"step": kill_at}}
         )
-    config["model"]["init_args"].update(init_from=None, num_iters=2, width=0.125)
+    config["model"]["init_args"]["init_from"] = None
+    config["model"]["init_args"]["network"].update(num_iters=2, width=0.125)
     config["data"]["init_args"].update(image_size=[96, 64], max_num_points3D=64, batch_size=1,
                                        num_workers=0, train_pairs=16)  # fmt: skip
     path.write_text(yaml.safe_dump(config))

@@ -238,7 +238,7 @@ def test_finetune_config_fits_a_map(where, request, tmp_path):
             "--data.init_args.crop=96",
             "--data.init_args.num_workers=0",
             "--data.init_args.max_num_points3D=64",
-            "--model.init_args.num_iters=2",
+            "--model.init_args.network.num_iters=2",
             f"--trainer.default_root_dir={tmp_path}",
             f"--trainer.logger.init_args.save_dir={tmp_path}",
         ],

@@ -13,24 +13,12 @@ SMALL = {"width": 0.125, "output_dims": (8, 16, 16), "decoder_dims": (8, 8, 8, 4
 
 
 class LocModule(pl.LightningModule):
-    """The minimal LightningModule of the contract: network kwargs in, ``self.model = DRAN``."""
+    """The minimal LightningModule of the contract: ``network`` in, ``self.model = DRAN``."""
 
-    def __init__(
-        self,
-        width: float = 1.0,
-        head_init: str = "random",
-        output_dims=(32, 128, 128),
-        decoder_dims=(64, 64, 64, 32),
-        whitening_dim: int = 0,
-        num_iters: int = 15,
-        pad: int = 2,
-        lr: float = 1e-3,
-    ):
+    def __init__(self, network: dict | None = None, lr: float = 1e-3):
         super().__init__()
         self.save_hyperparameters()
-        self.model = DRAN(
-            width, head_init, output_dims, decoder_dims, whitening_dim, num_iters, pad
-        )
+        self.model = DRAN(network)
 
 
 def randomized(model: DRAN) -> DRAN:
@@ -71,12 +59,12 @@ def test_lightning_load_from_checkpoint_reads_our_file(tmp_path):
     model = randomized(DRAN(**SMALL))
     path = save_dran(model, tmp_path / "m.ckpt", lr=0.01)
     module = LocModule.load_from_checkpoint(path, map_location="cpu")
-    assert module.hparams.lr == 0.01 and module.hparams.width == 0.125
+    assert module.hparams.lr == 0.01 and module.hparams.network["width"] == 0.125
     assert_same_weights(model, module.model)
 
 
 def test_load_dran_reads_a_lightning_training_checkpoint(tmp_path):
-    module = LocModule(**SMALL, pad=3)
+    module = LocModule({**SMALL, "pad": 3})
     randomized(module.model)
     trainer = pl.Trainer(
         logger=False,
@@ -184,3 +172,30 @@ def test_official_localization_follows_the_training_data(conf, expected):
     else:
         assert (settings.benchmark, settings.pad, settings.num_iters) == expected
         assert settings.training_pad == 3
+
+
+def test_files_with_the_config_at_the_top_level_still_load(tmp_path):
+    """Checkpoints written before ``network`` existed hold DRAN's fields next to the metadata."""
+    model = randomized(DRAN(**SMALL))
+    path = save_dran(model, tmp_path / "m.ckpt")
+    raw = torch.load(path, weights_only=True)
+    raw["hyper_parameters"] = {**raw["hyper_parameters"].pop("network"), "source": "old"}
+    torch.save(raw, path)
+    loaded = load_dran(path)
+    assert loaded.config == model.config
+    assert_same_weights(model, loaded)
+
+
+def test_the_config_defaults_are_the_network_defaults():
+    import inspect
+
+    from dran_lightning.models import DRANConfig, DRANNet
+
+    defaults = {
+        name: p.default for name, p in inspect.signature(DRANNet.__init__).parameters.items()
+        if name != "self"
+    }  # fmt: skip
+    assert DRANConfig().network() == defaults
+    assert DRAN().config == DRAN(DRANConfig()).config == DRAN(**DRAN().config).config
+    with pytest.raises(ValueError, match="unknown DRAN hyperparameters"):
+        DRANConfig.of({"widht": 0.5})

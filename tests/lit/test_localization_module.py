@@ -4,14 +4,15 @@ from pytorch_lightning.callbacks import Callback, ModelCheckpoint
 
 from dran_lightning.io.checkpoint import save_dran
 from dran_lightning.lit import DRANLocalizationModule
+from dran_lightning.models import DRANConfig
 
 from .stub_data import StubPairsDataModule, quiet_trainer
 
-SMALL = {"width": 0.125, "num_iters": 3, "lr": 1e-3}
+SMALL = {"network": DRANConfig(width=0.125, num_iters=3), "lr": 1e-3}
 
 
 def test_freezing_and_damping_learning_rate():
-    module = DRANLocalizationModule(width=0.125, lr=2e-5)
+    module = DRANLocalizationModule(network=DRANConfig(width=0.125), lr=2e-5)
     trainable = {n for n, p in module.model.named_parameters() if p.requires_grad}
     assert not any(n.startswith("extractor.encoder.") for n in trainable)
     assert "extractor.embedding.pool.p" not in trainable
@@ -68,7 +69,7 @@ def test_gradient_clipping_happens_before_the_step(tmp_path, clip):
 
 def test_training_lowers_the_loss_on_a_fixed_batch():
     torch.manual_seed(0)
-    module = DRANLocalizationModule(width=0.125, num_iters=3, lr=3e-3)
+    module = DRANLocalizationModule(network=DRANConfig(width=0.125, num_iters=3), lr=3e-3)
     batch = next(iter(StubPairsDataModule(size=80).train_dataloader()))
     optimizer = module.configure_optimizers()
     losses = []
@@ -101,23 +102,25 @@ def test_validation_logs_stable_names_medians_and_recall(tmp_path):
 
 
 def test_load_from_checkpoint_reads_save_dran_files(tmp_path):
-    module = DRANLocalizationModule(width=0.125, head_init="conv5", num_iters=4, pad=3)
+    module = DRANLocalizationModule(
+        network=DRANConfig(width=0.125, head_init="conv5", num_iters=4, pad=3)
+    )
     path = save_dran(module.model, tmp_path / "dran.ckpt", source="test")
     loaded = DRANLocalizationModule.load_from_checkpoint(path, map_location="cpu")
-    assert loaded.hparams.width == 0.125 and loaded.model.pad == 3
+    assert loaded.hparams.network["width"] == 0.125 and loaded.model.pad == 3
     for key, value in module.model.state_dict().items():
         torch.testing.assert_close(loaded.model.state_dict()[key], value)
 
 
 def test_init_from_loads_weights_at_fit_start(tmp_path):
-    source = DRANLocalizationModule(width=0.125)
+    source = DRANLocalizationModule(network=DRANConfig(width=0.125))
     path = save_dran(source.model, tmp_path / "init.ckpt")
-    module = DRANLocalizationModule(width=0.125, init_from=str(path))
+    module = DRANLocalizationModule(network=DRANConfig(width=0.125), init_from=str(path))
     module.setup("fit")
     torch.testing.assert_close(
         module.model.extractor.encoder[2][1].weight, source.model.extractor.encoder[2][1].weight
     )
-    wrong = DRANLocalizationModule(width=0.25, init_from=str(path))
+    wrong = DRANLocalizationModule(network=DRANConfig(width=0.25), init_from=str(path))
     with pytest.raises(ValueError, match="holds a network"):
         wrong.setup("fit")
 
@@ -167,7 +170,7 @@ def test_matching_loss_trains_the_encoder_when_unfrozen():
     torch.manual_seed(0)
     trainable = r"^extractor\.(encoder\.[0-3]|head|decoder|adaptation|uncertainty)\.|^optimizer\."
     module = DRANLocalizationModule(
-        width=0.125, num_iters=2, lr=3e-3, match_weight=1.0, trainable=trainable
+        network=DRANConfig(width=0.125, num_iters=2), lr=3e-3, match_weight=1.0, trainable=trainable
     )
     assert module.model.extractor.encoder[0][0].weight.requires_grad
     assert not module.model.extractor.encoder[4][1].weight.requires_grad

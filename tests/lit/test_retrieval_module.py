@@ -3,12 +3,13 @@ import torch
 
 from dran_lightning.io.checkpoint import load_dran, save_dran
 from dran_lightning.lit import DRANLocalizationModule, DRANRetrievalModule
+from dran_lightning.models import DRANConfig
 
 from .stub_data import StubRetrievalDataModule, quiet_trainer
 
 
 def test_only_encoder_and_gem_train_and_pool_gets_its_own_lr():
-    module = DRANRetrievalModule(width=0.125, lr=1e-4)
+    module = DRANRetrievalModule(network=DRANConfig(width=0.125), lr=1e-4)
     trainable = {n for n, p in module.model.named_parameters() if p.requires_grad}
     assert "extractor.embedding.pool.p" in trainable
     assert all(n.startswith(("extractor.encoder.", "extractor.embedding.")) for n in trainable)
@@ -20,7 +21,9 @@ def test_only_encoder_and_gem_train_and_pool_gets_its_own_lr():
 
 def test_fast_dev_run_changes_the_encoder_not_the_decoder(tmp_path):
     torch.manual_seed(0)
-    module = DRANRetrievalModule(width=0.125, lr=1e-3, head_init="conv5", num_negatives=2)
+    module = DRANRetrievalModule(
+        network=DRANConfig(width=0.125, head_init="conv5"), lr=1e-3, num_negatives=2
+    )
     before = {k: v.clone() for k, v in module.model.state_dict().items()}
     quiet_trainer(tmp_path, fast_dev_run=True).fit(module, StubRetrievalDataModule())
     after = module.model.state_dict()
@@ -36,7 +39,7 @@ def test_fast_dev_run_changes_the_encoder_not_the_decoder(tmp_path):
 
 def test_contrastive_training_separates_places_on_a_fixed_batch():
     torch.manual_seed(0)
-    module = DRANRetrievalModule(width=0.125, lr=1e-3, num_negatives=3)
+    module = DRANRetrievalModule(network=DRANConfig(width=0.125), lr=1e-3, num_negatives=3)
     batch = next(iter(StubRetrievalDataModule(batch_size=4).train_dataloader()))
     optimizer = module.configure_optimizers()
     losses = []
@@ -51,17 +54,19 @@ def test_contrastive_training_separates_places_on_a_fixed_batch():
 
 def test_validation_reports_recall_of_held_out_places(tmp_path):
     torch.manual_seed(0)
-    module = DRANRetrievalModule(width=0.125)
+    module = DRANRetrievalModule(network=DRANConfig(width=0.125))
     metrics = quiet_trainer(tmp_path).validate(module, StubRetrievalDataModule(), verbose=False)[0]
     assert set(metrics) == {"val/recall@1", "val/recall@5"}
     assert 0.0 <= metrics["val/recall@1"] <= metrics["val/recall@5"] <= 1.0
 
 
 def test_retrieval_checkpoint_initialises_the_localization_stage(tmp_path):
-    retrieval = DRANRetrievalModule(width=0.125, head_init="conv5")
+    retrieval = DRANRetrievalModule(network=DRANConfig(width=0.125, head_init="conv5"))
     path = save_dran(retrieval.model, tmp_path / "stage1.ckpt", source="retrieval")
     assert load_dran(path).extractor.config == retrieval.model.extractor.config
-    localization = DRANLocalizationModule(width=0.125, head_init="conv5", init_from=str(path))
+    localization = DRANLocalizationModule(
+        network=DRANConfig(width=0.125, head_init="conv5"), init_from=str(path)
+    )
     localization.setup("fit")
     for key, value in retrieval.model.state_dict().items():
         torch.testing.assert_close(localization.model.state_dict()[key], value)
@@ -71,7 +76,7 @@ def test_export_half_precision_loads_back_as_float32(tmp_path):
     from dran_lightning.commands.export import export_checkpoint
 
     torch.manual_seed(0)
-    module = DRANRetrievalModule(width=0.125, head_init="conv5")
+    module = DRANRetrievalModule(network=DRANConfig(width=0.125, head_init="conv5"))
     trainer = quiet_trainer(tmp_path, max_steps=1, enable_checkpointing=True, limit_val_batches=0)
     trainer.fit(module, StubRetrievalDataModule())
     lightning_ckpt = tmp_path / "stage1.ckpt"
