@@ -72,24 +72,11 @@ def model_files(path: str | Path) -> list[Path]:
     )
 
 
-def read_model(path: str | Path, image_root: str | Path | None = None) -> SfMModel:
-    """Read a COLMAP model and check it is usable for localization.
-
-    Args:
-        path: the model directory (``cameras``, ``images``, ``points3D`` as ``.bin`` or ``.txt``).
-        image_root: when given, every image named in the model must exist under it.
-
-    Raises:
-        FileNotFoundError: no model in ``path``, or model images absent from ``image_root``.
-        ValueError: an unreadable model (the structure of its files is checked first, see
-            ``io.colmap_format``: a truncated file names itself), no registered images, no 3D
-            points, or a camera model the geometry does not support.
-    """
+def _open_reconstruction(path: Path):
+    """The ``pycolmap.Reconstruction`` in ``path``, its files checked first; with registered
+    images and 3D points."""
     import pycolmap
 
-    from dran_lightning.geometry import Camera
-
-    path = Path(path)
     if not path.is_dir():
         raise FileNotFoundError(f"COLMAP model directory not found: {path}")
     stems = {p.stem for p in model_files(path)}
@@ -103,12 +90,16 @@ def read_model(path: str | Path, image_root: str | Path | None = None) -> SfMMod
         rec = pycolmap.Reconstruction(str(path))
     except Exception as err:  # pycolmap raises what its C++ reader threw
         raise ValueError(f"cannot read the COLMAP model in {path}: {err}") from err
-
-    image_ids = sorted(i for i in rec.reg_image_ids())
-    if not image_ids:
+    if not rec.reg_image_ids():
         raise ValueError(f"the COLMAP model in {path} has no registered images")
     if rec.num_points3D() == 0:
         raise ValueError(f"the COLMAP model in {path} has no 3D points (point-less model)")
+    return rec
+
+
+def _images(rec, image_ids: list[int], path: Path) -> tuple[list, list, list, list, list]:
+    """Per registered image: name, camera model, our camera data (10,), R, t (cam_from_world)."""
+    from dran_lightning.geometry import Camera
 
     names, models, cams, Rs, ts = [], [], [], [], []
     camera_cache: dict[int, tuple[str, np.ndarray]] = {}
@@ -130,7 +121,11 @@ def read_model(path: str | Path, image_root: str | Path | None = None) -> SfMMod
         cams.append(data)
         Rs.append(cam_from_world[:, :3])
         ts.append(cam_from_world[:, 3])
+    return names, models, cams, Rs, ts
 
+
+def _points(rec, image_ids: list[int]) -> tuple[list, list, list, list[list[int]]]:
+    """Point ids, xyz, track lengths, and per registered image the indices of its points."""
     id_to_index = {image_id: i for i, image_id in enumerate(image_ids)}
     point_ids, xyz, track_lengths = [], [], []
     obs_lists: list[list[int]] = [[] for _ in image_ids]
@@ -143,7 +138,27 @@ def read_model(path: str | Path, image_root: str | Path | None = None) -> SfMMod
             k = id_to_index.get(element.image_id)
             if k is not None:
                 obs_lists[k].append(p_index)
+    return point_ids, xyz, track_lengths, obs_lists
 
+
+def read_model(path: str | Path, image_root: str | Path | None = None) -> SfMModel:
+    """Read a COLMAP model and check it is usable for localization.
+
+    Args:
+        path: the model directory (``cameras``, ``images``, ``points3D`` as ``.bin`` or ``.txt``).
+        image_root: when given, every image named in the model must exist under it.
+
+    Raises:
+        FileNotFoundError: no model in ``path``, or model images absent from ``image_root``.
+        ValueError: an unreadable model (the structure of its files is checked first, see
+            ``io.colmap_format``: a truncated file names itself), no registered images, no 3D
+            points, or a camera model the geometry does not support.
+    """
+    path = Path(path)
+    rec = _open_reconstruction(path)
+    image_ids = sorted(rec.reg_image_ids())
+    names, models, cams, Rs, ts = _images(rec, image_ids, path)
+    point_ids, xyz, track_lengths, obs_lists = _points(rec, image_ids)
     if image_root is not None:
         image_root = Path(image_root)
         absent = [n for n in names if not (image_root / n).is_file()]
@@ -153,7 +168,6 @@ def read_model(path: str | Path, image_root: str | Path | None = None) -> SfMMod
                 f"{len(absent)} of {len(names)} images of the model {path} are absent from "
                 f"{image_root}: {shown}"
             )
-
     return SfMModel(
         path=path,
         image_names=tuple(names),
