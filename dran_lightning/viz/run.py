@@ -36,6 +36,7 @@ STATUS_COLOURS = {
     "refined": "#16a34a",
     "pnp_only": "#f59e0b",
     "retrieval_only": "#dc2626",
+    "prior_only": "#a855f7",
     "failed": "#6b7280",
 }
 INITIAL, REFINED = "#f97316", "#06b6d4"
@@ -270,6 +271,66 @@ def _scene_frame(R: np.ndarray, centres: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(up, e1), up])
 
 
+def _nearby_points(model, kf: np.ndarray, frame: np.ndarray, max_points: int) -> np.ndarray:
+    """The map points near the cameras (a box around them, margin the median depth), at most
+    ``max_points`` of them (a fixed random subset)."""
+    points = model.points3D
+    if len(points):
+        margin = np.median(np.linalg.norm(points - np.median(kf, 0), axis=1))
+        local = (points - kf.mean(0)) @ frame.T
+        extent = (kf - kf.mean(0)) @ frame.T
+        inside = (local >= extent.min(0) - margin) & (local <= extent.max(0) + margin)
+        points = points[inside.all(1)]
+    if len(points) > max_points:
+        points = points[np.random.default_rng(0).choice(len(points), max_points, replace=False)]
+    return points
+
+
+def _query_centres(results: Sequence, gt: Mapping | None) -> tuple[dict, dict]:
+    """name -> (status, camera centre) of the queries with a pose; name -> true centre."""
+    from dran_lightning.localization.evaluation import rotation_matrices
+
+    queries = {}
+    for r in results:
+        if r.q_from_world is not None:
+            pose = r.q_from_world.double()
+            queries[r.name] = (r.status, camera_centres(pose.R.numpy(), pose.t.numpy()))
+    names = {r.name for r in results}
+    truth = {
+        name: camera_centres(rotation_matrices(np.asarray(q, float)[None])[0], t)
+        for name, (q, t) in (gt or {}).items()
+        if name in names
+    }
+    return queries, truth
+
+
+def _plot_map(ax, dims, frame, points, kf, queries, truth, results, num_points: int) -> None:
+    """One panel of the map view: points, keyframes, queries by status, ground truth."""
+
+    def xyz(p):
+        return [(np.atleast_2d(p) @ frame.T)[:, i] for i in dims]
+
+    ax.scatter(*xyz(points), s=0.5, color="0.55", alpha=0.5, label=f"{num_points} map points")
+    ax.scatter(*xyz(kf), s=18, marker="^", color="#2563eb", label=f"{len(kf)} keyframes")
+    for status, colour in STATUS_COLOURS.items():
+        found = [c for s, c in queries.values() if s == status]
+        count = sum(r.status == status for r in results)
+        if not count:
+            continue
+        label = f"{status} ({count}{', no pose' if status == 'failed' else ''})"
+        if found:
+            ax.scatter(*xyz(np.stack(found)), s=40, color=colour, edgecolor="black",
+                       linewidths=0.5, label=label, zorder=3)  # fmt: skip
+        else:
+            ax.scatter([], [], color=colour, label=label)
+    if truth:
+        ax.scatter(*xyz(np.stack(list(truth.values()))), s=40, marker="x", color="black",
+                   label="ground truth", zorder=4)  # fmt: skip
+        for name, true in truth.items():
+            if name in queries:
+                ax.plot(*xyz(np.stack([true, queries[name][1]])), color="black", linewidth=0.8)
+
+
 def map_view(model, results: Sequence, gt: Mapping[str, tuple] | None = None, max_points=30000):
     """The 3D view of a run (a matplotlib figure): map points, keyframes, queries by status.
 
@@ -278,60 +339,15 @@ def map_view(model, results: Sequence, gt: Mapping[str, tuple] | None = None, ma
         results: ``QueryResult`` list; failed queries are counted in the legend.
         gt: optional name -> (qvec, tvec) ground truth: true centres (black) and error lines.
     """
-    from dran_lightning.localization.evaluation import rotation_matrices
-
-    R_kf, t_kf = model.R_cam_from_world, model.t_cam_from_world
-    kf = camera_centres(R_kf, t_kf)
-    frame = _scene_frame(R_kf, kf)
-    points = model.points3D
-    if len(points):  # the points near the cameras: a box around them, margin the median depth
-        margin = np.median(np.linalg.norm(points - np.median(kf, 0), axis=1))
-        local = (points - kf.mean(0)) @ frame.T
-        extent = (kf - kf.mean(0)) @ frame.T
-        inside = (local >= extent.min(0) - margin) & (local <= extent.max(0) + margin)
-        points = points[inside.all(1)]
-    if len(points) > max_points:
-        points = points[np.random.default_rng(0).choice(len(points), max_points, replace=False)]
-    queries = {}
-    for r in results:
-        if r.q_from_world is not None:
-            pose = r.q_from_world.double()
-            queries[r.name] = (r.status, camera_centres(pose.R.numpy(), pose.t.numpy()))
-    truth = {}
-    for name, (q, t) in (gt or {}).items():
-        if name in {r.name for r in results}:
-            truth[name] = camera_centres(rotation_matrices(np.asarray(q, float)[None])[0], t)
-
+    kf = camera_centres(model.R_cam_from_world, model.t_cam_from_world)
+    frame = _scene_frame(model.R_cam_from_world, kf)
+    points = _nearby_points(model, kf, frame, max_points)
+    queries, truth = _query_centres(results, gt)
     figure = new_figure(WIDTH_PX, 800)
     ax3d = figure.add_subplot(1, 2, 1, projection="3d")
     ax2d = figure.add_subplot(1, 2, 2)
     for ax, dims in ((ax3d, (0, 1, 2)), (ax2d, (0, 1))):
-
-        def xyz(p, dims=dims):
-            return [(np.atleast_2d(p) @ frame.T)[:, i] for i in dims]
-
-        ax.scatter(
-            *xyz(points), s=0.5, color="0.55", alpha=0.5, label=f"{len(model.points3D)} map points"
-        )
-        ax.scatter(*xyz(kf), s=18, marker="^", color="#2563eb", label=f"{len(kf)} keyframes")
-        for status, colour in STATUS_COLOURS.items():
-            found = [c for s, c in queries.values() if s == status]
-            count = sum(r.status == status for r in results)
-            if not count:
-                continue
-            label = f"{status} ({count}{', no pose' if status == 'failed' else ''})"
-            if found:
-                ax.scatter(*xyz(np.stack(found)), s=40, color=colour, edgecolor="black",
-                           linewidths=0.5, label=label, zorder=3)  # fmt: skip
-            else:
-                ax.scatter([], [], color=colour, label=label)
-        if truth:
-            ax.scatter(*xyz(np.stack(list(truth.values()))), s=40, marker="x", color="black",
-                       label="ground truth", zorder=4)  # fmt: skip
-            for name, true in truth.items():
-                if name in queries:
-                    ends = np.stack([true, queries[name][1]])
-                    ax.plot(*xyz(ends), color="black", linewidth=0.8)
+        _plot_map(ax, dims, frame, points, kf, queries, truth, results, len(model.points3D))
     everything = np.concatenate([points, kf] + [c[None] for _, c in queries.values()]) @ frame.T
     lo, hi = everything.min(0), everything.max(0)
     ax3d.set_box_aspect(np.maximum(hi - lo, 1e-3 * (hi - lo).max()))
