@@ -144,19 +144,7 @@ def extract_and_match(
         groups = {(camera_model, None): list(names)}
         mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.AUTO
     else:
-        missing = [n for n in names if n not in cameras]
-        if missing:
-            raise ValueError(
-                f"no intrinsics for {len(missing)} images of {images}, e.g. {missing[0]!r}: the "
-                "camera list must name every image of the folder"
-            )
-        groups = {}
-        for name in names:
-            e = cameras[name]
-            groups.setdefault((e.model, ",".join(repr(float(p)) for p in e.params)), []).append(
-                name
-            )
-        mode = pycolmap.CameraMode.SINGLE
+        groups, mode = _camera_groups(images, names, cameras), pycolmap.CameraMode.SINGLE
     logger.info("extracting SIFT features of %d images in %s", len(names), images)
     for (model, params), group in groups.items():
         reader = pycolmap.ImageReaderOptions(camera_model=model)
@@ -175,6 +163,24 @@ def extract_and_match(
     logger.info("matching the features (%s) and verifying the pairs", matcher)
     match = pycolmap.match_exhaustive if matcher == "exhaustive" else pycolmap.match_sequential
     match(database, device=pycolmap.Device.cpu)
+
+
+def _camera_groups(
+    images: Path, names: Sequence[str], cameras: Mapping[str, QueryEntry]
+) -> dict[tuple[str, str], list[str]]:
+    """The images of ``names`` grouped by their intrinsics ``(model, "p1,p2,...")``."""
+    missing = [n for n in names if n not in cameras]
+    if missing:
+        raise ValueError(
+            f"no intrinsics for {len(missing)} images of {images}, e.g. {missing[0]!r}: the "
+            "camera list must name every image of the folder"
+        )
+    groups: dict[tuple[str, str], list[str]] = {}
+    for name in names:
+        entry = cameras[name]
+        key = (entry.model, ",".join(repr(float(p)) for p in entry.params))
+        groups.setdefault(key, []).append(name)
+    return groups
 
 
 def _check_extracted(
