@@ -12,12 +12,9 @@ only when it also passes, in this order:
    - from a PnP pose: that PnP's inliers still agree with the refined pose, their median
      reprojection error within the RANSAC threshold (a refinement that drifts away from the
      matches that produced its start is not trusted);
-   - from the top-1 keyframe (every candidate failed PnP, and in mode R+A, which matches the
-     top-1 keyframe's points for this check): at least ``pnp_min_inliers`` matches of one
-     candidate reproject within the RANSAC threshold.
-
-4. **From a prior** (no matches, by design): the refinement moved the camera by less than
-   ``PRIOR_MAX_ROTATION`` degrees and half the median depth of the points it aligned.
+   - from the fallback start (the top-1 keyframe's pose, or a prior pose, when every candidate
+     failed PnP; in mode R+A, which matches the refined keyframes' points for this check): at
+     least ``pnp_min_inliers`` matches of one candidate reproject within the RANSAC threshold.
 
 A pose that fails is returned with the status of its start (``pnp_only``, ``retrieval_only``,
 ``prior_only``) and the reason in ``QueryResult.message``.
@@ -30,8 +27,6 @@ from collections.abc import Sequence
 import torch
 
 from dran_lightning.geometry import Camera, Pose
-
-PRIOR_MAX_ROTATION = 30.0
 
 
 def reprojection_errors(
@@ -67,7 +62,6 @@ def map_extent(keyframe_centres: torch.Tensor, scene_depth: float) -> float:
 
 def refinement_problem(
     refined: Pose,
-    start: Pose,
     camera: Camera,
     keyframe_centres: torch.Tensor,
     extent: float,
@@ -75,17 +69,15 @@ def refinement_problem(
     min_support: int,
     inliers: tuple[torch.Tensor, torch.Tensor] | None = None,
     support: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None,
-    depth: float | None = None,
 ) -> str:
-    """Why the ``refined`` pose (started from ``start``) is not trusted, "" when it is.
+    """Why the ``refined`` pose is not trusted, "" when it is.
 
     Args:
-        refined, start: world-to-query poses; camera: the query camera of the network input.
+        refined: the world-to-query pose; camera: the query camera of the network input.
         keyframe_centres: ``(M, 3)`` keyframe camera centres; extent: :func:`map_extent`.
         max_error: the RANSAC threshold in pixels; min_support: matches a pose needs.
         inliers: ``(p2d, p3d)`` of the PnP that gave ``start`` (check 3, PnP start).
-        support: per keyframe ``(p2d, p3d)`` matches (check 3, keyframe start).
-        depth: median depth of the aligned points from ``start`` (check 4, prior start).
+        support: per keyframe ``(p2d, p3d)`` matches (check 3, fallback start).
     """
     centre = refined.to("cpu", torch.float64).inv().t
     distance = float(torch.linalg.vector_norm(keyframe_centres - centre, dim=-1).min())
@@ -107,15 +99,5 @@ def refinement_problem(
             return (
                 f"only {agreeing} matches agree with the refined pose within {max_error:.3g} px "
                 f"(needs {min_support})"
-            )
-    if depth is not None:
-        # start o refined^-1 takes the refined camera to the start's: its translation is the
-        # distance between the two camera centres
-        moved = start.to("cpu", torch.float64) @ refined.to("cpu", torch.float64).inv()
-        dR, dt = moved.magnitude()
-        if float(dR) > PRIOR_MAX_ROTATION or float(dt) > 0.5 * depth:
-            return (
-                f"the refinement moved the prior by {float(dR):.3g} deg and {float(dt):.3g} "
-                f"(limits {PRIOR_MAX_ROTATION:g} deg, half the scene depth {0.5 * depth:.3g})"
             )
     return ""

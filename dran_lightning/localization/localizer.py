@@ -402,8 +402,8 @@ class Localizer:
         )
 
     def _prior_observers(self, prior: Pose, camera: Camera) -> tuple[list[int], str]:
-        """The keyframes whose features the LM uses from a prior pose: the nearest ones (by camera
-        centre; ``refine_candidates`` of them) that look the same way (optical axes within
+        """The candidates of a prior pose: the nearest keyframes (by camera centre;
+        ``prior_candidates`` of them) that look the same way (optical axes within
         ``PRIOR_MAX_ANGLE``: the features are not viewpoint invariant) and see at least
         ``MIN_PRIOR_POINTS`` of their points inside the query image from the prior; and a
         reason when there are none."""
@@ -419,7 +419,7 @@ class Localizer:
             best = max(best, count)
             if count >= MIN_PRIOR_POINTS:
                 observers.append(index)
-            if len(observers) == self.options.refine_candidates:
+            if len(observers) == self.options.prior_candidates:
                 break
         if not observers:
             return [], (
@@ -431,17 +431,22 @@ class Localizer:
     def _localize_one(
         self, query: PreparedQuery, maps: QueryMaps, network_seconds: float, return_details: bool
     ) -> QueryResult:
-        if query.prior is not None:
-            return self._localize_from_prior(query, maps, network_seconds, return_details)
+        """The candidates (retrieved, given, or the keyframes near a prior), their matches and
+        PnP, then the LM from the best PnP pose, or from the fallback start (the prior, else the
+        top-1 keyframe's pose) without one."""
         opts, db = self.options, self.database
-        retrieval = self._retrieve(maps, query.candidates)
-        top1 = retrieval.candidates[0]
         subset = self.light_subset if opts.mode == "light" else None
+        if query.prior is not None:
+            retrieval = Retrieval((), (), (), 0.0)
+            candidates, message = self._prior_observers(query.prior, query.camera)
+            start, status = query.prior, QueryStatus.PRIOR_ONLY
+        else:
+            retrieval = self._retrieve(maps, query.candidates)
+            candidates, message = list(retrieval.candidates), ""
+            start, status = db.poses[candidates[0]], QueryStatus.RETRIEVAL_ONLY
         rerank = None
-        if opts.mode != "R+A":
-            rerank = rerank_candidates(
-                db, retrieval.candidates, maps.hypercolumn, query.camera, opts, subset
-            )
+        if opts.mode != "R+A" and candidates:
+            rerank = rerank_candidates(db, candidates, maps.hypercolumn, query.camera, opts, subset)
         ranked = rerank.ranked() if rerank else []
         winner = ranked[0] if ranked else None
         evidence: dict = {}
@@ -451,38 +456,26 @@ class Localizer:
             mask = torch.from_numpy(winner.pnp.inlier_mask)
             evidence["inliers"] = (winner.p2d[mask], winner.p3d[mask])
         else:
-            T_init, status = db.poses[top1], QueryStatus.RETRIEVAL_ONLY
-            observers = [top1] if opts.mode == "R+A" else list(retrieval.candidates)
-            message = "" if opts.mode == "R+A" else "no candidate passed PnP"
+            T_init = start
+            if query.prior is not None or opts.mode == "R+A":
+                observers = candidates[: opts.refine_candidates if query.prior is not None else 1]
+            else:
+                observers = candidates  # the reference's fallback: every candidate's points
             if rerank is not None:
+                message = message or "no candidate passed PnP"
                 evidence["support"] = [(c.p2d, c.p3d) for c in rerank.candidates]
         tic, refinement = time.perf_counter(), None
-        if opts.mode != "R+P":
+        if opts.mode != "R+P" and observers:
             refinement = self._refine(observers, maps, query.camera, T_init)
         seconds = {"network": network_seconds, "refinement": time.perf_counter() - tic}
-        if opts.mode == "R+A" and refinement.pose is not None:  # matches to check it against
-            tic = time.perf_counter()
-            evidence["support"] = candidate_matches(db, [top1], maps.hypercolumn, opts, subset)
+        if rerank is None and refinement is not None and refinement.pose is not None:
+            tic = time.perf_counter()  # R+A: matches to check the refined pose against
+            evidence["support"] = candidate_matches(db, observers, maps.hypercolumn, opts, subset)
             seconds["matching"] = time.perf_counter() - tic
+        keyframe = winner.keyframe if winner else (candidates[0] if candidates else None)
         return self._result(
             query, maps, T_init, status, message, refinement, evidence,
-            retrieval, rerank, winner.keyframe if winner else top1, winner, seconds,
-            return_details,
-        )  # fmt: skip
-
-    def _localize_from_prior(
-        self, query: PreparedQuery, maps: QueryMaps, network_seconds: float, return_details: bool
-    ) -> QueryResult:
-        """Refine the caller's prior pose against the keyframes that see most of the map from it."""
-        tic = time.perf_counter()
-        observers, message = self._prior_observers(query.prior, query.camera)
-        refinement = self._refine(observers, maps, query.camera, query.prior) if observers else None
-        evidence = {"depth": self._median_depth(observers, query.prior)} if observers else {}
-        return self._result(
-            query, maps, query.prior, QueryStatus.PRIOR_ONLY, message, refinement, evidence,
-            Retrieval((), (), (), 0.0), None, observers[0] if observers else None, None,
-            {"network": network_seconds, "refinement": time.perf_counter() - tic},
-            return_details,
+            retrieval, rerank, keyframe, winner, seconds, return_details,
         )  # fmt: skip
 
     def _median_depth(self, keyframes: Sequence[int], q_from_world: Pose) -> float:
@@ -501,7 +494,7 @@ class Localizer:
         pose = T_init
         if refinement is not None and refinement.pose is not None:
             problem = refinement_problem(
-                refinement.pose, T_init, query.camera, self._keyframe_centres, self._map_extent,
+                refinement.pose, query.camera, self._keyframe_centres, self._map_extent,
                 pnp_threshold(self.options, query.camera), self.options.pnp_min_inliers,
                 **evidence,
             )  # fmt: skip

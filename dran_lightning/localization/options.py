@@ -42,6 +42,8 @@ class LocalizerOptions:
             in the reference): on junk queries (noise, mirrored images) RANSAC still finds tens
             of consistent matches, but among thousands.
         refine_candidates: candidates (best inlier counts first) whose features the LM uses.
+        prior_candidates: with a prior pose, the keyframes near it (nearest first) that are
+            matched and re-ranked in place of the retrieval's.
         lm_iters: LM iterations per level (reference: 100 CMU, 150 Aachen).
         lm_damping: None = the checkpoint's learned per-level damping (the reference); a number
             = that fixed damping for every level and DoF (for a model whose damping, learned
@@ -69,6 +71,7 @@ class LocalizerOptions:
     pnp_min_inliers: int = 12
     pnp_min_inlier_ratio: float = 0.1
     refine_candidates: int = 1
+    prior_candidates: int = 2
     lm_iters: int = 100
     lm_damping: float | None = None
     light_points: int = 512
@@ -87,7 +90,9 @@ class LocalizerOptions:
                 re.compile(self.retrieval_filter)
             except re.error as err:
                 raise ValueError(f"retrieval_filter {self.retrieval_filter!r}: {err}") from None
-        for name in ("retrieval_top_k", "num_candidates", "refine_candidates", "lm_iters"):
+        for name in (
+            "retrieval_top_k", "num_candidates", "refine_candidates", "prior_candidates", "lm_iters"
+        ):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 

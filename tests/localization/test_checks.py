@@ -6,7 +6,6 @@ import torch
 
 from dran_lightning.geometry import Camera, Pose
 from dran_lightning.localization.checks import (
-    PRIOR_MAX_ROTATION,
     count_agreeing,
     map_extent,
     refinement_problem,
@@ -56,20 +55,15 @@ def test_each_check_rejects_what_it_should():
     common = {"camera": CAMERA, "keyframe_centres": CENTRES, "extent": 4.0, "max_error": 3.0,
               "min_support": 12}  # fmt: skip
     small = moved(pose, dx=0.002)
-    assert refinement_problem(small, pose, inliers=(p2d, p3d), **common) == ""
-    assert refinement_problem(small, pose, support=[(p2d, p3d)], **common) == ""
-    assert refinement_problem(small, pose, depth=6.0, **common) == ""
+    assert refinement_problem(small, inliers=(p2d, p3d), **common) == ""
+    assert refinement_problem(small, support=[(p2d, p3d)], **common) == ""
 
     far = Pose(pose.R, torch.tensor([-20.0, 0, 0], dtype=torch.float64))  # camera at x = 20
-    assert "from the nearest keyframe" in refinement_problem(far, pose, **common)
+    assert "from the nearest keyframe" in refinement_problem(far, **common)
     drifted = moved(pose, dx=0.4)
-    assert "PnP inliers reproject" in refinement_problem(
-        drifted, pose, inliers=(p2d, p3d), **common
-    )
-    assert "matches agree" in refinement_problem(drifted, pose, support=[(p2d, p3d)], **common)
+    assert "PnP inliers reproject" in refinement_problem(drifted, inliers=(p2d, p3d), **common)
+    assert "matches agree" in refinement_problem(drifted, support=[(p2d, p3d)], **common)
+    turned = moved(pose, angle=3.0)
+    assert "matches agree" in refinement_problem(turned, support=[(p2d, p3d)], **common)
     few = [(p2d[:11], p3d[:11])]
-    assert "only 11 matches agree" in refinement_problem(small, pose, support=few, **common)
-    turned = moved(pose, angle=PRIOR_MAX_ROTATION + 1)
-    assert "moved the prior" in refinement_problem(turned, pose, depth=6.0, **common)
-    assert "moved the prior" in refinement_problem(moved(pose, dx=3.5), pose, depth=6.0, **common)
-    assert refinement_problem(moved(pose, dx=2.5), pose, depth=6.0, **common) == ""
+    assert "only 11 matches agree" in refinement_problem(small, support=few, **common)

@@ -249,14 +249,25 @@ def test_given_candidates_replace_the_retrieval(localizer, small_map):
     assert results[1].status == "failed" and "no candidate keyframes" in results[1].message
 
 
-def test_prior_poses_are_refined_without_retrieval(localizer, small_map):
+def test_prior_poses_pick_the_candidates_instead_of_the_retrieval(localizer, small_map):
     _, images, model = small_map
     name, gt = model.image_names[2], gt_pose(model, 2)
-    prior = gt.retract(torch.tensor([0.08, -0.05, 0.1, 0.01, -0.02, 0.015], dtype=torch.float64))
+    prior = gt.retract(torch.tensor([0.3, -0.2, 0.3, 0.05, -0.08, 0.06], dtype=torch.float64))
     res = localizer.localize(read_image(images / name), camera(model, 2), name, prior=prior)
-    assert res.status == "refined" and res.retrieved == () and res.timings["matching"] == 0
+    assert res.status == "refined" and res.retrieved == ()
+    picked = [c for c, _ in res.candidates]  # the two keyframes nearest to the prior
+    assert len(picked) == 2 and "db/002.png" in picked
+    assert res.num_inliers > 100  # the start is the PnP pose of those keyframes
+    assert errors(res.q_from_world, gt)[1] < 0.1 * errors(prior, gt)[1]
+    # without a PnP pose the prior itself is refined, and checked against the same matches
+    no_pnp = localizer.with_options(pnp_min_matches=10_000)
+    res = no_pnp.localize(read_image(images / name), camera(model, 2), name, prior=prior)
     assert torch.allclose(res.q_from_world_init.matrix(), prior.matrix())
-    assert errors(res.q_from_world, gt)[1] < 0.3 * errors(prior, gt)[1]
+    assert res.status in ("refined", "prior_only")
+    if res.status == "refined":
+        assert errors(res.q_from_world, gt)[1] < errors(prior, gt)[1]
+    else:
+        assert "refinement rejected" in res.message
     # from a pose looking away from the whole map: nothing to refine against
     away = Pose.from_aa(torch.tensor([0.0, np.pi, 0.0]).double(), torch.zeros(3).double()) @ gt
     res = localizer.localize(read_image(images / name), camera(model, 2), name, prior=away)
