@@ -120,44 +120,55 @@ def evaluate_poses(
             f"thresholds must be finite positive (meters, degrees) pairs, got {thresholds}"
         )
     names = list(gt)
-    found = [n for n in names if n in estimates]
-    extra = [n for n in estimates if n not in gt]
+    index = {name: i for i, name in enumerate(names)}
+    found = [(index[n], pose) for n, pose in estimates.items() if n in index]
     if estimates and not found:
+        extra = next(iter(estimates))
         raise ValueError(
             f"none of the {len(estimates)} estimated poses has a name of the ground truth "
-            f"(estimates e.g. {extra[0]!r}, ground truth e.g. {names[0]!r}): the names must "
+            f"(estimates e.g. {extra!r}, ground truth e.g. {names[0]!r}): the names must "
             "be the same image paths"
         )
     if not estimates:
         logger.warning("no estimated pose: all %d queries count as failed", len(names))
-    elif extra:
+    elif len(found) < len(estimates):
+        extra = next(n for n in estimates if n not in index)
         logger.warning(
             "%d estimated poses have no ground truth and are ignored (e.g. %r)",
-            len(extra),
-            extra[0],
+            len(estimates) - len(found),
+            extra,
         )
     dt = np.full(len(names), np.inf)
     dR = np.full(len(names), 180.0)
+    missing = np.ones(len(names), bool)
     if found:
-        idx = np.array([names.index(n) for n in found])
-        q_gt = np.stack([gt[n][0] for n in found])
-        t_gt = np.stack([gt[n][1] for n in found])
-        q = np.stack([estimates[n][0] for n in found])
-        t = np.stack([estimates[n][1] for n in found])
-        dt[idx], dR[idx] = pose_errors(rotation_matrices(q_gt), t_gt, rotation_matrices(q), t)
-    missing = np.array([n not in estimates for n in names])
-    conditions = np.array([condition_of(n) for n in names])
-    groups = [ALL, *sorted(set(conditions.tolist()))] if len(set(conditions)) > 1 else [ALL]
-    stats = {}
-    for cond in groups:
-        sel = np.ones(len(names), bool) if cond == ALL else conditions == cond
-        recall = tuple(float(np.mean((dt[sel] <= t) & (dR[sel] <= r))) for t, r in thresholds)
-        stats[cond] = ConditionStats(
-            num_queries=int(sel.sum()),
-            num_missing=int(missing[sel].sum()),
-            recall=recall,
-            median_t=float(np.median(dt[sel])),
-            median_R=float(np.median(dR[sel])),
-        )
-    errors = {n: (float(dt[i]), float(dR[i])) for i, n in enumerate(names)}
+        idx = np.fromiter((i for i, _ in found), dtype=np.int64, count=len(found))
+        poses = [gt[names[i]] for i in idx] + [pose for _, pose in found]
+        R = rotation_matrices(np.array([q for q, _ in poses], dtype=np.float64))
+        t = np.array([t for _, t in poses], dtype=np.float64)
+        n = len(idx)
+        dt[idx], dR[idx] = pose_errors(R[:n], t[:n], R[n:], t[n:])
+        missing[idx] = False
+    stats = {ALL: _group_stats(dt, dR, missing, thresholds)}
+    groups, inverse = np.unique([condition_of(n) for n in names], return_inverse=True)
+    if len(groups) > 1:
+        order = np.argsort(inverse, kind="stable")  # the queries of each condition contiguous
+        bounds = np.searchsorted(inverse[order], np.arange(len(groups) + 1))
+        for g, cond in enumerate(groups.tolist()):
+            sel = order[bounds[g] : bounds[g + 1]]
+            stats[cond] = _group_stats(dt[sel], dR[sel], missing[sel], thresholds)
+    errors = dict(zip(names, zip(dt.tolist(), dR.tolist())))
     return Evaluation(thresholds=thresholds, errors=errors, stats=stats)
+
+
+def _group_stats(
+    dt: np.ndarray, dR: np.ndarray, missing: np.ndarray, thresholds: Sequence[tuple[float, float]]
+) -> ConditionStats:
+    """The :class:`ConditionStats` of one group's errors ``dt, dR, missing: (n,)``."""
+    return ConditionStats(
+        num_queries=len(dt),
+        num_missing=int(missing.sum()),
+        recall=tuple(float(np.mean((dt <= t) & (dR <= r))) for t, r in thresholds),
+        median_t=float(np.median(dt)),
+        median_R=float(np.median(dR)),
+    )
