@@ -29,9 +29,9 @@ from typing import Literal
 
 import numpy as np
 
-from dran_lightning.io.lists import QueryEntry
+from dran_lightning.io.images import IMAGE_SUFFIXES
+from dran_lightning.io.lists import QueryEntry, infer_query_entry
 
-IMAGE_SUFFIXES = (".bmp", ".jpeg", ".jpg", ".pgm", ".png", ".ppm", ".tif", ".tiff", ".webp")
 DATABASE_NAME = "database.db"
 Matcher = Literal["exhaustive", "sequential"]
 
@@ -380,11 +380,7 @@ def build_map_from_poses(
 
 
 def _require_exif(images: Path, names: Sequence[str]) -> None:
-    import pycolmap
-
-    without = [
-        n for n in names if not pycolmap.infer_camera_from_image(images / n).has_prior_focal_length
-    ]
+    without = [n for n in names if infer_query_entry(images, n).intrinsics != "exif"]
     if without:
         raise ValueError(
             f"no intrinsics for {len(without)} of {len(names)} images (no EXIF focal length, "

@@ -73,7 +73,7 @@ def register(subparsers) -> None:
     )
     options.add_argument(
         "--queries", type=Path, nargs="+", required=True,
-        help="query lists 'name MODEL W H params...' (paths or glob patterns)",
+        help="query lists 'name MODEL W H params...' or 'name' (camera from EXIF; paths or globs)",
     )  # fmt: skip
     options.add_argument("--output", type=Path, required=True, help="POSES.txt to write")
     options.add_argument(
@@ -199,8 +199,8 @@ def run_localize(args: argparse.Namespace) -> int:
 
     args = _resolve(args)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    entries = read_query_lists(args.queries)
     query_images = args.query_images or args.images
+    entries = read_query_lists(args.queries, query_images)
     with ResultFiles(args.output, args.log, args.export_pairs, resume=args.resume) as files:
         skipped = sum(e.name in files.done for e in entries)
         localizer = _make_localizer(args)

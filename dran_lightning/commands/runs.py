@@ -64,13 +64,15 @@ def localize_into(
     on_result: Callable | None = None,
 ) -> Run:
     """Localize the ``entries`` that ``files`` (a ``ResultFiles``) has not done yet, writing each
-    result as it comes; stops cleanly on SIGINT / SIGTERM.
+    result as it comes; stops cleanly on SIGINT / SIGTERM. Each log record also says where the
+    query's camera came from (``"intrinsics"``: the entry's ``list``, ``exif`` or ``default``).
 
     Args:
         on_result: called with each result, with its ``details`` (e.g. to draw it), before the
             details are dropped (the run keeps the results without them).
     """
     todo = [e for e in entries if e.name not in files.done]
+    intrinsics = {e.name: e.intrinsics for e in todo}
     run = Run([], len(todo))
     try:
         with stop_on_signals():
@@ -78,7 +80,8 @@ def localize_into(
                 todo, image_root, batch_size, progress=True, return_details=on_result is not None,
                 candidates=candidates, priors=priors,
             ):  # fmt: skip
-                files.add(result.name, result.colmap_pose(), result.to_record(), result.retrieved)
+                record = {**result.to_record(), "intrinsics": intrinsics[result.name]}
+                files.add(result.name, result.colmap_pose(), record, result.retrieved)
                 if on_result is not None:
                     on_result(result)
                 run.results.append(replace(result, details=None))

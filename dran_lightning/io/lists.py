@@ -2,7 +2,9 @@
 
 - Query lists (``queries_with_intrinsics.txt``): one line per query, ``name MODEL W H params...``
   with the COLMAP camera model and its parameters in COLMAP's pixel convention (the +0.5 shift is
-  removed only when a :class:`~dran_lightning.geometry.Camera` is built from the entry).
+  removed only when a :class:`~dran_lightning.geometry.Camera` is built from the entry). A line
+  holding only ``name`` gets the camera of :func:`infer_query_entry` (the image's EXIF focal
+  length, else a default field of view), which needs the image root.
 - Pose files (``POSES.txt``, ``gt_poses.txt``): one line per image, ``name qw qx qy qz tx ty tz``,
   world-to-camera (``x_cam = R(q) x_world + t``), Hamilton quaternion with the scalar first.
 - Pairs files (hloc retrieval, ``pairs-query-netvlad50.txt``): one line ``query db`` per pair, the
@@ -24,12 +26,21 @@ Query cameras must be plausible (:func:`check_camera_params`, the field is named
 from __future__ import annotations
 
 import glob
+import logging
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
+
+logger = logging.getLogger(__name__)
+
+IntrinsicsSource = Literal["list", "exif", "default"]
+#: The focal length of an image without EXIF data, in units of its longer side (hloc's and
+#: COLMAP's ``infer_camera_from_image``: a horizontal field of view of about 45 degrees).
+DEFAULT_FOCAL_FACTOR = 1.2
 
 
 @dataclass(frozen=True)
@@ -41,6 +52,9 @@ class QueryEntry:
         model: COLMAP camera model name (e.g. ``PINHOLE``).
         width, height: image size in pixels.
         params: ``(P,)`` float64 COLMAP camera parameters (pixel centre at +0.5).
+        intrinsics: where the camera comes from: ``"list"`` (a query list, or a benchmark's
+            intrinsics file), ``"exif"`` (the image's EXIF focal length) or ``"default"`` (the
+            default field of view), see :func:`infer_query_entry`.
     """
 
     name: str
@@ -48,6 +62,7 @@ class QueryEntry:
     width: int
     height: int
     params: tuple[float, ...]
+    intrinsics: IntrinsicsSource = "list"
 
     def camera(self):
         """The entry as a :class:`~dran_lightning.geometry.Camera` (our pixel convention)."""
@@ -88,21 +103,33 @@ def _data_lines(path: Path) -> Iterable[tuple[int, list[str]]]:
             ) from None
 
 
-def read_query_list(path: str | Path) -> list[QueryEntry]:
-    """Parse an hloc query list ``name MODEL W H params...``.
+def read_query_list(path: str | Path, image_root: str | Path | None = None) -> list[QueryEntry]:
+    """Parse an hloc query list ``name MODEL W H params...`` (or ``name`` alone).
 
     The camera model is validated by building its :class:`Camera` (unknown model or wrong number of
     parameters is an error naming the line). Duplicate names are rejected.
 
+    Args:
+        image_root: the root of the query images; a line with a name alone gets the camera of
+            :func:`infer_query_entry` from the image there (without a root it is an error).
+
     Raises:
         FileNotFoundError: the file does not exist.
-        ValueError: a malformed line (``<path>:<line>: ...``) or an empty list.
+        ValueError: a malformed line (``<path>:<line>: ...``), a name-only line whose image cannot
+            be read, or an empty list.
     """
     path = Path(path)
     entries: list[QueryEntry] = []
     seen: dict[str, int] = {}
     for lineno, tokens in _data_lines(path):
         where = f"{path}:{lineno}"
+        if len(tokens) == 1:
+            if tokens[0] in seen:
+                raise ValueError(f"{where}: query {tokens[0]!r} already listed on line "
+                                 f"{seen[tokens[0]]}")  # fmt: skip
+            entries.append(_inferred_entry(where, image_root, tokens[0]))
+            seen[tokens[0]] = lineno
+            continue
         if len(tokens) < 5:
             raise ValueError(
                 f"{where}: expected 'name MODEL W H params...', got {len(tokens)} fields: "
@@ -135,9 +162,61 @@ def read_query_list(path: str | Path) -> list[QueryEntry]:
     return entries
 
 
-def read_query_lists(patterns: Iterable[str | Path]) -> list[QueryEntry]:
+def _inferred_entry(where: str, image_root: str | Path | None, name: str) -> QueryEntry:
+    if image_root is None:
+        raise ValueError(f"{where}: {name!r} has no camera, and no image root was given to read "
+                         "it from the image")  # fmt: skip
+    try:
+        return infer_query_entry(image_root, name)
+    except (FileNotFoundError, ValueError) as err:
+        raise ValueError(f"{where}: no camera for {name!r}: {err}") from None
+
+
+def infer_query_entry(image_root: str | Path, name: str) -> QueryEntry:
+    """The camera of an image that no list describes, as hloc's ``infer_camera_from_image``.
+
+    COLMAP's image reader (``pycolmap.infer_camera_from_image``, the reader ``dran map`` uses)
+    gives a ``SIMPLE_RADIAL`` camera with ``k = 0`` and the principal point at the image centre;
+    its focal length is the EXIF one where the image has it (``FocalLengthIn35mmFilm`` scaled by
+    the image diagonal over the 35 mm frame's 43.3 mm, which is ``f35 / 36 * max(w, h)`` for a
+    3:2 image; else ``FocalLength`` with the sensor size of COLMAP's camera list or the focal
+    plane resolution), else ``DEFAULT_FOCAL_FACTOR * max(w, h)``. An EXIF focal length that fails
+    :func:`check_camera_params` is replaced by the default, with a warning.
+
+    Returns:
+        the entry, its ``intrinsics`` ``"exif"`` or ``"default"``.
+
+    Raises:
+        FileNotFoundError: no image file ``image_root / name``. ValueError: it cannot be decoded.
+    """
+    import pycolmap
+
+    path = Path(image_root) / name
+    if not path.is_file():
+        raise FileNotFoundError(f"image file not found: {path}")
+    try:
+        camera = pycolmap.infer_camera_from_image(path)
+    except ValueError:
+        raise ValueError(f"cannot decode image file {path}") from None
+    width, height = int(camera.width), int(camera.height)
+    f, cx, cy, _ = (float(v) for v in camera.params)
+    source: IntrinsicsSource = "exif" if camera.has_prior_focal_length else "default"
+    if source == "exif":
+        try:
+            check_camera_params("SIMPLE_RADIAL", width, height, (f, cx, cy, 0.0))
+        except ValueError as err:
+            logger.warning(
+                "%s: EXIF focal length not used (%s): the default field of view instead", path, err
+            )
+            f, source = DEFAULT_FOCAL_FACTOR * max(width, height), "default"
+    return QueryEntry(name, "SIMPLE_RADIAL", width, height, (f, cx, cy, 0.0), source)
+
+
+def read_query_lists(
+    patterns: Iterable[str | Path], image_root: str | Path | None = None
+) -> list[QueryEntry]:
     """The entries of several query lists, each given as a path or a glob pattern (files in
-    sorted order), in the order given.
+    sorted order), in the order given (``image_root``: see :func:`read_query_list`).
 
     Raises:
         FileNotFoundError: a pattern that matches no file.
@@ -151,7 +230,7 @@ def read_query_lists(patterns: Iterable[str | Path]) -> list[QueryEntry]:
         if not paths:
             raise FileNotFoundError(f"no query list matches {text}")
         for path in paths:
-            for entry in read_query_list(path):
+            for entry in read_query_list(path, image_root):
                 if entry.name in source:
                     raise ValueError(
                         f"query {entry.name!r} is listed in {source[entry.name]} and in {path}"

@@ -1,3 +1,5 @@
+import logging
+
 import numpy as np
 import pytest
 
@@ -137,3 +139,66 @@ def test_binary_file_as_list_names_the_file(tmp_path):
         read_poses(nul)
     with pytest.raises(IsADirectoryError, match="is a directory, not a list file"):
         read_query_list(tmp_path)
+
+
+def _jpeg(path, size, focal_35mm=None):
+    """A textured JPEG of ``size = (w, h)``, with an EXIF 35 mm equivalent focal length."""
+    from PIL import Image
+    from PIL.ExifTags import IFD, Base
+
+    pixels = (np.random.default_rng(0).random((size[1], size[0], 3)) * 255).astype(np.uint8)
+    exif = Image.Exif()
+    if focal_35mm is not None:
+        exif.get_ifd(IFD.Exif)[Base.FocalLengthIn35mmFilm] = focal_35mm
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(pixels).save(path, exif=exif)
+
+
+def test_cameras_inferred_from_exif_or_the_default_field_of_view(tmp_path, caplog):
+    pytest.importorskip("PIL", reason="Pillow writes the EXIF data of the test images")
+    from dran_lightning.io.lists import DEFAULT_FOCAL_FACTOR, infer_query_entry
+
+    _jpeg(tmp_path / "q/exif.jpg", (360, 240), focal_35mm=28)  # 3:2, as a 36 x 24 mm frame
+    _jpeg(tmp_path / "q/exif43.jpg", (400, 300), focal_35mm=50)
+    _jpeg(tmp_path / "q/plain.jpg", (400, 300))
+    _jpeg(tmp_path / "q/absurd.jpg", (400, 300), focal_35mm=65535)
+    e = infer_query_entry(tmp_path, "q/exif.jpg")
+    assert (e.name, e.model, e.width, e.height, e.intrinsics) == (
+        "q/exif.jpg", "SIMPLE_RADIAL", 360, 240, "exif")  # fmt: skip
+    np.testing.assert_allclose(e.params, [28 / 36 * 360, 180, 120, 0], rtol=1e-3)
+    # another aspect ratio: the 35 mm equivalent refers to the diagonal (43.27 mm, 500 px)
+    e = infer_query_entry(tmp_path, "q/exif43.jpg")
+    np.testing.assert_allclose(e.params[0], 50 * 500 / np.hypot(36, 24), rtol=1e-3)
+    e = infer_query_entry(tmp_path, "q/plain.jpg")
+    assert e.intrinsics == "default"
+    np.testing.assert_allclose(e.params, [DEFAULT_FOCAL_FACTOR * 400, 200, 150, 0])
+    with caplog.at_level(logging.WARNING):
+        e = infer_query_entry(tmp_path, "q/absurd.jpg")
+    assert e.intrinsics == "default" and e.params[0] == DEFAULT_FOCAL_FACTOR * 400
+    assert "EXIF focal length not used" in caplog.text
+    with pytest.raises(FileNotFoundError, match="image file not found"):
+        infer_query_entry(tmp_path, "q/none.jpg")
+    (tmp_path / "q/bad.jpg").write_bytes(b"not an image")
+    with pytest.raises(ValueError, match="cannot decode"):
+        infer_query_entry(tmp_path, "q/bad.jpg")
+
+
+def test_name_only_lines_get_the_inferred_camera(tmp_path):
+    pytest.importorskip("PIL", reason="Pillow writes the EXIF data of the test images")
+    _jpeg(tmp_path / "img/q/a.jpg", (360, 240), focal_35mm=28)
+    _jpeg(tmp_path / "img/q/b.jpg", (320, 240))
+    path = tmp_path / "q.txt"
+    path.write_text("q/a.jpg\nq/b.jpg\nq/c.png PINHOLE 640 480 500 500 320 240\n")
+    entries = read_query_list(path, tmp_path / "img")
+    assert [(e.name, e.intrinsics) for e in entries] == [
+        ("q/a.jpg", "exif"), ("q/b.jpg", "default"), ("q/c.png", "list")]  # fmt: skip
+    assert (entries[1].width, entries[1].height) == (320, 240)
+    entries[0].camera()  # a valid camera
+    with pytest.raises(ValueError, match=rf"{path}:1: 'q/a.jpg' has no camera, and no image root"):
+        read_query_list(path)
+    path.write_text("q/a.jpg\nq/missing.jpg\n")
+    with pytest.raises(ValueError, match=rf"{path}:2: no camera for 'q/missing.jpg': image file"):
+        read_query_list(path, tmp_path / "img")
+    path.write_text("q/a.jpg\nq/a.jpg\n")
+    with pytest.raises(ValueError, match="already listed on line 1"):
+        read_query_list(path, tmp_path / "img")
