@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "dran_lightning.commands.weights",
     "dran_lightning.commands.localize",
     "dran_lightning.commands.mapping",
+    "dran_lightning.commands.benchmark",
 )
 #: Exceptions whose message is the whole story (bad input, files, environment).
 USER_ERRORS = (OSError, ValueError)

@@ -15,12 +15,26 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 
-class Interrupted(Exception):
-    """A signal asked the run to stop."""
+class Interrupted(BaseException):
+    """A signal asked the run to stop (a ``BaseException``, as ``KeyboardInterrupt``, so that no
+    ``except Exception`` on the way turns it into an error)."""
 
     def __init__(self, signum: int):
         super().__init__(signal.Signals(signum).name)
         self.signum = signum
+
+
+SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+@contextmanager
+def _handling_signals(handler) -> Iterator[None]:
+    previous = {s: signal.signal(s, handler) for s in SIGNALS}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 @contextmanager
@@ -30,13 +44,17 @@ def stop_on_signals() -> Iterator[None]:
     def stop(signum, frame):
         raise Interrupted(signum)
 
-    signals = (signal.SIGINT, signal.SIGTERM)
-    previous = {s: signal.signal(s, stop) for s in signals}
-    try:
+    with _handling_signals(stop):
         yield
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+
+
+@contextmanager
+def defer_signals() -> Iterator[list[int]]:
+    """Note SIGINT and SIGTERM inside the block without stopping it (for writing what must be
+    written); yields the list of the signals received."""
+    received: list[int] = []
+    with _handling_signals(lambda signum, frame: received.append(signum)):
+        yield received
 
 
 @dataclass
@@ -90,8 +108,10 @@ def localize_into(
     return run
 
 
-def report(run: Run, total: int, skipped: int, output: Path) -> None:
-    """Print the summary of a run (and how to finish it when it was interrupted)."""
+def report(
+    run: Run, total: int, skipped: int, output: Path, hint: str = "rerun with --resume to finish"
+) -> None:
+    """Print the summary of a run (and, when it was interrupted, ``hint``: how to finish it)."""
     from dran_lightning.localization import summarize
 
     print(summarize(run.results))
@@ -101,6 +121,6 @@ def report(run: Run, total: int, skipped: int, output: Path) -> None:
         name = signal.Signals(run.interrupted).name
         print(
             f"interrupted by {name} after {len(run.results)} of {run.todo} queries; their results "
-            f"are in {output}; rerun with --resume to finish",
+            f"are in {output}; {hint}",
             file=sys.stderr,
         )

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import struct
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -66,20 +67,53 @@ def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
 _EXIF_SCAN = 1 << 17  # JPEG metadata segments precede the image data
 
 
-def exif_orientation(data: bytes) -> int | None:
-    """The EXIF orientation (1-8) of JPEG bytes, None without one (or for other formats)."""
+def _jpeg_segments(data: bytes) -> Iterator[tuple[int, bytes]]:
+    """``(marker, payload)`` of the segments of JPEG bytes before the image data (none for
+    other formats; a truncated header ends the walk)."""
     if data[:2] != b"\xff\xd8":
-        return None
+        return
     pos = 2
     while pos + 4 <= len(data) and data[pos] == 0xFF:
         marker, length = data[pos + 1], struct.unpack_from(">H", data, pos + 2)[0]
         if marker == 0xDA:  # start of scan: no metadata after it
-            return None
-        segment = data[pos + 4 : pos + 2 + length]
+            return
+        yield marker, data[pos + 4 : pos + 2 + length]
+        pos += 2 + length
+
+
+def exif_orientation(data: bytes) -> int | None:
+    """The EXIF orientation (1-8) of JPEG bytes, None without one (or for other formats)."""
+    for marker, segment in _jpeg_segments(data):
         if marker == 0xE1 and segment[:6] == b"Exif\0\0":
             return _tiff_orientation(segment[6:])
-        pos += 2 + length
     return None
+
+
+#: JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic), which hold the size.
+_JPEG_FRAMES = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+def image_size(path: str | Path) -> tuple[int, int]:
+    """``(width, height)`` of an image file, from its header for JPEG and PNG (no decoding),
+    else by decoding it.
+
+    Raises:
+        FileNotFoundError: no such file. ValueError: it cannot be decoded.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"image file not found: {path}")
+    with open(path, "rb") as f:
+        head = f.read(_EXIF_SCAN)
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+        width, height = struct.unpack_from(">II", head, 16)
+        return int(width), int(height)
+    for marker, segment in _jpeg_segments(head):
+        if marker in _JPEG_FRAMES and len(segment) >= 5:
+            height, width = struct.unpack_from(">HH", segment, 1)
+            return int(width), int(height)
+    image = read_image(path, grayscale=True)
+    return image.shape[1], image.shape[0]
 
 
 def _tiff_orientation(tiff: bytes) -> int | None:

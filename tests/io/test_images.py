@@ -93,3 +93,17 @@ def test_exif_orientation_is_ignored_and_reported_once_per_folder(tmp_path, capl
 def _write(path, data: bytes):
     path.write_bytes(data)
     return path
+
+
+@pytest.mark.parametrize("suffix", [".jpg", ".png", ".bmp"])
+def test_image_size_from_the_header(tmp_path, suffix):
+    from dran_lightning.io.images import image_size
+
+    path = tmp_path / f"a{suffix}"
+    write_image(path, np.random.default_rng(0).random((37, 53, 3)).astype(np.float32))
+    assert image_size(path) == (53, 37)
+    with pytest.raises(FileNotFoundError, match="image file not found"):
+        image_size(tmp_path / "none.jpg")
+    (tmp_path / "bad.jpg").write_bytes(b"\xff\xd8 not really")
+    with pytest.raises(ValueError, match="cannot decode"):
+        image_size(tmp_path / "bad.jpg")

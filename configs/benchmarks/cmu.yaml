@@ -1,0 +1,8 @@
+# dran benchmark cmu: the paper's Extended CMU Seasons settings (the reference's run_CMU per
+# slice, reference-spec 8.2). Flags on the command line override these; --config replaces this
+# file. The LM pad is the checkpoint's (import-weights --dran records CMU's 2).
+retrieval_top_k: 10   # the reference's pairs files: 10 keyframes per query
+num_candidates: 5     # num_dbs
+ratio_factor: 0.12    # s2dhm_factor
+lm_iters: 100
+whitening: true       # PCA whitening learned on the database (here: each slice's map)

@@ -1,0 +1,9 @@
+# dran benchmark robotcar: the paper's RobotCar Seasons settings (the reference's run_RobotCar per
+# condition, reference-spec 8.2). Flags on the command line override these; --config replaces
+# this file. The LM pad is the checkpoint's (import-weights --dran records 2). Retrieval is per
+# camera (a query of <condition>/rear/ among overcast-reference/rear/), not per location.
+retrieval_top_k: 20   # the reference's pairs file: 20 keyframes per query
+num_candidates: 5     # num_dbs
+ratio_factor: 0.006   # s2dhm_factor: RobotCar's stricter ratio test
+lm_iters: 100
+whitening: true       # PCA whitening learned on the database
