@@ -218,6 +218,11 @@ def _run_part(args: argparse.Namespace, localizer, part, out: Path, results: lis
             return None
         print(f"{part.name}: {len(entries) - skipped} of {len(entries)} queries to localize in "
               f"{part.sfm}")  # fmt: skip
+        inferred = [e.intrinsics for e in entries if e.intrinsics != "list"]
+        if inferred:
+            print(f"{part.name}: {len(inferred)} queries have no intrinsics in the benchmark's "
+                  f"files: camera from EXIF for {inferred.count('exif')}, the default field of "
+                  f"view for {inferred.count('default')}")  # fmt: skip
         database = None
         if args.database_dir is not None:
             database = Path(args.database_dir) / f"{args.benchmark}-{part.name}.h5"

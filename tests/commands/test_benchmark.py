@@ -116,6 +116,12 @@ def test_the_log_says_where_each_camera_came_from(finished):
     assert sorted(p.name.split("_")[0] for p in listed) == sorted(layout.queries)
 
 
+def test_queries_without_intrinsics_are_counted(finished):
+    name, _, _, stdout = finished
+    line = "aachen: 2 queries have no intrinsics in the benchmark's files: camera from EXIF for 1"
+    assert (line in stdout) == (name == "aachen")
+
+
 def test_the_recall_table_is_printed(finished):
     name, layout, _, stdout = finished
     evaluated = sum(len(gt) for part, gt in layout.gt.items() if name != "cmu" or part == "slice8")
