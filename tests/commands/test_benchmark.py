@@ -186,7 +186,14 @@ def test_a_killed_run_resumes_to_the_same_submission(finished, tiny, tmp_path):
 
     code, stdout = _run(args_for(name, layout, out, tiny))
     assert code == 0
-    assert "resumed:" in stdout
+    skipped = 0  # the signal may come inside a part or between two: count the skips of all
+    for part, queries in layout.queries.items():
+        if f"{part}: all {len(queries)} queries done" in stdout:
+            skipped += len(queries)
+        else:
+            todo = re.search(rf"{part}: (\d+) of {len(queries)} queries to localize", stdout)
+            skipped += len(queries) - int(todo.group(1))
+    assert skipped == len(done)
     resumed = read_poses(out / f"dran_{name}_submission.txt")
     expected = read_poses(full / f"dran_{name}_submission.txt")
     assert list(resumed) == list(expected)
