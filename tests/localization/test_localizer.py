@@ -8,7 +8,6 @@ from dran_lightning.io.lists import QueryEntry
 from dran_lightning.localization import Localizer, LocalizerOptions, refine_pose
 from dran_lightning.localization.features import prepare_image
 
-
 #: TextureNet's hypercolumns are smooth (neighbouring cells nearly equal), so our default rank
 #: factor 0.003 (k = 14 of its 80x60 cells, all within about two cells of the best) rejects
 #: most points; these tests are about the pipeline and take the reference's factor.
