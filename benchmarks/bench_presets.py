@@ -225,9 +225,9 @@ def table(report: dict) -> str:
         return f"{recall} % | {100 * s['median_t']:.1f} cm {s['median_R']:.2f}°"
 
     lines = [
-        "| preset | R+P+A day: recall, median | R+P+A night | R+P day | R+P night "
-        "| median s / query | ratio test accepts (day / night) |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| preset | R+P+A day: recall | median | R+P+A night | median | R+P day | median "
+        "| R+P night | median | median s / query | ratio test accepts (day / night) |",
+        "| --- " * 11 + "|",
     ]
     for name, row in report["presets"].items():
         by = row["acceptance"]
@@ -258,18 +258,20 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     demo_benchmark.add_arguments(parser, "bench_presets", "presets.json")
     parser.add_argument("--gate", action="store_true", help="inlier shares of the PnP gate")
-    parser.add_argument("--presets", nargs="+", default=list(COMPARED))
+    parser.add_argument("--presets", nargs="*", default=list(COMPARED))
     parser.add_argument(
-        "--ablation", action="store_true", help="the reference with each group of ours"
-    )
+        "--ablation", nargs="*", choices=list(ABLATIONS),
+        help="the reference with each group of ours (no group named: all of them)",
+    )  # fmt: skip
     args = parser.parse_args()
     if demo_benchmark.printed_table(args, table):
         return 0
     out, bench = args.output, demo_benchmark.render(args)
     report = {"seed": args.seed, "quick": args.quick, "presets": {}}
     runs = [(name, name, {}) for name in args.presets]
-    if args.ablation:
-        runs += [(f"reference, ours: {g}", "reference", ours_values(g)) for g in ABLATIONS]
+    if args.ablation is not None:
+        groups = args.ablation or list(ABLATIONS)
+        runs += [(f"reference, ours: {g}", "reference", ours_values(g)) for g in groups]
     for label, preset, changes in runs:
         gate = args.gate and preset == "ours"
         report["presets"][label] = run_preset(preset, bench, out, gate, changes)

@@ -53,7 +53,9 @@ class LocalizerOptions:
             more than 12, and 5).
         pnp_min_inlier_ratio: a PnP whose inliers are a smaller share of its matches fails (not
             in the reference): on junk queries (noise, mirrored images) RANSAC still finds tens
-            of consistent matches, but among thousands.
+            of consistent matches, but among thousands. The value goes with the ratio test:
+            the fewer matches it accepts, the larger the inlier shares of good and junk images
+            alike (``benchmarks/bench_presets.py --gate`` measures them).
         refine_candidates: candidates (best inlier counts first) whose features the LM uses.
         prior_candidates: with a prior pose, the keyframes near it (nearest first) that are
             matched and re-ranked in place of the retrieval's.
@@ -94,7 +96,7 @@ class LocalizerOptions:
     pnp_scale_error: bool = True
     pnp_min_matches: int = 12
     pnp_min_inliers: int = 12
-    pnp_min_inlier_ratio: float = 0.1
+    pnp_min_inlier_ratio: float = 0.15
     refine_candidates: int = 1
     prior_candidates: int = 2
     lm_iters: int = 100
