@@ -72,7 +72,7 @@ MIN_PRIOR_POINTS = 10
 class PreparedQuery:
     """A query ready for the network: name, ``(3, H, W)`` image, its camera, preparation seconds,
     and what the caller knows: keyframe ``candidates`` (indices, best first: retrieval skipped)
-    or a ``prior`` world-to-query pose (retrieval and PnP skipped)."""
+    or a ``prior`` world-to-query pose (its nearest keyframes replace the retrieval)."""
 
     name: str
     image: torch.Tensor
@@ -288,8 +288,8 @@ class Localizer:
             return_details: attach :class:`QueryDetails` to every result.
             candidates: per query name, keyframe names to re-rank instead of our retrieval
                 (e.g. an hloc pairs file); a query missing from it is failed.
-            priors: per query name, a world-to-query pose to refine instead of retrieving and
-                running PnP; a query missing from it is failed.
+            priors: per query name, a world-to-query prior pose (see :meth:`localize`); a
+                query missing from it is failed.
         """
         from tqdm import tqdm
 
@@ -326,9 +326,11 @@ class Localizer:
 
         Args:
             candidates: keyframe names to re-rank (best first) instead of our retrieval.
-            prior: a world-to-query pose to refine (tracking: the previous frame's pose);
-                retrieval and PnP are skipped. The status is ``refined`` when the refinement
-                passes its checks, else ``prior_only`` with the prior pose.
+            prior: a world-to-query pose (tracking: the previous frame's pose). Its nearest
+                keyframes looking the same way (``prior_candidates``) replace the retrieval; their
+                matches and PnP give the start as usual, and the prior itself is the start only
+                when no candidate passes PnP (then ``refined`` when the refinement passes its
+                checks, else ``prior_only`` with the prior pose).
         """
         self._require_map()
         tic = time.perf_counter()
