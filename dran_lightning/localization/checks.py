@@ -13,8 +13,11 @@ only when it also passes, in this order:
      reprojection error within the RANSAC threshold (a refinement that drifts away from the
      matches that produced its start is not trusted);
    - from the fallback start (the top-1 keyframe's pose, or a prior pose, when every candidate
-     failed PnP; in mode R+A, which matches the refined keyframes' points for this check): at
-     least ``pnp_min_inliers`` matches of one candidate reproject within the RANSAC threshold.
+     failed PnP; in mode R+A, which matches the refined keyframes' points for this check): the
+     matches of one candidate support it as a PnP's inliers would, at least ``pnp_min_inliers``
+     of them and at least the share ``pnp_min_inlier_ratio`` of that candidate's matches
+     reproject within the RANSAC threshold (a wrong pose still agrees with a few percent of
+     thousands of matches).
 
 A pose that fails is returned with the status of its start (``pnp_only``, ``retrieval_only``,
 ``prior_only``) and the reason in ``QueryResult.message``.
@@ -43,14 +46,14 @@ def reprojection_errors(
 
 def count_agreeing(
     camera: Camera, q_from_world: Pose, matches: Sequence[tuple], max_error: float
-) -> int:
-    """The most matches ``(p2d, p3d)`` of one keyframe that reproject within ``max_error``."""
-    counts = [
-        int((reprojection_errors(camera, q_from_world, p2d, p3d) <= max_error).sum())
+) -> list[tuple[int, int]]:
+    """Per keyframe with matches ``(p2d, p3d)``: how many reproject within ``max_error``, and
+    how many it has."""
+    return [
+        (int((reprojection_errors(camera, q_from_world, p2d, p3d) <= max_error).sum()), len(p2d))
         for p2d, p3d in matches
         if len(p2d)
     ]
-    return max(counts, default=0)
 
 
 def map_extent(keyframe_centres: torch.Tensor, scene_depth: float) -> float:
@@ -67,6 +70,7 @@ def refinement_problem(
     extent: float,
     max_error: float,
     min_support: int,
+    min_share: float = 0.0,
     inliers: tuple[torch.Tensor, torch.Tensor] | None = None,
     support: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None,
 ) -> str:
@@ -75,7 +79,8 @@ def refinement_problem(
     Args:
         refined: the world-to-query pose; camera: the query camera of the network input.
         keyframe_centres: ``(M, 3)`` keyframe camera centres; extent: :func:`map_extent`.
-        max_error: the RANSAC threshold in pixels; min_support: matches a pose needs.
+        max_error: the RANSAC threshold in pixels; min_support: matches a pose needs, and
+            min_share: the least share of a keyframe's matches they must be.
         inliers: ``(p2d, p3d)`` of the PnP that gave ``start`` (check 3, PnP start).
         support: per keyframe ``(p2d, p3d)`` matches (check 3, fallback start).
     """
@@ -94,10 +99,11 @@ def refinement_problem(
                 f"(threshold {max_error:.3g} px)"
             )
     if support is not None:
-        agreeing = count_agreeing(camera, refined, support, max_error)
-        if agreeing < min_support:
+        counts = count_agreeing(camera, refined, support, max_error)
+        if not any(a >= min_support and a >= min_share * n for a, n in counts):
+            agreeing, total = max(counts, default=(0, 0), key=lambda c: (c[0] / max(c[1], 1), c))
             return (
-                f"only {agreeing} matches agree with the refined pose within {max_error:.3g} px "
-                f"(needs {min_support})"
+                f"only {agreeing} of {total} matches of a candidate agree with the refined pose "
+                f"within {max_error:.3g} px (needs {min_support} and {min_share:.0%} of them)"
             )
     return ""

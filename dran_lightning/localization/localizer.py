@@ -498,7 +498,7 @@ class Localizer:
             problem = refinement_problem(
                 refinement.pose, query.camera, self._keyframe_centres, self._map_extent,
                 pnp_threshold(self.options, query.camera), self.options.pnp_min_inliers,
-                **evidence,
+                self.options.pnp_min_inlier_ratio, **evidence,
             )  # fmt: skip
             if problem:
                 message = "; ".join(m for m in (message, f"refinement rejected: {problem}") if m)

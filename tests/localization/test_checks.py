@@ -41,8 +41,9 @@ def test_reprojection_errors_and_agreement():
     behind = p3d * torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)
     assert torch.isinf(reprojection_errors(CAMERA, pose, p2d, behind)).all()
     half = torch.cat([p2d[:20], shifted[20:]])
-    assert count_agreeing(CAMERA, pose, [(half, p3d), (shifted, p3d)], max_error=4.0) == 20
-    assert count_agreeing(CAMERA, pose, [], max_error=4.0) == 0
+    counts = count_agreeing(CAMERA, pose, [(half, p3d), (shifted, p3d)], max_error=4.0)
+    assert counts == [(20, 50), (0, 50)]
+    assert count_agreeing(CAMERA, pose, [(p2d[:0], p3d[:0])], max_error=4.0) == []
 
 
 def test_map_extent_is_the_keyframe_diagonal_or_the_scene_depth():
@@ -62,8 +63,26 @@ def test_each_check_rejects_what_it_should():
     assert "from the nearest keyframe" in refinement_problem(far, **common)
     drifted = moved(pose, dx=0.4)
     assert "PnP inliers reproject" in refinement_problem(drifted, inliers=(p2d, p3d), **common)
-    assert "matches agree" in refinement_problem(drifted, support=[(p2d, p3d)], **common)
+    assert "agree with the refined" in refinement_problem(drifted, support=[(p2d, p3d)], **common)
     turned = moved(pose, angle=3.0)
-    assert "matches agree" in refinement_problem(turned, support=[(p2d, p3d)], **common)
+    assert "agree with the refined" in refinement_problem(turned, support=[(p2d, p3d)], **common)
     few = [(p2d[:11], p3d[:11])]
-    assert "only 11 matches agree" in refinement_problem(small, support=few, **common)
+    assert "only 11 of 11 matches" in refinement_problem(small, support=few, **common)
+
+
+def test_support_needs_a_share_of_one_candidates_matches():
+    """A wrong pose agrees with a few matches among many: the support must be a share of the
+    matches of one candidate, as PnP's inlier ratio is."""
+    pose, p2d, p3d = scene(n=200)
+    wrong = p2d + 40.0  # matches that no pose near ``pose`` explains
+    common = {"camera": CAMERA, "keyframe_centres": CENTRES, "extent": 4.0, "max_error": 3.0,
+              "min_support": 12, "min_share": 0.1}  # fmt: skip
+    mostly_wrong = (torch.cat([p2d[:15], wrong[15:]]), p3d)  # 15 of 200 agree: 7.5 %
+    problem = refinement_problem(pose, support=[mostly_wrong], **common)
+    assert "only 15 of 200 matches" in problem and "10%" in problem
+    enough = (torch.cat([p2d[:25], wrong[25:]]), p3d)  # 25 of 200: 12.5 %
+    assert refinement_problem(pose, support=[mostly_wrong, enough], **common) == ""
+    # the share and the count hold within one candidate: 15 of 190 (7.9 %) and 10 of 10 (below
+    # 12) are 25 of 200 (12.5 %) together, and neither candidate supports the pose
+    split = [(torch.cat([p2d[:15], wrong[15:190]]), p3d[:190]), (p2d[190:], p3d[190:])]
+    assert "only 10 of 10 matches" in refinement_problem(pose, support=split, **common)
