@@ -134,7 +134,7 @@ def tracking_part(loc, bench, args, folder: Path) -> None:
     ratio = median_seconds(full[1:]) / float(np.median(per_frame))
     print(
         f"median s/frame: full {median_seconds(full[1:]):.2f}, tracking "
-        f"{float(np.median(per_frame)):.2f} ({ratio:.1f}x; retrieval and matching skipped)"
+        f"{float(np.median(per_frame)):.2f} ({ratio:.1f}x; retrieval skipped)"
     )
 
 
