@@ -123,7 +123,7 @@ def tracking_part(loc, bench, args, folder: Path) -> None:
             fallbacks += previous is not None
             result = loc.localize(image, camera, name)
         tracked.append(result)
-        previous = result.q_from_world if result.status != "failed" else None
+        previous = result.q_from_world if result.status == "refined" else None
     gt = {name: tuple(x.numpy() for x in T.to_colmap()) for name, _, T in frames}
     print(f"\n== tracking: {len(frames)} frames at {width}x{height}, 0.25 m apart")
     print(
