@@ -32,6 +32,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from dran_lightning import hardware
 from dran_lightning.geometry import Camera
 from dran_lightning.io.checkpoint import load_dran
 from dran_lightning.io.images import read_image
@@ -74,8 +75,10 @@ class Localizer:
     """
 
     def __init__(self, model, options: LocalizerOptions | None = None, device="cpu"):
-        self.options = options or LocalizerOptions()
         self.device = torch.device(device)
+        options = options or LocalizerOptions()  # bfloat16 only where it is native
+        dtype = hardware.compute_dtype(options.compute_dtype, self.device)
+        self.options = replace(options, compute_dtype=dtype)
         self.model = model.eval().to(self.device)
         # Own copies of the (tiny) per-level optimizers, so that options never leak between
         # localizers sharing a model.
