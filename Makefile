@@ -7,7 +7,7 @@ TORCH ?= torch==2.13.0
 BIN := $(VENV)/bin
 
 .PHONY: install demo test lint format bench
-$(BIN)/dran: pyproject.toml
+$(BIN)/dran: pyproject.toml setup.py dran_lightning/localization/rowpass.c
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(if $(TORCH),$(BIN)/pip install -q "$(TORCH)")

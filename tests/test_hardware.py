@@ -108,8 +108,26 @@ def test_the_localizer_takes_the_dtype_that_runs(monkeypatch, fresh):
     hardware.clear_cache()
     loc = Localizer(StubDRAN(), LocalizerOptions(compute_dtype="bfloat16"))
     assert loc.options.torch_dtype == torch.bfloat16
+    with pytest.raises(ValueError, match="match_screen must be"):
+        LocalizerOptions(match_screen="fast")
 
 
 def test_describe_names_the_device_and_the_decision(fresh):
     text = hardware.capability("cpu").describe()
     assert text.startswith("cpu ") and "bf16" in text and hardware.cpu_name() in text
+
+
+def test_the_run_summary_names_the_hardware_and_the_paths(monkeypatch, fresh):
+    from dran_lightning.commands.localize import compute_summary
+    from dran_lightning.localization import Localizer, LocalizerOptions
+    from dran_lightning.models import DRAN
+
+    monkeypatch.setenv(hardware.BF16_ENV, "0")
+    loc = Localizer(DRAN(width=0.125), LocalizerOptions(compute_dtype="bfloat16"))
+    line = compute_summary(loc)  # 256 channels: the subspace screen with the compiled passes
+    assert "no native bf16 (DRAN_BF16=0); compute float32; matching float32 decisions" in line
+    assert line.endswith(("screen subspace, compiled row passes", "screen none, torch row passes"))
+    monkeypatch.setenv(hardware.BF16_ENV, "1")
+    hardware.clear_cache()
+    loc = Localizer(DRAN(width=0.125), LocalizerOptions(compute_dtype="bfloat16"))
+    assert "compute bfloat16; matching the bf16 product's decisions" in compute_summary(loc)

@@ -153,6 +153,18 @@ def timing_table(results) -> str:
     return "median s/query: " + "  ".join(f"{s} {med[s]:.3f}" for s in TIMING_STAGES)
 
 
+def compute_summary(localizer) -> str:
+    """The hardware and the compute paths it selected, for the run summary."""
+    from dran_lightning import hardware
+    from dran_lightning.localization.matching import describe_paths
+    from dran_lightning.models.hypercolumn import hypercolumn_channels
+
+    opts, device = localizer.options, localizer.device
+    channels = hypercolumn_channels(opts.hypercolumn, localizer.model.extractor.width)
+    paths = describe_paths(opts.match_screen, device, channels, opts.compute_dtype)
+    return f"{hardware.capability(device).describe()}; compute {opts.compute_dtype}; {paths}"
+
+
 def run_localize(args: argparse.Namespace) -> int:
     from dran_lightning.io.lists import read_query_list
 
@@ -167,6 +179,7 @@ def run_localize(args: argparse.Namespace) -> int:
     written = write_results(args.output, results)
     print(summarize(results))
     print(timing_table(results))
+    print(compute_summary(localizer))
     print(f"wrote {written} poses to {args.output}")
     return 0
 
@@ -203,6 +216,7 @@ def run_demo(args: argparse.Namespace) -> int:
     tic = time.perf_counter()
     localizer.load_map(bench.sfm, bench.images, out / "database.h5", resize_max=args.resize_max)
     print(f"map database: {len(localizer.database)} keyframes in {time.perf_counter() - tic:.1f} s")
+    print(compute_summary(localizer))
     entries, gt = read_query_list(bench.queries), read_poses(bench.gt_poses)
     for mode, title in (("full", "R+P+A"), ("R+A", "R+A"), ("R+P", "R+P")):
         results = localizer.with_options(mode=mode).localize_list(

@@ -334,7 +334,7 @@ class Localizer:
             max_chunk_bytes=opts.match_chunk_bytes,
             center=opts.center_hypercolumns,
             compute_dtype=opts.torch_dtype,
-            screen=opts.match_screen and opts.torch_dtype is None,
+            screen="none" if opts.torch_dtype else opts.match_screen,
         )
         p2d_all, valid_all = matches.p2d[0].cpu(), matches.valid[0].cpu()
         cells_all, scores_all = matches.cell[0].cpu(), matches.score[0].cpu()

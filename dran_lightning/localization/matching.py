@@ -1,33 +1,45 @@
 """Sparse-to-dense hypercolumn matching with the S2DHM ratio test, batched on device.
 
 For every reference point (a hypercolumn sampled at a 3D point's reprojection in a keyframe) the
-similarity to every cell of the query's stride-4 hypercolumn is one row of a matrix product. The
-best cell is the match; it is kept when ``ratio**2 * best >= kth`` where ``kth`` is the k-th
-highest similarity of the row, ``k = int(factor * h * w)`` (spec 4.2 step 6: ratio 0.9, factor
-0.12 for Aachen/CMU, 0.006 for RobotCar and the original S2DHM).
+similarity to every cell of the query's stride-4 hypercolumn is one row of a matrix product
+``S = points @ cells.T``. The best cell is the match; it is kept when ``ratio**2 * best >= kth``
+where ``kth`` is the k-th highest similarity of the row, ``k = int(factor * h * w)`` (spec 4.2
+step 6: ratio 0.9, factor 0.12 for Aachen/CMU, 0.006 for RobotCar and the original S2DHM).
 
 The k-th value is never sorted for: ``kth <= thr`` holds exactly when fewer than ``k`` entries
 of the row are strictly greater than ``thr``, so the test is one comparison and one count per
-row, fused with the product chunk by chunk (memory bounded by ``max_chunk_bytes``).
+row, fused with the product block by block (memory bounded by ``max_chunk_bytes``). Shapes:
+``points (n, C)``, ``cells (hw, C)`` (the query's cells as rows), ``sim (n, hw)``.
 
-Screening (option ``screen``): the product is the cost (at 1024x768, 5 candidates of ~3800
-points: 3.9 TFLOP in float32). A bfloat16 product runs about 5x faster on CPUs with bf16 matrix
-units, and a rigorous bound on its error (:func:`screen_error_bound`) tells, per row, whether
-the float32 ratio test surely passes, surely fails, or cannot be decided from it; undecided rows
-(a few percent) are recomputed in float32, and the best cell of a passing row is picked in
-float32 among the cells the bound cannot rule out (the torch passes look for them in the row's
-top 32 in bf16 and scan the whole row only when more cells can reach the float32 value at the
-bf16 peak; the compiled passes scan every row as they count). The decisions are those of the
-float32 product (up to float32 rounding, like any other summation order). At 1024x768 this
-takes about 3 s where the float32 product takes 16 s.
+Three paths compute it:
+
+- the exact path (:func:`match_exact`): the product in the compute dtype, then the test;
+- a screened path: a cheaper product ``S'`` with a rigorous bound ``|S' - S| <= e`` per entry
+  (:class:`ScreenBound`) decides, per row, whether the float32 ratio test surely passes, surely
+  fails, or cannot be told (:func:`decide_rows`); the best cell of a passing row is picked in
+  float32 among the cells the bound cannot rule out. Two screens:
+
+  * ``"subspace"`` (:func:`screen_subspace`): the product in the ``d`` leading principal
+    directions of the (centred) rows, ``d`` between 32 and ``C/4`` (16x fewer operations at
+    ``C = 2048, d = 128``), bounded by Cauchy-Schwarz on the residuals: ``|r.q - r_p.q_p| <=
+    |r_perp| |q_perp|`` plus float32 rounding. Where bf16 is native (``product_dtype``) the
+    reduced product itself runs in bf16, its rounding added to the bound;
+  * ``"bfloat16"`` (:func:`screen_bfloat16`): the full product in bfloat16
+    (:func:`screen_error_bound`), fast only where bf16 is native;
+
+- the recomputation (:func:`recompute`): the undecided rows (typically well under 1 %) through
+  the exact path in float32.
+
+Screened, the decisions are those of the plain float32 product (up to float32 rounding, like any
+other summation order); which screen is fastest depends on the hardware
+(``dran_lightning.hardware.match_screen``).
 
 Memory and speed on the CPU: every product goes into a preallocated block (fresh pages for each
-block cost as much as a bf16 product); the query cells are read as rows of a channels-last
+block cost as much as a reduced product); the query cells are read as rows of a channels-last
 hypercolumn (`models.hypercolumn`), which the product takes transposed for free. The passes over
-a bf16 block (maximum, counts, the screen's candidates) are compiled C where a C compiler exists
-(:mod:`.native`: row by row in the cache, about 3x faster); otherwise they run in torch, on float32
-copies of cache-sized slices (comparisons and sums of bf16 are several times slower), with the
-same decisions.
+a block (maximum, counts, the screen's candidates) are compiled C where the extension was built
+at install time (:mod:`.native`: row by row in the cache); otherwise they run in torch, on
+cache-sized float32 slices, with the same decisions.
 
 Centering (option, off in the reference): post-ReLU hypercolumns share a large positive mean, so
 the cosine similarity of a point to most cells is close to its best one and the ratio test rejects
@@ -42,12 +54,28 @@ off under the pixel-centre-at-integer convention, spec 10.3).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from typing import Literal, NamedTuple
 
 import torch
 from torch import Tensor
 
-from . import native
+from dran_lightning import hardware
+
+from . import native, screen_bounds
+from .screen_bounds import (
+    ScreenBound,
+    float32_error_bound,
+    norms,
+    principal_basis,
+    screen_error_bound,
+    subspace_operands,
+)
+
+#: The paths of :func:`match_sparse_to_dense` (module docstring).
+Screen = Literal["none", "bfloat16", "subspace", "subspace_bf16"]
+SCREENS = ("none", "bfloat16", "subspace", "subspace_bf16")
 
 
 @dataclass(frozen=True)
@@ -62,13 +90,38 @@ class SparseToDenseMatches:
         cell: ``(B, N)`` int64 flat index of the best cell (row-major over ``(h, w)``).
 
     With screening, ``cell`` and ``score`` of points that fail the ratio test come from the
-    bfloat16 product (the best cell there, its score within the error bound).
+    screened product (its best cell, its score within the bound).
     """
 
     p2d: Tensor
     score: Tensor
     valid: Tensor
     cell: Tensor
+
+
+@dataclass(frozen=True)
+class RatioTest:
+    """A row passes when fewer than ``k`` of its entries exceed ``ratio2 * best``."""
+
+    k: int
+    ratio2: float
+
+
+class RowMatches(NamedTuple):
+    """Per row of a product: ``best (n,)`` float32, ``cell (n,)`` int64, ``passed (n,)`` bool."""
+
+    best: Tensor
+    cell: Tensor
+    passed: Tensor
+
+
+class ScreenedRows(NamedTuple):
+    """:class:`RowMatches` of a screen plus ``undecided (n,)`` bool (rows to recompute)."""
+
+    best: Tensor
+    cell: Tensor
+    passed: Tensor
+    undecided: Tensor
 
 
 def ratio_test_k(h: int, w: int, factor: float) -> int:
@@ -78,49 +131,30 @@ def ratio_test_k(h: int, w: int, factor: float) -> int:
     return max(1, int(factor * h * w))
 
 
-#: Float32 scratch of the passes over a reduced-precision product: rows of the (larger) bf16
-#: product block are screened or counted this many bytes at a time, so that they stay in cache
-#: (fastest of 1, 4, 6, 8, 12, 16 and 32 MB on a 2-core Xeon with 2 MB of L2 per core).
+#: Float32 scratch of the torch passes over a product block: rows are screened or counted this
+#: many bytes at a time on the CPU, so that they stay in cache (fastest of 1, 4, 6, 8, 12, 16
+#: and 32 MB on a 2-core Xeon with 2 MB of L2 per core).
 PASS_BLOCK_BYTES = 8 * 2**20
 
-
-def _pass_rows(width: int) -> int:
-    """Rows of ``width`` float32 values in one ``PASS_BLOCK_BYTES`` slice (at least one)."""
-    return max(1, PASS_BLOCK_BYTES // (width * 4))
+#: The same for the torch passes of a screen, which hold three such slices at once.
+DECIDE_BLOCK_BYTES = 2**20
 
 
-#: Entries per row of the screened product kept as candidates for its maximum (rows with more
-#: candidates fall back to a scan of the whole row).
-SCREEN_TOP_K = 32
-
-#: Unit roundoff of bfloat16 (8 significant bits, round to nearest).
-_BF16_U = 2.0**-8
+def _pass_rows(width: int, block_bytes: int = PASS_BLOCK_BYTES) -> int:
+    """Rows of ``width`` float32 values in one slice of ``block_bytes`` (at least one)."""
+    return max(1, block_bytes // (width * 4))
 
 
-def screen_error_bound(num_channels: int) -> float:
-    """Bound ``g`` with ``|bf16 product - exact product| <= g * |row| * |column|``.
-
-    Rounding both operands to bfloat16 changes each term ``a_i b_i`` by at most ``(2u + u^2)
-    |a_i b_i|``; the float32 accumulation of ``K`` exact bf16 products adds at most ``K 2^-24
-    sum|a_i b_i|`` and rounding the result to bfloat16 another ``u`` of it. With
-    ``sum|a_i b_i| <= |a||b|`` (Cauchy-Schwarz) the total is below ``(3u + 2u^2 + K 2^-24)
-    |a||b|``; the returned value rounds ``3u`` up to ``3.1u`` for the float32 arithmetic that
-    evaluates the bound itself, including the norms (within a relative ``K 2^-24``).
-    """
-    return 3.1 * _BF16_U + 2 * _BF16_U**2 + num_channels * 2.0**-24
-
-
-def _exact_rows(
-    r: Tensor, q: Tensor, k: int, ratio2: float, out: Tensor
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Best value, best cell and ratio-test outcome of rows ``r`` against ``q`` (one product
-    into the preallocated ``out`` of at least ``(n, hw)``: no fresh pages per block)."""
-    sim = torch.mm(r, q, out=out[: len(r)])
+def _exact_rows(points: Tensor, cell_cols: Tensor, test: RatioTest, out: Tensor) -> RowMatches:
+    """Best value, best cell and ratio-test outcome of ``points (n, C)`` against ``cell_cols (C,
+    hw)``: one product into the preallocated ``out`` of at least ``(n, hw)`` (no fresh pages)."""
+    sim = torch.mm(points, cell_cols, out=out[: len(points)])
     if sim.dtype == torch.float32:  # strictly above ratio^2 * best, counted in place
         best, cell = sim.max(dim=-1)
-        return best, cell, sim.gt_(ratio2 * best.unsqueeze(-1)).sum(dim=-1) < k
+        passed = sim.gt_(test.ratio2 * best.unsqueeze(-1)).sum(dim=-1) < test.k
+        return RowMatches(best, cell, passed)
     if native.usable(sim):  # the compiled passes, row by row in the cache
-        return native.bf16_rows(sim, k, ratio2)
+        return RowMatches(*native.bf16_rows(sim, test.k, test.ratio2))
     # reduced precision: comparisons and sums of bf16 are slow on the CPU, so the maximum and
     # the count run on float32 copies of cache-sized slices (exact: bf16 values are float32s)
     step = _pass_rows(sim.shape[1])
@@ -129,108 +163,276 @@ def _exact_rows(
     for i in range(0, len(sim), step):
         block = scratch[: len(sim) - i].copy_(sim[i : i + step])
         best, cell = block.max(dim=-1)
-        parts.append((best, cell, block.gt_(ratio2 * best.unsqueeze(-1)).sum(dim=-1) < k))
-    best, cell, passed = (torch.cat(x) for x in zip(*parts))
-    return best, cell, passed
+        passed = block.gt_(test.ratio2 * best.unsqueeze(-1)).sum(dim=-1) < test.k
+        parts.append((best, cell, passed))
+    return RowMatches(*(torch.cat(x) for x in zip(*parts)))
 
 
-def _count_above(sim: Tensor, threshold: Tensor, buffer: Tensor) -> Tensor:
-    """Per-row count of ``sim > threshold`` through a float32 scratch ``buffer`` (fast path)."""
-    buffer = buffer[: len(sim)]
-    buffer.copy_(sim)
-    return buffer.gt_(threshold.unsqueeze(-1)).sum(dim=-1)
+def _block_rows(max_chunk_bytes: int, width: int, dtype: torch.dtype) -> int:
+    return max(1, max_chunk_bytes // (width * dtype.itemsize))
 
 
-def _bf16_product(a: Tensor, b: Tensor, out: Tensor) -> Tensor:
-    """``a @ b`` into ``out``, accumulated in float32 as :func:`screen_error_bound` assumes
-    (cuBLAS may otherwise reduce split-K partial sums in bfloat16)."""
-    if not a.is_cuda:
-        return torch.mm(a, b, out=out)
-    flags = torch.backends.cuda.matmul
-    reduced = flags.allow_bf16_reduced_precision_reduction
-    flags.allow_bf16_reduced_precision_reduction = False
-    try:
-        return torch.mm(a, b, out=out)
-    finally:
-        flags.allow_bf16_reduced_precision_reduction = reduced
+def match_exact(points: Tensor, cells: Tensor, test: RatioTest, max_chunk_bytes: int) -> RowMatches:
+    """The ratio test of ``points (n, C)`` against ``cells (hw, C)`` from their product, in
+    their dtype (float32, or bfloat16 for the bf16 correlation), ``max_chunk_bytes`` at a time."""
+    rows = _block_rows(max_chunk_bytes, len(cells), points.dtype)
+    cell_cols = cells.T  # (C, hw)
+    out = points.new_empty(min(rows, len(points)), len(cells))
+    parts = [
+        _exact_rows(points[i : i + rows], cell_cols, test, out) for i in range(0, len(points), rows)
+    ]
+    return RowMatches(*(torch.cat(x) for x in zip(*parts)))
 
 
-def _screened_rows(
-    r: Tensor, sim: Tensor, q_t: Tensor, err: Tensor, k: int, ratio2: float, buffer: Tensor
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """:func:`_exact_rows` decided from a bfloat16 product, except where it cannot decide.
+def _entry_bounds(bound: ScreenBound, rows: Tensor | slice, out: Tensor | None = None) -> Tensor:
+    """The bound of each entry of ``rows``: ``(r, 1)`` for a bound per row, else ``(r, hw)``."""
+    slack = bound.slack[rows].unsqueeze(-1)
+    if bound.cell_residual is None:
+        return slack
+    product = torch.mul(bound.row_residual[rows].unsqueeze(-1), bound.cell_residual, out=out)
+    return product.add_(slack)
 
-    With ``e`` the bound of :func:`screen_error_bound` on each entry of the bf16 product ``S'``
-    (``sim``, computed by the caller in blocks larger than these rows: an efficient product),
-    ``m'`` its row maximum and ``v`` the float32 value of the cell where ``S'`` peaks, the exact
-    maximum ``m`` lies in ``[max(v, m' - e), m' + e]``. An entry is surely above the exact
-    threshold ``ratio^2 m`` when ``S' > ratio^2 (m' + e) + e`` and surely not when ``S' <=
-    ratio^2 max(v, m' - e) - e``. The two counts bound the exact count: a row passes when even
-    the upper count is below ``k``, fails when the lower count reaches ``k``, and is undecided
-    otherwise (the caller recomputes it in float32, in one product with the other undecided
-    rows). The best cell of a passing row is the best, in float32, of the entries with ``S' >=
-    v - e``: only they can reach ``v`` (ties included, which go to the first cell).
 
-    Args:
-        r: ``(n, C)`` float32 rows; sim: ``(n, hw)`` their bf16 product with the query cells
-            ``q_t``: ``(hw, C)`` float32; err: ``(n,)`` the bound ``e`` of each row; buffer:
-            float32 scratch of at least ``(n, hw)``.
-    """
-    # the SCREEN_TOP_K largest entries: the peak, and usually every cell that can reach it
-    top_values, top_cells = sim.topk(min(SCREEN_TOP_K, sim.shape[1]), dim=-1, sorted=False)
-    best = top_values.amax(dim=-1, keepdim=True)
-    cell = torch.where(top_values == best, top_cells, sim.shape[1]).amin(dim=-1)  # first peak
-    best = best.squeeze(-1).float()
-    at_peak = (r * q_t[cell]).sum(dim=-1)
-    low, high = torch.maximum(at_peak, best - err), best + err
-    passed = _count_above(sim, ratio2 * low - err, buffer) < k
+def _decide_torch(
+    points: Tensor, sim: Tensor, cells: Tensor, bound: ScreenBound, test: RatioTest, scratch
+) -> ScreenedRows:
+    """:func:`decide_rows` in torch operations, on one slice of rows, in place in ``scratch``
+    (float32, float32 and bool buffers of at least ``sim``'s size)."""
+    n = len(sim)
+    x = sim if sim.dtype == torch.float32 else scratch[0][:n].copy_(sim)  # (n, hw) float32
+    best, cell = x.max(dim=-1)
+    upper = _entry_bounds(bound, slice(None), out=scratch[1][:n])
+    upper = torch.add(x, upper, out=scratch[1][:n])  # S' + e
+    at_peak = (points * cells.index_select(0, cell)).sum(dim=-1)
+    reach = (at_peak - bound.exact_slack).unsqueeze(-1)  # below the float32 maximum of the row
+    mask = scratch[2][:n]
+    passed = torch.gt(upper, test.ratio2 * reach, out=mask).sum(dim=-1) < test.k
     undecided = ~passed
     if undecided.any():  # rows that may fail: do they surely fail?
         rows = undecided.nonzero().squeeze(1)
-        lower = _count_above(sim[rows], ratio2 * high[rows] + err[rows], buffer)
-        undecided[rows[lower >= k]] = False
-    if passed.any():  # entries that can reach the value at the peak of a passing row, in float32
-        floor = (at_peak - err).unsqueeze(-1)
-        # a row whose k-th largest entry is below the floor has all its candidates in the top k
-        complete = top_values.float().min(dim=-1).values < floor.squeeze(-1)
-        which, slot = (
-            (passed & complete)
-            .unsqueeze(-1)
-            .logical_and(top_values >= floor)
-            .nonzero(as_tuple=True)
-        )
-        cols = top_cells[which, slot]
-        rest = (passed & ~complete).nonzero().squeeze(1)
-        if len(rest):  # the others: every entry of the row above the floor
-            near = buffer[: len(rest)]
-            near.copy_(sim[rest]).sub_(floor[rest])
-            rest_which, rest_cols = near.ge_(0).nonzero(as_tuple=True)
-            which, cols = torch.cat([which, rest[rest_which]]), torch.cat([cols, rest_cols])
-        values = (r[which] * q_t[cols]).sum(dim=-1)
-        top = values.new_full((len(r),), -torch.inf).scatter_reduce(0, which, values, "amax")
+        high = upper.index_select(0, rows).amax(dim=-1, keepdim=True)
+        lower = x.index_select(0, rows) - _entry_bounds(bound, rows)
+        surely = (lower > test.ratio2 * high).sum(dim=-1)
+        undecided[rows[surely >= test.k]] = False
+    if passed.any():  # the peak and the cells that can reach the row's maximum, in float32
+        candidates = torch.ge(upper, reach, out=mask).logical_and_(passed.unsqueeze(-1))
+        which, cols = candidates.nonzero(as_tuple=True)
+        values = (points.index_select(0, which) * cells.index_select(0, cols)).sum(dim=-1)
+        rows = passed.nonzero().squeeze(1)
+        which, cols = torch.cat([rows, which]), torch.cat([cell[rows], cols])
+        values = torch.cat([at_peak[rows], values])
+        top = values.new_full((n,), -torch.inf).scatter_reduce(0, which, values, "amax")
         at_top = values == top[which]
-        first = torch.full_like(cell, len(q_t)).scatter_reduce(
+        first = torch.full_like(cell, len(cells)).scatter_reduce(
             0, which[at_top], cols[at_top], "amin"
         )
         best, cell = torch.where(passed, top, best), torch.where(passed, first, cell)
-    return best, cell, passed, undecided
+    return ScreenedRows(best, cell, passed, undecided)
 
 
-def _as_rows(x: Tensor, mean: Tensor | None, dtypes: tuple[torch.dtype, ...]) -> list[Tensor]:
-    """Rows ``x`` ``(n, C)`` in each of ``dtypes``: with ``mean``, centred and re-normalised (then
-    contiguous), one cache-sized float32 slice at a time, written straight into each output (no
-    full-size float32 temporaries: fresh pages and memory passes cost as much as the work)."""
+def decide_rows(
+    points: Tensor, sim: Tensor, cells: Tensor, bound: ScreenBound, test: RatioTest
+) -> ScreenedRows:
+    """The float32 ratio test of ``points (n, C)`` against ``cells (hw, C)`` decided from a
+    screened product ``sim (n, hw)`` (bf16 or float32) with its :class:`ScreenBound`.
+
+    With ``e_ij`` the bound, ``v`` the float32 value at the cell where ``S'`` peaks and ``s``
+    the ``exact_slack``, the float32 maximum ``m`` of a row lies in ``[v - s, max_j (S'_ij +
+    e_ij)]``. An entry may be above the float32 threshold ``ratio^2 m`` only if ``S' + e >
+    ratio^2 (v - s)`` and is surely above it if ``S' - e > ratio^2 max_j (S' + e)``: the two
+    counts bound the float32 count, so a row passes when even the upper count is below ``k``,
+    fails when the lower count reaches ``k``, and is undecided otherwise (the caller recomputes
+    it, :func:`recompute`). The best cell of a passing row is the best, in float32, of the cells
+    with ``S' + e >= v - s``: only they can reach the row's maximum (ties go to the first cell).
+    The compiled passes (:mod:`.native`) give the same decisions.
+    """
+    if native.usable(sim):
+        return ScreenedRows(*native.screen_rows(points, sim, cells, bound, test))
+    step = len(sim) if sim.is_cuda else _pass_rows(sim.shape[1], DECIDE_BLOCK_BYTES)
+    shape = (min(step, len(sim)), sim.shape[1])
+    scratch = (*(sim.new_empty(shape, dtype=torch.float32) for _ in range(2)),)
+    scratch += (sim.new_empty(shape, dtype=torch.bool),)
+    parts = [
+        _decide_torch(points[s], sim[s], cells, bound.rows(s), test, scratch)
+        for s in (slice(i, i + step) for i in range(0, len(sim), step))
+    ]
+    return ScreenedRows(*(torch.cat(x) for x in zip(*parts)))
+
+
+def _product(a: Tensor, b: Tensor, out: Tensor) -> Tensor:
+    """``a @ b`` into ``out``, accumulated in float32 as the screens' bounds assume (cuBLAS may
+    otherwise reduce split-K partial sums of bf16 in bf16, and take float32 through TF32)."""
+    if not a.is_cuda:
+        return torch.mm(a, b, out=out)
+    flags = torch.backends.cuda.matmul
+    saved = flags.allow_bf16_reduced_precision_reduction, flags.allow_tf32
+    flags.allow_bf16_reduced_precision_reduction = flags.allow_tf32 = False
+    try:
+        return torch.mm(a, b, out=out)
+    finally:
+        flags.allow_bf16_reduced_precision_reduction, flags.allow_tf32 = saved
+
+
+def _screen_blocks(
+    points: Tensor,
+    cells: Tensor,
+    screen_points: Tensor,
+    screen_cells: Tensor,
+    bound: ScreenBound,
+    test: RatioTest,
+    max_chunk_bytes: int,
+) -> ScreenedRows:
+    """:func:`decide_rows` of the products ``screen_points (n, d) @ screen_cells (hw, d).T``,
+    ``max_chunk_bytes`` of products at a time (large blocks: an efficient product)."""
+    rows = _block_rows(max_chunk_bytes, len(cells), screen_points.dtype)
+    cell_cols = screen_cells.T  # (d, hw)
+    out = screen_points.new_empty(min(rows, len(points)), len(cells))
+    parts = []
+    for i in range(0, len(points), rows):
+        block = slice(i, i + rows)
+        sim = _product(screen_points[block], cell_cols, out[: len(points[block])])
+        parts.append(decide_rows(points[block], sim, cells, bound.rows(block), test))
+    return ScreenedRows(*(torch.cat(x) for x in zip(*parts)))
+
+
+def screen_bfloat16(
+    points: Tensor, cells: Tensor, test: RatioTest, max_chunk_bytes: int, unit_cells: bool
+) -> ScreenedRows:
+    """The float32 ratio test decided from the full bf16 product (bound: :func:`screen_error_bound`;
+    ``unit_cells``: the cells were just normalised, norm 1 within the bound's slack)."""
+    channels = points.shape[1]
+    cell_norm = 1.0 if unit_cells else float(norms(cells).max())
+    point_norms = norms(points) * cell_norm
+    bound = ScreenBound(
+        slack=screen_error_bound(channels) * point_norms,
+        exact_slack=2 * float32_error_bound(channels) * point_norms,
+    )
+    return _screen_blocks(
+        points, cells, points.bfloat16(), cells.bfloat16(), bound, test, max_chunk_bytes
+    )
+
+
+def screen_subspace(
+    points: Tensor,
+    cells: Tensor,
+    test: RatioTest,
+    max_chunk_bytes: int,
+    product_dtype: torch.dtype = torch.float32,
+) -> ScreenedRows | None:
+    """The float32 ratio test decided from the product in a principal subspace
+    (:func:`principal_basis`, :func:`subspace_operands`); None where the rows have no small
+    subspace that captures them."""
+    basis = principal_basis(cells, points)
+    if basis is None:
+        return None
+    bound, reduced_points, reduced_cells = subspace_operands(points, cells, basis, product_dtype)
+    return _screen_blocks(
+        points, cells, reduced_points, reduced_cells, bound, test, max_chunk_bytes
+    )
+
+
+def recompute(
+    screened: ScreenedRows, points: Tensor, cells: Tensor, test: RatioTest, max_chunk_bytes: int
+) -> RowMatches:
+    """``screened`` with its undecided rows replaced by the exact float32 path's results."""
+    best, cell, passed = (t.clone() for t in screened[:3])
+    undecided = screened.undecided.nonzero().squeeze(1)
+    if len(undecided):
+        exact = match_exact(points.index_select(0, undecided), cells, test, max_chunk_bytes)
+        best[undecided], cell[undecided], passed[undecided] = exact
+    return RowMatches(best, cell, passed)
+
+
+def _as_rows(x: Tensor, mean: Tensor | None, dtype: torch.dtype) -> Tensor:
+    """Rows ``x (n, C)`` in ``dtype``, contiguous: with ``mean``, centred and re-normalised, one
+    cache-sized float32 slice at a time, written straight into the output (no full-size float32
+    temporaries: fresh pages and memory passes cost as much as the work)."""
     if mean is None:
-        return [x.to(dtype) for dtype in dtypes]
-    outputs = [x.new_empty(x.shape, dtype=dtype) for dtype in dtypes]
+        return x.to(dtype).contiguous()
+    out = x.new_empty(x.shape, dtype=dtype)
     step = _pass_rows(x.shape[1])
     scratch = x.new_empty((min(step, len(x)), x.shape[1]), dtype=torch.float32)
     for i in range(0, len(x), step):
         part = torch.sub(x[i : i + step], mean, out=scratch[: len(x) - i])
         part.div_(part.norm(dim=1, keepdim=True).clamp_min(1e-12))
-        for out in outputs:
-            out[i : i + step].copy_(part)
-    return outputs
+        out[i : i + step].copy_(part)
+    return out
+
+
+def _match_rows(
+    points: Tensor,
+    cells: Tensor,
+    test: RatioTest,
+    max_chunk_bytes: int,
+    compute_dtype: torch.dtype | None,
+    center: bool,
+    screen: Screen,
+) -> RowMatches:
+    """The matches of ``points (n, C)`` in ``cells (hw, C)`` through the path ``screen`` names."""
+    mean = cells.mean(dim=0) if center else None
+    dtype = torch.float32 if screen != "none" else compute_dtype or points.dtype
+    points, cells = _as_rows(points, mean, dtype), _as_rows(cells, mean, dtype)
+    screened = None
+    if screen == "bfloat16":
+        screened = screen_bfloat16(points, cells, test, max_chunk_bytes, unit_cells=center)
+    elif screen in ("subspace", "subspace_bf16"):
+        dtype = torch.bfloat16 if screen == "subspace_bf16" else torch.float32
+        screened = screen_subspace(points, cells, test, max_chunk_bytes, dtype)
+    if screened is None:
+        return match_exact(points, cells, test, max_chunk_bytes)
+    return recompute(screened, points, cells, test, max_chunk_bytes)
+
+
+#: The ``"auto"`` screen of the CPU with the compiled passes, by native bf16 (``bench_localize.py
+#: --screens`` measures each).
+AUTO_SCREEN: dict[bool, Screen] = {True: "subspace_bf16", False: "subspace"}
+#: Without the compiled passes the torch passes over a block cost about as much per entry as a
+#: float32 product of this many channels on a CPU: below it the exact path is faster.
+TORCH_PASSES_CHANNELS = 1024
+
+
+def resolve_screen(screen: str, device: torch.device | str, channels: int) -> Screen:
+    """The path for a ``screen`` option: itself, or for ``"auto"`` the fastest that keeps the
+    float32 decisions on ``device`` (``dran_lightning.hardware``) for ``channels`` channels."""
+    if screen != "auto":
+        if screen not in SCREENS:
+            raise ValueError(f"screen must be auto or one of {SCREENS}, got {screen!r}")
+        return screen
+    device = torch.device(device)
+    native_bf16 = hardware.capability(device).native_bf16
+    if channels < 4 * screen_bounds.SUBSPACE_STEP:  # no subspace of at most C / 4 dimensions
+        return "bfloat16" if native_bf16 else "none"
+    if device.type != "cpu":
+        return "subspace"
+    if not native.available() and channels < TORCH_PASSES_CHANNELS:
+        return "none"
+    return AUTO_SCREEN[native_bf16]
+
+
+def describe_paths(screen: str, device: torch.device | str, channels: int, dtype: str) -> str:
+    """The matching path for a run summary: the product, the screen and the row passes."""
+    if dtype == "bfloat16":
+        path = "the bf16 product's decisions"
+    else:
+        path = f"float32 decisions, screen {resolve_screen(screen, device, channels)}"
+    cpu = torch.device(device).type == "cpu"
+    return f"matching {path}, {native.status() if cpu else 'torch row passes'}"
+
+
+def _query_maps(ref_desc: Tensor, query_hypercolumn: Tensor) -> Tensor:
+    """``query_hypercolumn`` as ``(B, C, h, w)`` or, shared, ``(1, C, h, w)``, checked against
+    ``ref_desc (B, N, C)``."""
+    if ref_desc.ndim != 3:
+        raise ValueError(f"ref_desc must be (B, N, C), got shape {tuple(ref_desc.shape)}")
+    B, _, C = ref_desc.shape
+    shared = query_hypercolumn.ndim == 3
+    maps = query_hypercolumn.unsqueeze(0) if shared else query_hypercolumn
+    if maps.ndim != 4 or maps.shape[:2] != (1 if shared else B, C):
+        raise ValueError(
+            f"query_hypercolumn must be (B, C, h, w) with B, C = {(B, C)} "
+            f"of ref_desc, got {tuple(query_hypercolumn.shape)}"
+        )
+    return maps
 
 
 def match_sparse_to_dense(
@@ -243,7 +445,7 @@ def match_sparse_to_dense(
     max_chunk_bytes: int = 256 * 2**20,
     compute_dtype: torch.dtype | None = None,
     center: bool = False,
-    screen: bool = False,
+    screen: Screen | Literal["auto"] = "none",
 ) -> SparseToDenseMatches:
     """Match reference descriptors against dense query hypercolumns.
 
@@ -256,89 +458,37 @@ def match_sparse_to_dense(
         ratio: ratio (squared in the test, as the reference).
         stride: stride of the hypercolumn in pixels.
         max_chunk_bytes: bound on the similarity block held at once.
-        compute_dtype: dtype of the product (e.g. ``torch.bfloat16``); default the inputs'.
-            Ignored when screening.
+        compute_dtype: dtype of the exact product (e.g. ``torch.bfloat16``: the decisions of
+            the bf16 product); default the inputs'. Ignored when screening.
         center: subtract the query map's mean hypercolumn from both sides and re-normalise
             before the product (not in the reference; see the module docstring).
-        screen: decide from a bfloat16 product and recompute in float32 only what it cannot
-            decide (see :func:`_screened_rows`): the float32 decisions, about 3x faster where
-            bf16 matrix units exist.
+        screen: "none" (the exact path), a screen that takes the float32 decisions from a
+            cheaper product ("subspace", "subspace_bf16", "bfloat16": module docstring), or
+            "auto": the fastest for this device and ``C`` (:func:`resolve_screen`).
 
     Returns:
         :class:`SparseToDenseMatches`.
     """
-    if ref_desc.ndim != 3:
-        raise ValueError(f"ref_desc must be (B, N, C), got shape {tuple(ref_desc.shape)}")
+    maps = _query_maps(ref_desc, query_hypercolumn)  # (B or 1, C, h, w)
     B, N, C = ref_desc.shape
-    shared = query_hypercolumn.ndim == 3
-    if shared:
-        query_hypercolumn = query_hypercolumn.unsqueeze(0)
-    if query_hypercolumn.ndim != 4 or query_hypercolumn.shape[:2] != (
-        1 if shared else B,
-        C,
-    ):
-        raise ValueError(
-            f"query_hypercolumn must be (B, C, h, w) with B, C = {(B, C)} "
-            f"of ref_desc, got {tuple(query_hypercolumn.shape)}"
-        )
-    h, w = query_hypercolumn.shape[-2:]
-    k, ratio2 = ratio_test_k(h, w, factor), ratio**2
-    refs = ref_desc.reshape(1, B * N, C) if shared else ref_desc
-    dtype = torch.float32 if screen else compute_dtype or ref_desc.dtype
-    # product blocks of max_chunk_bytes (large: an efficient product); the screen's passes go
-    # PASS_BLOCK_BYTES of float32 at a time, its undecided rows in float32 blocks
-    rows = max(1, max_chunk_bytes // (h * w * (2 if screen else dtype.itemsize)))
-    sub = _pass_rows(h * w)
-    exact_rows = max(1, max_chunk_bytes // (h * w * 4))
-    scores, cells, passed = [], [], []
-    for qmap, ref in zip(query_hypercolumn, refs if N else []):
-        # the cells as rows (h*w, C): a view, contiguous for a channels-last map
-        q_rows = qmap.permute(1, 2, 0).flatten(0, 1)
-        mean = q_rows.mean(dim=0) if center else None
-        if screen:  # float32 cells as rows (the gathers of _screened_rows), bf16 as columns
-            both = (torch.float32, torch.bfloat16)
-            q_rows, q_bf16 = (t.contiguous() for t in _as_rows(q_rows, mean, both))
-            ref, ref_bf16 = (t.contiguous() for t in _as_rows(ref, mean, both))
-            # centred cells were just normalised: norm 1 up to rounding (within the bound's slack)
-            q_norm = 1.0 if center else float(q_rows.norm(dim=1).max())
-            q_bf16, qmap = q_bf16.T, q_rows
-            out = q_bf16.new_empty(min(rows, len(ref)), h * w)
-            compiled = native.usable(out)  # else the torch passes, through a float32 scratch
-            buffer = None if compiled else qmap.new_empty(min(sub, len(ref)), h * w)
-            outputs = []
-            for i in range(0, len(ref), rows):
-                block = ref[i : i + rows]
-                sim = _bf16_product(ref_bf16[i : i + rows], q_bf16, out[: len(block)])
-                err = screen_error_bound(C) * block.norm(dim=-1) * q_norm
-                if compiled:
-                    outputs.append(native.screen_rows(block, sim, qmap, err, k, ratio2))
-                    continue
-                outputs += [
-                    _screened_rows(block[s], sim[s], qmap, err[s], k, ratio2, buffer)
-                    for s in (slice(j, j + sub) for j in range(0, len(block), sub))
-                ]
-            del out, buffer, sim
-        else:
-            (q_rows,), (ref,) = _as_rows(q_rows, mean, (dtype,)), _as_rows(ref, mean, (dtype,))
-            qmap = q_rows.T  # (C, h*w)
-            out = qmap.new_empty(min(rows, len(ref)), h * w)
-            outputs = [
-                _exact_rows(ref[i : i + rows], qmap, k, ratio2, out)
-                for i in range(0, len(ref), rows)
-            ]
-        best, cell, ok = (torch.cat(part) for part in list(zip(*outputs))[:3])
-        if screen:  # the undecided rows, in float32, in blocks as large as the exact path's
-            undecided = torch.cat([output[3] for output in outputs]).nonzero().squeeze(1)
-            out = qmap.new_empty(min(exact_rows, len(undecided)), h * w)
-            for i in range(0, len(undecided), exact_rows):
-                index = undecided[i : i + exact_rows]
-                best[index], cell[index], ok[index] = _exact_rows(
-                    ref[index], qmap.T, k, ratio2, out
-                )
-        scores.append(best), cells.append(cell), passed.append(ok)
-    score = torch.cat(scores).reshape(B, N) if scores else ref_desc.new_zeros(B, N)
-    cell = torch.cat(cells).reshape(B, N) if cells else ref_desc.new_zeros(B, N, dtype=torch.long)
-    valid = torch.cat(passed).reshape(B, N) if passed else ref_desc.new_zeros(B, N).bool()
+    screen = resolve_screen(screen, ref_desc.device, C)
+    shared, (h, w) = query_hypercolumn.ndim == 3, maps.shape[-2:]
+    test = RatioTest(ratio_test_k(h, w, factor), ratio**2)
+    point_sets = ref_desc.reshape(1, B * N, C) if shared else ref_desc
+    match = functools.partial(
+        _match_rows, test=test, max_chunk_bytes=max_chunk_bytes, compute_dtype=compute_dtype,
+        center=center, screen=screen,
+    )  # fmt: skip
+    # the cells as rows (h*w, C): a view, contiguous for a channels-last map
+    parts = [
+        match(points, cell_map.permute(1, 2, 0).flatten(0, 1))
+        for cell_map, points in zip(maps, point_sets if N else [])
+    ]
+    if parts:
+        score, cell, valid = (torch.cat(x).reshape(B, N) for x in zip(*parts))
+    else:
+        score, cell = ref_desc.new_zeros(B, N), ref_desc.new_zeros(B, N, dtype=torch.long)
+        valid = ref_desc.new_zeros(B, N, dtype=torch.bool)
     if ref_mask is not None:
         valid = valid & ref_mask
     offset = (stride - 1) / 2.0

@@ -1,130 +1,74 @@
-"""Compiled row passes of the bfloat16 matching on the CPU (``rowpass.c``), optional.
+"""Compiled row passes of matching on the CPU (``rowpass.c``), optional.
 
-After a bfloat16 correlation block, matching reduces every row: its first maximum, the counts of
-the ratio test and, when screening, the float32 rescoring of the cells that can reach the peak
-(:mod:`.matching`). In torch each of these is a pass over the block of its own (and the screen
-needs a top-k); the compiled passes do them row by row while the row is in the cache, on
-``torch.get_num_threads()`` threads: about 3x faster, a second less per 1024x768 query when
-screening (float32) and half a second with the bf16 correlation.
+After a correlation block, matching reduces every row: its first maximum, the counts of the ratio
+test and, when screening, the float32 rescoring of the cells that can reach the peak
+(:mod:`.matching`). In torch each of these is a pass over the block of its own; the compiled
+passes do them row by row while the row is in the cache, on ``torch.get_num_threads()``
+threads, without the GIL.
 
-The C source has no Python or torch headers: it is built once with the system C compiler
-(``$CC``, else ``cc``; ``-O3 -march=native``, no floating-point contraction, so every threshold
-rounds like the float32 tensor arithmetic it replaces) into ``$XDG_CACHE_HOME/dran_lightning``
-(``~/.cache`` by default), under a name that hashes the source, the flags and the CPU, and is
-loaded with ctypes. Without a compiler, on other devices, or with ``DRAN_NATIVE=0``, matching
-runs its torch passes, which give the same decisions (tests check both).
+``rowpass.c`` is an ordinary extension module, ``dran_lightning.localization._rowpass``, built
+when the package is installed (``setup.py``, optional: an install without a C compiler skips it)
+and imported like any module: nothing is compiled or loaded from elsewhere at run time. Without
+it, on other devices, or with ``DRAN_NATIVE=0``, matching runs its torch passes, which take the
+same decisions (tests check both). Every shape, dtype and stride is checked here before a
+pointer reaches the C code.
 """
 
 from __future__ import annotations
 
-import ctypes
-import functools
-import hashlib
-import logging
 import os
-import platform
-import shutil
-import subprocess
-import tempfile
-from pathlib import Path
 
 import torch
 from torch import Tensor
 
-logger = logging.getLogger(__name__)
+try:
+    from . import _rowpass
+except ImportError:  # installed without a C compiler
+    _rowpass = None
 
-SOURCE = Path(__file__).with_name("rowpass.c")
-FLAGS = ("-O3", "-ffp-contract=off", "-fno-math-errno", "-shared", "-fPIC", "-pthread")
-_i64, _ptr = ctypes.c_int64, ctypes.c_void_p
-
-
-def _cpu_signature() -> str:
-    """What -march=native depends on: the machine and, on Linux, the CPU's feature flags."""
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-        flags = next((line for line in lines if line.startswith(("flags", "Features"))), "")
-    except OSError:
-        flags = ""
-    return f"{platform.machine()} {platform.processor()} {flags}"
+NATIVE_ENV = "DRAN_NATIVE"
 
 
-def _cache_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "dran_lightning"
+def available() -> bool:
+    """Whether the extension is built and not disabled by ``DRAN_NATIVE=0``."""
+    return _rowpass is not None and os.environ.get(NATIVE_ENV, "1") != "0"
 
 
-def _compile(compiler: str, target: Path) -> None:
-    """Build into a temporary file beside ``target``, then rename: atomic for other processes,
-    and a new file for those that have the old one loaded (rewriting a loaded library in place
-    crashes them); without ``-march=native`` when the compiler refuses it."""
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
-    os.close(fd)
-    try:
-        for arch in (("-march=native",), ()):
-            cmd = [compiler, *arch, *FLAGS, str(SOURCE), "-o", tmp]
-            done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-            if done.returncode == 0:
-                os.replace(tmp, target)
-                return
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr.strip()}")
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def built_path(compiler: str) -> Path:
-    """Where the library built by ``compiler`` for this source, these flags and this CPU lives."""
-    key = hashlib.sha256(
-        "\n".join([SOURCE.read_text(), compiler, *FLAGS, _cpu_signature()]).encode()
-    ).hexdigest()[:16]
-    return _cache_dir() / f"rowpass-{key}.so"
-
-
-@functools.cache
-def library() -> ctypes.CDLL | None:
-    """The compiled passes (built at the first call), or None where they are unavailable."""
-    if os.environ.get("DRAN_NATIVE", "1") == "0":
-        return None
-    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if compiler is None:
-        logger.warning("no C compiler found: matching uses its torch passes (slower on the CPU)")
-        return None
-    target = built_path(compiler)
-    try:
-        if not target.exists():
-            _compile(compiler, target)
-        try:
-            lib = ctypes.CDLL(str(target))
-        except OSError:  # a damaged cache file: build it again, once
-            _compile(compiler, target)
-            lib = ctypes.CDLL(str(target))
-    except (OSError, RuntimeError, subprocess.SubprocessError) as err:
-        logger.warning(
-            "compiled row passes unavailable (%s); matching uses its torch passes. Set CC to a "
-            "C compiler or XDG_CACHE_HOME to a writable directory to build them",
-            err,
-        )
-        return None
-    lib.dran_bf16_rows.argtypes = [_ptr, _i64, _i64, _i64, ctypes.c_float, _i64]
-    lib.dran_bf16_rows.argtypes += [_ptr, _ptr, _ptr, ctypes.c_int]
-    lib.dran_screen_rows.argtypes = [_ptr, _i64, _i64, _i64, ctypes.c_float, _i64]
-    lib.dran_screen_rows.argtypes += [_ptr, _i64, _ptr, _i64, _i64, _ptr, _ptr, _ptr, _ptr, _ptr]
-    lib.dran_screen_rows.argtypes += [ctypes.c_int]
-    lib.dran_bf16_rows.restype = lib.dran_screen_rows.restype = None
-    return lib
+def status() -> str:
+    """A few words for a run summary."""
+    if _rowpass is None:
+        return "torch row passes (the compiled extension was not built at install)"
+    return "compiled row passes" if available() else f"torch row passes ({NATIVE_ENV}=0)"
 
 
 def usable(sim: Tensor) -> bool:
-    """Whether the compiled passes can reduce this similarity block."""
+    """Whether the compiled passes can reduce this similarity block ``(n, hw)``."""
     return (
         sim.device.type == "cpu"
-        and sim.dtype == torch.bfloat16
+        and sim.dtype in (torch.bfloat16, torch.float32)
         and sim.ndim == 2
         and sim.stride(1) == 1
         and sim.shape[1] > 0
-        and library() is not None
+        and available()
     )
+
+
+def _check(name: str, x: Tensor, shape: tuple[int, ...], dtype: torch.dtype) -> None:
+    if x.device.type != "cpu" or x.dtype != dtype or tuple(x.shape) != shape:
+        raise ValueError(
+            f"{name} must be a CPU {dtype} tensor of shape {shape}, "
+            f"got {x.dtype} {tuple(x.shape)} on {x.device}"
+        )
+    if x.ndim and x.stride(-1) != 1:
+        raise ValueError(f"{name} must have contiguous rows, got strides {x.stride()}")
+
+
+def _check_block(sim: Tensor) -> None:
+    if not usable(sim):
+        raise ValueError(
+            f"the compiled passes cannot read this block ({sim.dtype} {tuple(sim.shape)} on "
+            f"{sim.device}, strides {sim.stride()}; extension {status()})"
+        )
 
 
 def _outputs(rows: int) -> tuple[Tensor, Tensor, Tensor]:
@@ -136,31 +80,48 @@ def _outputs(rows: int) -> tuple[Tensor, Tensor, Tensor]:
 
 
 def bf16_rows(sim: Tensor, k: int, ratio2: float) -> tuple[Tensor, Tensor, Tensor]:
-    """Best value (float32), first best cell and ``count(sim > ratio2 * best) < k`` per row."""
+    """Per row of the bf16 block ``sim (n, hw)``: best value (float32), first best cell and
+    ``count(sim > ratio2 * best) < k``."""
+    if sim.dtype != torch.bfloat16:
+        raise ValueError(f"bf16_rows reads a bfloat16 block, got {sim.dtype}")
+    _check_block(sim)
     best, cell, passed = _outputs(len(sim))
     if len(sim):
-        library().dran_bf16_rows(
+        _rowpass.bf16_rows(
             sim.data_ptr(), len(sim), sim.shape[1], sim.stride(0), ratio2, k,
             best.data_ptr(), cell.data_ptr(), passed.data_ptr(), torch.get_num_threads(),
         )  # fmt: skip
     return best, cell, passed
 
 
-def screen_rows(
-    r: Tensor, sim: Tensor, q_t: Tensor, err: Tensor, k: int, ratio2: float
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """``matching._screened_rows`` of the bf16 block ``sim`` (rows ``r``, cells ``q_t``, float32
-    with contiguous rows; ``err`` the bound per row): best, cell, passed, undecided."""
-    if {r.dtype, q_t.dtype} != {torch.float32} or r.stride(1) != 1 or q_t.stride(1) != 1:
-        raise ValueError("screen_rows needs float32 rows and cells with contiguous rows")
-    best, cell, passed = _outputs(len(sim))
+def screen_rows(points: Tensor, sim: Tensor, cells: Tensor, bound, test) -> tuple[Tensor, ...]:
+    """``matching.decide_rows`` of the screened block ``sim (n, hw)`` (bf16 or float32) with the
+    float32 ``points (n, C)`` and ``cells (hw, C)``, a ``matching.ScreenBound`` and a
+    ``matching.RatioTest``: best, cell, passed, undecided, each ``(n,)``."""
+    _check_block(sim)
+    n, hw = sim.shape
+    channels = points.shape[-1] if points.ndim == 2 else -1
+    _check("points", points, (n, channels), torch.float32)
+    _check("cells", cells, (hw, channels), torch.float32)
+    _check("bound.slack", bound.slack, (n,), torch.float32)
+    _check("bound.exact_slack", bound.exact_slack, (n,), torch.float32)
+    if (bound.row_residual is None) != (bound.cell_residual is None):
+        raise ValueError("the bound needs both residuals (rows and cells) or neither")
+    residuals = (0, 0)
+    if bound.row_residual is not None:
+        _check("bound.row_residual", bound.row_residual, (n,), torch.float32)
+        _check("bound.cell_residual", bound.cell_residual, (hw,), torch.float32)
+        residuals = (bound.row_residual.data_ptr(), bound.cell_residual.data_ptr())
+    if test.k < 1:
+        raise ValueError(f"the ratio test needs k >= 1, got {test.k}")
+    best, cell, passed = _outputs(n)
     undecided = torch.empty_like(passed)
-    err = err.float().contiguous()
-    if len(sim):
-        library().dran_screen_rows(
-            sim.data_ptr(), len(sim), sim.shape[1], sim.stride(0), ratio2, k,
-            r.data_ptr(), r.stride(0), q_t.data_ptr(), q_t.stride(0), r.shape[1],
-            err.data_ptr(), best.data_ptr(), cell.data_ptr(), passed.data_ptr(),
-            undecided.data_ptr(), torch.get_num_threads(),
+    if n:
+        _rowpass.screen_rows(
+            sim.data_ptr(), sim.dtype == torch.bfloat16, n, hw, sim.stride(0), test.ratio2,
+            test.k, points.data_ptr(), points.stride(0), cells.data_ptr(), cells.stride(0),
+            channels, bound.slack.data_ptr(), bound.exact_slack.data_ptr(), *residuals,
+            best.data_ptr(), cell.data_ptr(), passed.data_ptr(), undecided.data_ptr(),
+            torch.get_num_threads(),
         )  # fmt: skip
     return best, cell, passed, undecided

@@ -7,6 +7,8 @@ from typing import Literal
 
 import torch
 
+from .matching import SCREENS, Screen
+
 Mode = Literal["full", "R+A", "R+P", "light"]
 MODES = ("full", "R+A", "R+P", "light")
 
@@ -36,10 +38,15 @@ class LocalizerOptions:
         light_points: points per candidate in light mode (sampled with a fixed seed).
         whitening: PCA-whiten descriptors, fitted on the database.
         compute_dtype: "float32" or "bfloat16" (network under autocast + channels-last, and the
-            correlation; LM and PnP stay float32/float64).
-        match_screen: in float32, take the matching decisions of the float32 correlation from a
-            bfloat16 one, recomputing in float32 only the rows and cells it cannot decide
-            (``matching``; about 3x faster on CPUs with bf16 matrix units, the same matches).
+            correlation; LM and PnP stay float32/float64). bfloat16 runs only where the hardware
+            computes it natively; elsewhere the localizer warns and runs float32
+            (``dran_lightning.hardware``, override ``DRAN_BF16=0|1``).
+        match_screen: how the float32 correlation is screened (the matches are the plain
+            float32 product's either way, ``matching``): "auto" (the fastest on this hardware,
+            ``matching.resolve_screen``), "subspace" (a product in the rows' leading principal
+            directions, bounded by the residuals; "subspace_bf16": that product in bf16),
+            "bfloat16" (the full bf16 product with its rounding bound) or "none" (the plain
+            product). The bf16 screens are fast only where bf16 is native.
         match_chunk_bytes: bound on the similarity block held at once.
     """
 
@@ -59,7 +66,7 @@ class LocalizerOptions:
     light_points: int = 512
     whitening: bool = False
     compute_dtype: Literal["float32", "bfloat16"] = "float32"
-    match_screen: bool = True
+    match_screen: Screen | Literal["auto"] = "auto"
     match_chunk_bytes: int = 128 * 2**20
 
     def __post_init__(self):
@@ -67,6 +74,10 @@ class LocalizerOptions:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"compute_dtype must be float32 or bfloat16, got {self.compute_dtype}")
+        if self.match_screen not in ("auto", *SCREENS):
+            raise ValueError(
+                f"match_screen must be auto or one of {SCREENS}: {self.match_screen!r}"
+            )
         for name in ("retrieval_top_k", "num_candidates", "refine_candidates", "lm_iters"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

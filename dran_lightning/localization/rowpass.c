@@ -1,30 +1,50 @@
-/* Row passes of sparse-to-dense matching over a bfloat16 similarity block, compiled at first
- * use by native.py (plain C, no Python or torch headers; the loader and the semantics are
- * documented there and in matching.py).
+/* Row passes of sparse-to-dense matching over a similarity block (bfloat16 or float32): the
+ * optional compiled part of matching.py, built at install time as the extension module
+ * dran_lightning.localization._rowpass (setup.py). native.py checks every shape, dtype and
+ * stride before a pointer reaches this file; the semantics are documented there and in
+ * matching.py (decide_rows).
  *
- * Each row of the block is reduced while it sits in the cache (a 49152-cell row is 96 KB):
- * one pass for the first maximum, then the counts of the ratio test, then (screening only) the
- * float32 rescoring of the cells that can reach the peak. Torch needs a float32 copy, a max with
- * indices, a comparison, a sum and a top-k for the same, each a pass of its own.
+ * Each row of the block is reduced while it sits in the cache (a 49152-cell row is 96 KB in
+ * bf16): one pass for the first maximum, then the counts of the ratio test, then (screening
+ * only) the float32 rescoring of the cells that can reach the peak. Torch needs a float32 copy,
+ * a max with indices, comparisons, sums and gathers for the same, each a pass of its own.
  *
- * Arithmetic: build with -ffp-contract=off, so that `ratio2 * best - err` rounds twice like the
- * two float32 tensor operations it replaces; comparisons are exact, so the counts equal torch's.
+ * Arithmetic: built with -ffp-contract=off, so that `a * b + c` and `x + e` round like the
+ * float32 tensor operations they replace; comparisons are exact, so the counts equal torch's.
+ * One build serves every x86-64 CPU: the row functions are cloned for AVX-512, AVX2 and the
+ * baseline ISA, and the dynamic loader picks the clone the CPU runs (target_clones).
  */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
 #include <pthread.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
-#define BLOCK 64 /* cells per vectorised step of the maximum */
+#if defined(__x86_64__) && defined(__linux__) && (defined(__GNUC__) || defined(__clang__))
+#define CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
+#else
+#define CLONES
+#endif
+
+#define BLOCK 64 /* cells per vectorised step of the maximum and of the candidates' scan */
 #define LANES 16 /* partial sums of a float32 dot product */
 
-/* An int16 that orders like the bfloat16 value it encodes (finite values; -0 ranks as +0). */
-static inline int16_t order_key(uint16_t bits) {
+/* Integers that order like the values they encode (finite values; -0 ranks as +0). */
+static inline int16_t bf16_key(uint16_t bits) {
     int16_t s = (int16_t)bits;
     int16_t key = (int16_t)(s ^ ((s >> 15) & 0x7fff));
     return bits == 0x8000 ? 0 : key;
 }
 
-static inline float bf16_to_float(uint16_t bits) {
+static inline int32_t f32_key(float f) {
+    int32_t s;
+    memcpy(&s, &f, sizeof s);
+    int32_t key = s ^ ((s >> 31) & 0x7fffffff);
+    return s == INT32_MIN ? 0 : key;
+}
+
+static inline float bf16_value(uint16_t bits) {
     uint32_t u = (uint32_t)bits << 16;
     float f;
     memcpy(&f, &u, sizeof f);
@@ -32,13 +52,13 @@ static inline float bf16_to_float(uint16_t bits) {
 }
 
 /* First index of the row maximum. */
-static int64_t row_argmax(const uint16_t *x, int64_t n) {
+static inline int64_t argmax_bf16(const uint16_t *x, int64_t n) {
     int16_t top = INT16_MIN;
     int64_t start = 0, full = n - n % BLOCK;
     for (int64_t b = 0; b < full; b += BLOCK) {
         int16_t m = INT16_MIN;
         for (int j = 0; j < BLOCK; ++j) {
-            int16_t key = order_key(x[b + j]);
+            int16_t key = bf16_key(x[b + j]);
             m = key > m ? key : m;
         }
         if (m > top) {
@@ -47,29 +67,33 @@ static int64_t row_argmax(const uint16_t *x, int64_t n) {
         }
     }
     for (int64_t j = full; j < n; ++j) {
-        if (order_key(x[j]) > top) {
-            top = order_key(x[j]);
+        if (bf16_key(x[j]) > top) {
+            top = bf16_key(x[j]);
             start = j;
         }
     }
-    while (order_key(x[start]) != top) ++start; /* the earlier blocks all stay below top */
+    while (bf16_key(x[start]) != top) ++start; /* the earlier blocks all stay below top */
     return start;
 }
 
-/* Entries strictly above each of two thresholds. */
-static void count_above(const uint16_t *x, int64_t n, float t1, float t2, int64_t *c1,
-                        int64_t *c2) {
-    int64_t a = 0, b = 0;
+/* The row maximum as an ordering key (see f32_key), and the first index that has it. */
+static inline int32_t max_key(const float *x, int64_t n) {
+    int32_t top = INT32_MIN;
     for (int64_t j = 0; j < n; ++j) {
-        float f = bf16_to_float(x[j]);
-        a += f > t1;
-        b += f > t2;
+        int32_t key = f32_key(x[j]);
+        top = key > top ? key : top;
     }
-    *c1 = a;
-    *c2 = b;
+    return top;
 }
 
-static float dot(const float *a, const float *b, int64_t n) {
+static inline float key_value(int32_t key) {
+    int32_t bits = key >= 0 ? key : key ^ 0x7fffffff;
+    float f;
+    memcpy(&f, &bits, sizeof f);
+    return f;
+}
+
+static inline float dot(const float *a, const float *b, int64_t n) {
     float acc[LANES] = {0};
     int64_t full = n - n % LANES;
     for (int64_t i = 0; i < full; i += LANES)
@@ -81,56 +105,79 @@ static float dot(const float *a, const float *b, int64_t n) {
 }
 
 typedef struct {
-    const uint16_t *sim; /* (rows, cols) bf16 block, row stride ld */
+    const void *sim; /* (rows, cols) block, row stride ld */
     int64_t ld, cols, k;
     float ratio2;
-    const float *r, *q, *err; /* screening: float32 rows (ldr), cells (ldq), bound per row */
+    const float *r, *q; /* screening: float32 rows (stride ldr) and cells (stride ldq) */
     int64_t ldr, ldq, channels;
+    const float *slack, *exact_slack; /* per row */
+    const float *row_res, *cell_res;  /* per row and per cell, or NULL */
     float *best;
     int64_t *cell;
     uint8_t *passed, *undecided;
 } Pass;
 
-typedef void (*RowFn)(const Pass *, int64_t);
+/* One row's pass, with a scratch of 2 * cols floats. */
+typedef void (*RowFn)(const Pass *, int64_t, float *);
 
 /* The bf16 correlation's own ratio test: best, first best cell, fewer than k above ratio2 * best. */
-static void bf16_row(const Pass *p, int64_t i) {
-    const uint16_t *x = p->sim + i * p->ld;
-    int64_t c = row_argmax(x, p->cols), above, unused;
-    float best = bf16_to_float(x[c]);
-    count_above(x, p->cols, p->ratio2 * best, p->ratio2 * best, &above, &unused);
+CLONES static void bf16_row(const Pass *p, int64_t i, float *scratch) {
+    (void)scratch;
+    const uint16_t *x = (const uint16_t *)p->sim + i * p->ld;
+    int64_t c = argmax_bf16(x, p->cols), above = 0;
+    float best = bf16_value(x[c]), t = p->ratio2 * best;
+    for (int64_t j = 0; j < p->cols; ++j) above += bf16_value(x[j]) > t;
     p->best[i] = best;
     p->cell[i] = c;
     p->passed[i] = above < p->k;
 }
 
-/* matching._screened_rows for one row (see there for the bound). */
-static void screen_row(const Pass *p, int64_t i) {
-    const uint16_t *x = p->sim + i * p->ld;
-    const float *r = p->r + i * p->ldr;
-    float e = p->err[i];
-    int64_t c = row_argmax(x, p->cols), surely_above, maybe_above;
-    float peak = bf16_to_float(x[c]);
-    float at_peak = dot(r, p->q + c * p->ldq, p->channels);
-    float low = peak - e > at_peak ? peak - e : at_peak, high = peak + e;
-    float t_pass = p->ratio2 * low - e, t_fail = p->ratio2 * high + e;
-    count_above(x, p->cols, t_pass, t_fail, &maybe_above, &surely_above);
+/* matching.decide_rows for one float32 row `x` (a bf16 row is converted first), with the
+ * scratch `upper` of `cols` floats; the entry bound is a * b[j] + c (b = NULL: c). */
+static inline void screen_row(const Pass *p, int64_t i, const float *x, float *upper) {
+    const float *r = p->r + i * p->ldr, *b = p->cell_res;
+    const float c = p->slack[i], a = b ? p->row_res[i] : 0.0f;
+    const int64_t n = p->cols;
+    int32_t peak_key = max_key(x, n);
+    int64_t peak = 0, maybe_above = 0;
+    while (f32_key(x[peak]) != peak_key) ++peak;
+    float at_peak = dot(r, p->q + peak * p->ldq, p->channels);
+    float reach = at_peak - p->exact_slack[i], t_pass = p->ratio2 * reach;
+    if (b) {
+        for (int64_t j = 0; j < n; ++j) {
+            upper[j] = x[j] + (a * b[j] + c);
+            maybe_above += upper[j] > t_pass;
+        }
+    } else {
+        for (int64_t j = 0; j < n; ++j) {
+            upper[j] = x[j] + c;
+            maybe_above += upper[j] > t_pass;
+        }
+    }
     int passed = maybe_above < p->k;
     p->passed[i] = (uint8_t)passed;
-    p->undecided[i] = (uint8_t)(!passed && surely_above < p->k);
-    if (!passed) {
-        p->best[i] = peak;
-        p->cell[i] = c;
+    if (!passed) { /* does it surely fail? */
+        float t_fail = p->ratio2 * key_value(max_key(upper, n));
+        int64_t surely_above = 0;
+        if (b) {
+            for (int64_t j = 0; j < n; ++j) surely_above += x[j] - (a * b[j] + c) > t_fail;
+        } else {
+            for (int64_t j = 0; j < n; ++j) surely_above += x[j] - c > t_fail;
+        }
+        p->undecided[i] = (uint8_t)(surely_above < p->k);
+        p->best[i] = x[peak];
+        p->cell[i] = peak;
         return;
     }
-    /* the best in float32 of the cells that can reach at_peak: S' >= at_peak - e */
-    float reach = at_peak - e, top = at_peak;
-    int64_t first = c, full = p->cols - p->cols % BLOCK;
-    for (int64_t b = 0; b < p->cols; b += BLOCK) {
-        int64_t end = b < full ? b + BLOCK : p->cols, any = 0;
-        for (int64_t j = b; j < end; ++j) any += bf16_to_float(x[j]) >= reach;
-        for (int64_t j = b; any && j < end; ++j) {
-            if (bf16_to_float(x[j]) < reach || j == c) continue;
+    p->undecided[i] = 0;
+    /* the best in float32 of the cells that can reach the maximum: S' + e >= reach */
+    float top = at_peak;
+    int64_t first = peak;
+    for (int64_t s = 0; s < n; s += BLOCK) {
+        int64_t end = s + BLOCK < n ? s + BLOCK : n, any = 0;
+        for (int64_t j = s; j < end; ++j) any += upper[j] >= reach;
+        for (int64_t j = s; any && j < end; ++j) {
+            if (!(upper[j] >= reach) || j == peak) continue;
             float v = dot(r, p->q + j * p->ldq, p->channels);
             if (v > top || (v == top && j < first)) {
                 top = v;
@@ -142,20 +189,39 @@ static void screen_row(const Pass *p, int64_t i) {
     p->cell[i] = first;
 }
 
+CLONES static void screen_row_f32(const Pass *p, int64_t i, float *scratch) {
+    screen_row(p, i, (const float *)p->sim + i * p->ld, scratch);
+}
+
+CLONES static void screen_row_bf16(const Pass *p, int64_t i, float *scratch) {
+    const uint16_t *x = (const uint16_t *)p->sim + i * p->ld;
+    float *row = scratch + p->cols;
+    for (int64_t j = 0; j < p->cols; ++j) row[j] = bf16_value(x[j]);
+    screen_row(p, i, row, scratch);
+}
+
 typedef struct {
     const Pass *pass;
     RowFn fn;
     int64_t begin, end;
+    int failed; /* no memory for the scratch */
 } Chunk;
 
 static void *run_chunk(void *arg) {
-    const Chunk *chunk = (const Chunk *)arg;
-    for (int64_t i = chunk->begin; i < chunk->end; ++i) chunk->fn(chunk->pass, i);
+    Chunk *chunk = (Chunk *)arg;
+    float *scratch = malloc(2 * (size_t)chunk->pass->cols * sizeof *scratch);
+    if (scratch == NULL) {
+        chunk->failed = 1;
+        return NULL;
+    }
+    for (int64_t i = chunk->begin; i < chunk->end; ++i) chunk->fn(chunk->pass, i, scratch);
+    free(scratch);
     return NULL;
 }
 
-/* Rows split in contiguous chunks over `threads` threads (the caller's among them). */
-static void run_rows(const Pass *p, RowFn fn, int64_t rows, int threads) {
+/* Rows split in contiguous chunks over `threads` threads (the caller's among them); 0, or -1
+ * where a scratch could not be allocated. */
+static int run_rows(const Pass *p, RowFn fn, int64_t rows, int threads) {
     enum { MAX_THREADS = 256 };
     Chunk chunks[MAX_THREADS];
     pthread_t ids[MAX_THREADS];
@@ -166,32 +232,76 @@ static void run_rows(const Pass *p, RowFn fn, int64_t rows, int threads) {
     int64_t step = (rows + threads - 1) / threads;
     for (int t = 0; t < threads; ++t) {
         int64_t begin = t * step, end = begin + step < rows ? begin + step : rows;
-        chunks[t] = (Chunk){p, fn, begin, end};
+        chunks[t] = (Chunk){p, fn, begin, end, 0};
     }
     for (int t = 1; t < threads; ++t)
         created[t] = pthread_create(&ids[t], NULL, run_chunk, &chunks[t]) == 0;
     run_chunk(&chunks[0]);
+    int failed = chunks[0].failed;
     for (int t = 1; t < threads; ++t) {
         if (created[t])
             pthread_join(ids[t], NULL);
         else
             run_chunk(&chunks[t]); /* no thread could start: this one does the chunk */
+        failed |= chunks[t].failed;
     }
+    return failed ? -1 : 0;
 }
 
-void dran_bf16_rows(const uint16_t *sim, int64_t rows, int64_t cols, int64_t ld, float ratio2,
-                    int64_t k, float *best, int64_t *cell, uint8_t *passed, int threads) {
-    Pass p = {.sim = sim, .ld = ld, .cols = cols, .k = k, .ratio2 = ratio2,
-              .best = best, .cell = cell, .passed = passed};
-    run_rows(&p, bf16_row, rows, threads);
+/* bf16_rows(sim, rows, cols, ld, ratio2, k, best, cell, passed, threads): addresses as ints. */
+static PyObject *py_bf16_rows(PyObject *self, PyObject *args) {
+    unsigned long long sim, best, cell, passed;
+    long long rows, cols, ld, k;
+    float ratio2;
+    int threads;
+    if (!PyArg_ParseTuple(args, "KLLLfLKKKi", &sim, &rows, &cols, &ld, &ratio2, &k, &best, &cell,
+                          &passed, &threads))
+        return NULL;
+    Pass p = {.sim = (const void *)(uintptr_t)sim, .ld = ld, .cols = cols, .k = k,
+              .ratio2 = ratio2, .best = (float *)(uintptr_t)best,
+              .cell = (int64_t *)(uintptr_t)cell, .passed = (uint8_t *)(uintptr_t)passed};
+    int status;
+    Py_BEGIN_ALLOW_THREADS status = run_rows(&p, bf16_row, rows, threads);
+    Py_END_ALLOW_THREADS if (status) return PyErr_NoMemory();
+    Py_RETURN_NONE;
 }
 
-void dran_screen_rows(const uint16_t *sim, int64_t rows, int64_t cols, int64_t ld, float ratio2,
-                      int64_t k, const float *r, int64_t ldr, const float *q, int64_t ldq,
-                      int64_t channels, const float *err, float *best, int64_t *cell,
-                      uint8_t *passed, uint8_t *undecided, int threads) {
-    Pass p = {.sim = sim, .ld = ld, .cols = cols, .k = k, .ratio2 = ratio2, .r = r, .q = q,
-              .err = err, .ldr = ldr, .ldq = ldq, .channels = channels, .best = best,
-              .cell = cell, .passed = passed, .undecided = undecided};
-    run_rows(&p, screen_row, rows, threads);
+/* screen_rows(sim, sim_is_bf16, rows, cols, ld, ratio2, k, r, ldr, q, ldq, channels, slack,
+ * exact_slack, row_res, cell_res, best, cell, passed, undecided, threads): addresses as ints,
+ * row_res = cell_res = 0 for a bound per row. */
+static PyObject *py_screen_rows(PyObject *self, PyObject *args) {
+    unsigned long long sim, r, q, slack, exact, row_res, cell_res, best, cell, passed, undecided;
+    long long rows, cols, ld, k, ldr, ldq, channels;
+    float ratio2;
+    int bf16, threads;
+    if (!PyArg_ParseTuple(args, "KiLLLfLKLKLLKKKKKKKKi", &sim, &bf16, &rows, &cols, &ld, &ratio2,
+                          &k, &r, &ldr, &q, &ldq, &channels, &slack, &exact, &row_res, &cell_res,
+                          &best, &cell, &passed, &undecided, &threads))
+        return NULL;
+    Pass p = {.sim = (const void *)(uintptr_t)sim, .ld = ld, .cols = cols, .k = k,
+              .ratio2 = ratio2, .r = (const float *)(uintptr_t)r,
+              .q = (const float *)(uintptr_t)q, .ldr = ldr, .ldq = ldq, .channels = channels,
+              .slack = (const float *)(uintptr_t)slack,
+              .exact_slack = (const float *)(uintptr_t)exact,
+              .row_res = (const float *)(uintptr_t)row_res,
+              .cell_res = (const float *)(uintptr_t)cell_res, .best = (float *)(uintptr_t)best,
+              .cell = (int64_t *)(uintptr_t)cell, .passed = (uint8_t *)(uintptr_t)passed,
+              .undecided = (uint8_t *)(uintptr_t)undecided};
+    RowFn fn = bf16 ? screen_row_bf16 : screen_row_f32;
+    int status;
+    Py_BEGIN_ALLOW_THREADS status = run_rows(&p, fn, rows, threads);
+    Py_END_ALLOW_THREADS if (status) return PyErr_NoMemory();
+    Py_RETURN_NONE;
 }
+
+static PyMethodDef methods[] = {
+    {"bf16_rows", py_bf16_rows, METH_VARARGS, "Ratio test of a bf16 block (see native.py)."},
+    {"screen_rows", py_screen_rows, METH_VARARGS, "Screened ratio test (see native.py)."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_rowpass", "Compiled row passes of matching (see native.py).", -1,
+    methods, NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC PyInit__rowpass(void) { return PyModule_Create(&module); }

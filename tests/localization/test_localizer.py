@@ -63,7 +63,7 @@ def test_keyframe_queries_all_modes(localizer, small_map):
 
 def test_screened_matching_gives_the_float32_poses(localizer, small_map):
     _, images, model = small_map
-    exact = localizer.with_options(match_screen=False)
+    exact = localizer.with_options(match_screen="none")
     for i in (1, 2):
         name, cam = model.image_names[i], camera(model, i)
         screened = localizer.localize(read_image(images / name), cam, name)

@@ -3,19 +3,39 @@ import pytest
 import torch
 
 from dran_lightning.geometry import Camera, Pose
-from dran_lightning.localization import native
+from dran_lightning.localization import matching, native, screen_bounds
 from dran_lightning.localization.matching import match_sparse_to_dense, ratio_test_k
 from dran_lightning.localization.pnp import estimate_pose_pnp
 
 
 @pytest.fixture(params=["compiled", "torch"])
 def row_passes(request, monkeypatch):
-    """The bf16 row passes: compiled (`native`, skipped without a C compiler) or torch's."""
+    """The row passes: compiled (`native`, skipped where the extension was not built) or torch's."""
     if request.param == "torch":
         monkeypatch.setattr(native, "usable", lambda sim: False)
-    elif native.library() is None:
-        pytest.skip("no C compiler: the compiled row passes are unavailable")
+    elif not native.available():
+        pytest.skip("the compiled row passes were not built at install")
     return request.param
+
+
+@pytest.fixture
+def small_subspaces(monkeypatch):
+    """Subspace screens for the small channel counts of these tests (steps of 4 channels), run
+    even where the subspace captures little (then many rows are recomputed: still exact)."""
+    monkeypatch.setattr(screen_bounds, "SUBSPACE_STEP", 4)
+    monkeypatch.setattr(screen_bounds, "SUBSPACE_MIN_ENERGY", 0.0)
+
+
+@pytest.fixture
+def screens_run(monkeypatch):
+    """The screens that ran (their `decide_rows` calls), to check a test exercised them."""
+    calls = []
+    decide = matching.decide_rows
+    monkeypatch.setattr(matching, "decide_rows", lambda *a: calls.append(a[1].dtype) or decide(*a))
+    return calls
+
+
+SCREENED = ("bfloat16", "subspace", "subspace_bf16")
 
 
 def brute_force(ref, q, factor, ratio=0.9):
@@ -31,9 +51,17 @@ def brute_force(ref, q, factor, ratio=0.9):
     return out
 
 
-@pytest.mark.parametrize("screen", [False, True])
+def low_rank_map(C, h, w, rank, generator, noise=0.05):
+    """(C, h, w) unit cells in about ``rank`` dimensions (hypercolumns are far from isotropic)."""
+    mixing = torch.randn(rank, C, generator=generator)
+    cells = torch.randn(h * w, rank, generator=generator) @ mixing
+    cells = cells + noise * torch.randn(h * w, C, generator=generator)
+    return torch.nn.functional.normalize(cells, dim=1).T.reshape(C, h, w)
+
+
+@pytest.mark.parametrize("screen", ["none", *SCREENED])
 @pytest.mark.parametrize("factor", [0.006, 0.12, 0.5])
-def test_ratio_test_matches_brute_force(factor, screen, row_passes):
+def test_ratio_test_matches_brute_force(factor, screen, row_passes, small_subspaces, screens_run):
     g = torch.Generator().manual_seed(0)
     C, h, w, N = 32, 24, 40, 300
     q = torch.nn.functional.normalize(torch.randn(C, h, w, generator=g), dim=0)
@@ -44,11 +72,13 @@ def test_ratio_test_matches_brute_force(factor, screen, row_passes):
     m = match_sparse_to_dense(
         ref[None], q, factor=factor, max_chunk_bytes=4 * h * w * 37, screen=screen
     )
+    assert bool(screens_run) == (screen != "none")
     expected = brute_force(ref, q, factor)
     assert m.valid[0].tolist() == [v for _, v in expected]
     # when screening, only the cells of the points that pass are exact
-    assert [c for c, v in zip(m.cell[0].tolist(), m.valid[0]) if v or not screen] == [
-        c for c, v in expected if v or not screen
+    screened = screen != "none"
+    assert [c for c, v in zip(m.cell[0].tolist(), m.valid[0]) if v or not screened] == [
+        c for c, v in expected if v or not screened
     ]
     assert m.valid.any()
     if factor == 0.006:  # a strict rank: random points fail, copies of query cells pass
@@ -59,8 +89,6 @@ def test_ratio_test_matches_brute_force(factor, screen, row_passes):
 
 
 def test_bfloat16_matching_decides_on_the_bfloat16_product(monkeypatch, row_passes):
-    import dran_lightning.localization.matching as matching
-
     # product blocks of 150 rows, counted in float32 slices of 64 rows
     g = torch.Generator().manual_seed(3)
     C, h, w, N = 32, 24, 40, 300
@@ -81,8 +109,8 @@ def test_bfloat16_matching_decides_on_the_bfloat16_product(monkeypatch, row_pass
     torch.testing.assert_close(m.score[0], best)
 
 
-@pytest.mark.parametrize("screen", [False, True])
-def test_centering_equals_centred_brute_force(screen, row_passes):
+@pytest.mark.parametrize("screen", ["none", *SCREENED])
+def test_centering_equals_centred_brute_force(screen, row_passes, small_subspaces):
     g = torch.Generator().manual_seed(2)
     C, h, w = 16, 10, 12
     q = torch.nn.functional.normalize(torch.rand(C, h, w, generator=g) + 1.0, dim=0)  # all > 0
@@ -95,14 +123,15 @@ def test_centering_equals_centred_brute_force(screen, row_passes):
     ref_c = torch.nn.functional.normalize(ref - mean, dim=-1)
     expected = brute_force(ref_c, q_c, 0.05)
     assert centred.valid[0].tolist() == [v for _, v in expected]
-    assert [c for c, v in zip(centred.cell[0].tolist(), centred.valid[0]) if v or not screen] == [
-        c for c, v in expected if v or not screen
+    screened = screen != "none"
+    assert [c for c, v in zip(centred.cell[0].tolist(), centred.valid[0]) if v or not screened] == [
+        c for c, v in expected if v or not screened
     ]
     assert centred.valid.any()
 
 
-@pytest.mark.parametrize("screen", [False, True])
-def test_ratio_test_boundary_and_ties(screen, row_passes):
+@pytest.mark.parametrize("screen", ["none", *SCREENED])
+def test_ratio_test_boundary_and_ties(screen, row_passes, small_subspaces):
     # With an identity query (C = h*w) the similarity rows are the reference rows themselves.
     h, w = 4, 5
     q = torch.eye(h * w).reshape(h * w, h, w)
@@ -136,57 +165,146 @@ def test_matching_batch_mask_and_shared_query():
         match_sparse_to_dense(ref, q[:, :4])
     with pytest.raises(ValueError, match="factor must be in"):
         ratio_test_k(4, 4, 0.0)
+    with pytest.raises(ValueError, match="screen must be auto or one of"):
+        match_sparse_to_dense(ref, q, screen="fp16")
 
 
 def test_screen_error_bound_holds():
-    from dran_lightning.localization.matching import screen_error_bound
-
     g = torch.Generator().manual_seed(3)
     C = 512
     # random rows, and rows equal to columns (every term positive: the worst case of the bound)
     q = torch.randn(C, 300, generator=g) * torch.rand(1, 300, generator=g) * 10
     r = torch.cat([torch.randn(200, C, generator=g), q[:, :100].T * 0.3])
     error = (r.bfloat16() @ q.bfloat16()).double() - r.double() @ q.double()
-    bound = screen_error_bound(C) * r.norm(dim=1, keepdim=True) * q.norm(dim=0, keepdim=True)
+    bound = (
+        screen_bounds.screen_error_bound(C)
+        * r.norm(dim=1, keepdim=True)
+        * q.norm(dim=0, keepdim=True)
+    )
     assert (error.abs() <= bound).all()
     assert error.abs().max() > 0.1 * bound.max()  # the bound is not vacuous
 
 
-@pytest.mark.parametrize("top_k", [1, 32])  # 1: every passing row scans its whole row
-def test_screened_matching_takes_the_float32_decisions(monkeypatch, top_k, row_passes):
-    import dran_lightning.localization.matching as matching
+@pytest.mark.parametrize("product_dtype", [torch.float32, torch.bfloat16])
+def test_subspace_bound_holds(product_dtype):
+    """|S' - S| <= a_i b_j + slack_i against the exact product, and every float32 product of
+    the full rows within the exact slack."""
+    g = torch.Generator().manual_seed(5)
+    C, h, w = 256, 20, 30
+    cells = low_rank_map(C, h, w, rank=24, generator=g).reshape(C, -1).T.contiguous()
+    picks = torch.randint(0, h * w, (200,), generator=g)
+    isotropic = torch.nn.functional.normalize(torch.randn(100, C, generator=g), dim=1)
+    points = torch.cat(  # near the cells, random (large residuals), and scaled copies
+        [cells[picks] + 0.02 * torch.randn(200, C, generator=g), isotropic, 3.0 * cells[:50]]
+    )
+    basis = screen_bounds.principal_basis(cells, points)
+    assert basis is not None and basis.shape[1] <= C // 4
+    bound, reduced_points, reduced_cells = screen_bounds.subspace_operands(
+        points, cells, basis, product_dtype
+    )
+    screened = (reduced_points @ reduced_cells.T).double()
+    exact = points.double() @ cells.double().T
+    entry = bound.row_residual[:, None].double() * bound.cell_residual + bound.slack[:, None]
+    assert ((screened - exact).abs() <= entry).all()
+    ratio = (screened - exact).abs() / entry
+    assert ratio.max() > 0.2  # not vacuous
+    relative = bound.row_residual / points.norm(dim=1)  # small near the cells only
+    assert relative[:200].median() < 0.5 * relative[200:300].median()
+    float32 = (points @ cells.T).double()
+    assert ((float32 - exact).abs() <= bound.exact_slack[:, None] / 2).all()
 
-    monkeypatch.setattr(matching, "SCREEN_TOP_K", top_k)
+
+@pytest.mark.parametrize("screen", SCREENED)
+def test_screened_matching_takes_the_float32_decisions(
+    monkeypatch, screen, row_passes, small_subspaces
+):
     g = torch.Generator().manual_seed(4)
-    C, h, w = 64, 30, 40
+    C, h, w = 128, 30, 40
     monkeypatch.setattr(matching, "PASS_BLOCK_BYTES", 4 * h * w * 40)  # 40-row passes
-    q = torch.nn.functional.normalize(torch.randn(C, h, w, generator=g), dim=0)
+    monkeypatch.setattr(matching, "DECIDE_BLOCK_BYTES", 4 * h * w * 40)
+    q = low_rank_map(C, h, w, rank=16, generator=g)
     q[:, 3, 5:9] = q[:, 3, 4:5]  # exact ties: the first cell must win, as in float32
     flat = q.reshape(C, -1)
     cells = torch.randint(0, h * w, (300,), generator=g)
     ref = torch.cat(
         [
             flat[:, cells].T + s * torch.randn(300, C, generator=g)
-            for s in (0.05, 0.5, 4.0)  # distinctive, borderline and random points
+            for s in (0.02, 0.1, 0.5)  # distinctive, borderline and random points
         ]
         + [flat[:, 3 * w + 4].repeat(20, 1)]
     )
     recomputed = []
-    exact_rows = matching._exact_rows
+    match_exact = matching.match_exact
     monkeypatch.setattr(
-        matching, "_exact_rows", lambda r, *a: recomputed.append(len(r)) or exact_rows(r, *a)
+        matching, "match_exact", lambda r, *a: recomputed.append(len(r)) or match_exact(r, *a)
     )
     for center in (False, True):
         kwargs = dict(factor=0.004, center=center, max_chunk_bytes=6 * h * w * 97)
         exact = match_sparse_to_dense(ref[None], q, **kwargs)
         recomputed.clear()
-        screened = match_sparse_to_dense(ref[None], q, screen=True, **kwargs)
+        screened = match_sparse_to_dense(ref[None], q, screen=screen, **kwargs)
         assert 0 < exact.valid.float().mean() < 1
         assert torch.equal(screened.valid, exact.valid)
         assert torch.equal(screened.cell[exact.valid], exact.cell[exact.valid])
         torch.testing.assert_close(screened.score[exact.valid], exact.score[exact.valid])
         assert 0 < sum(recomputed) < 0.5 * len(ref)  # undecided rows exist, not all
     assert screened.cell[0, -20:].eq(3 * w + 4).all()
+
+
+def test_subspace_screen_leaves_few_rows_for_low_rank_maps(monkeypatch):
+    """The subspace screen decides almost every row when the cells span few dimensions, in
+    far fewer dimensions than the channels."""
+    g = torch.Generator().manual_seed(6)
+    C, h, w = 512, 24, 32
+    q = low_rank_map(C, h, w, rank=40, generator=g, noise=0.02)
+    flat = q.reshape(C, -1)
+    ref = flat[:, torch.randint(0, h * w, (400,), generator=g)].T
+    ref = ref + 0.3 * torch.randn(400, C, generator=g) / C**0.5
+    dims, recomputed = [], []
+    basis_of, match_exact = matching.principal_basis, matching.match_exact
+    monkeypatch.setattr(
+        matching, "principal_basis", lambda *a: dims.append(basis_of(*a).shape[1]) or basis_of(*a)
+    )
+    monkeypatch.setattr(
+        matching, "match_exact", lambda r, *a: recomputed.append(len(r)) or match_exact(r, *a)
+    )
+    screened = match_sparse_to_dense(ref[None], q, factor=0.05, center=True, screen="subspace")
+    exact = match_sparse_to_dense(ref[None], q, factor=0.05, center=True)
+    assert torch.equal(screened.valid, exact.valid) and exact.valid.float().mean() > 0.5
+    assert dims and dims[0] <= 64
+    assert sum(recomputed[:-1]) < 0.05 * len(ref)  # the last call is the exact run's
+
+
+def test_subspace_needs_a_small_subspace():
+    g = torch.Generator().manual_seed(7)
+    isotropic = torch.nn.functional.normalize(torch.randn(600, 256, generator=g), dim=1)
+    assert screen_bounds.principal_basis(isotropic, isotropic[:100]) is None
+    assert (
+        screen_bounds.principal_basis(isotropic[:, :64], isotropic[:100, :64]) is None
+    )  # C/4 < 32
+
+
+def test_auto_screen_follows_the_hardware(monkeypatch):
+    from dran_lightning import hardware
+
+    def capability(native_bf16):
+        found = hardware.Capability("cpu", "test CPU", "AVX2", native_bf16, "test")
+        monkeypatch.setattr(hardware, "capability", lambda device="cpu": found)
+
+    for native_bf16, compiled, channels, expected in [
+        (False, True, 2048, "subspace"),
+        (True, True, 2048, "subspace_bf16"),
+        (False, False, 2048, "subspace"),
+        (False, False, 512, "none"),  # the torch passes cost more than they save
+        (True, True, 64, "bfloat16"),  # too few channels for a subspace
+        (False, True, 64, "none"),
+    ]:
+        capability(native_bf16)
+        monkeypatch.setattr(native, "available", lambda compiled=compiled: compiled)
+        assert matching.resolve_screen("auto", "cpu", channels) == expected
+    assert matching.resolve_screen("bfloat16", "cpu", 2048) == "bfloat16"  # as asked
+    with pytest.raises(ValueError, match="screen must be auto or one of"):
+        matching.resolve_screen("yes", "cpu", 2048)
 
 
 def test_pnp_recovers_known_pose_with_outliers():

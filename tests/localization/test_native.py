@@ -1,23 +1,20 @@
-import logging
+import os
+import subprocess
+import sys
+import textwrap
+from dataclasses import replace
+from pathlib import Path
 
 import pytest
 import torch
 
-from dran_lightning.localization import matching, native
-
-
-@pytest.fixture
-def fresh_library():
-    """library() rebuilt under the test's environment, and again after it."""
-    native.library.cache_clear()
-    yield native.library
-    native.library.cache_clear()
+from dran_lightning.localization import matching, native, screen_bounds
 
 
 @pytest.fixture
 def compiled():
-    if native.library() is None:
-        pytest.skip("no C compiler: the compiled row passes are unavailable")
+    if not native.available():
+        pytest.skip("the compiled row passes were not built at install")
 
 
 def torch_bf16_rows(sim, k, ratio2):
@@ -63,7 +60,8 @@ def test_bf16_rows_of_tiny_rows(compiled):
     assert [len(x) for x in native.bf16_rows(sim[:0], 1, 0.81)] == [0, 0, 0]
 
 
-def test_screen_rows_equal_the_torch_screen(compiled):
+def screen_problem(dtype, residuals: bool):
+    """Rows, cells, a screened block and a bound in the shape of the subspace or bf16 screen."""
     g = torch.Generator().manual_seed(1)
     C, hw = 64, 1500
     q = torch.nn.functional.normalize(torch.randn(hw, C, generator=g), dim=1)
@@ -73,53 +71,152 @@ def test_screen_rows_equal_the_torch_screen(compiled):
         [q[cells] + s * torch.randn(300, C, generator=g) for s in (0.05, 0.5, 4.0)]
         + [q[39].repeat(10, 1)]
     )
-    sim = r.bfloat16() @ q.bfloat16().T
-    err = matching.screen_error_bound(C) * r.norm(dim=1) * q.norm(dim=1).max()
-    k, ratio2 = 6, 0.81
-    best, cell, passed, undecided = native.screen_rows(r, sim, q, err, k, ratio2)
-    buffer = torch.empty(len(r), hw)
-    expected = matching._screened_rows(r, sim, q, err, k, ratio2, buffer)
-    assert torch.equal(passed, expected[2]) and torch.equal(undecided, expected[3])
+    exact_slack = 2 * screen_bounds.float32_error_bound(C) * r.norm(dim=1)
+    if residuals:  # any values stand in for the residuals: the passes only read them
+        row = 0.02 * torch.rand(len(r), generator=g) * r.norm(dim=1)
+        cell = 0.5 * torch.rand(hw, generator=g)
+        sim = (r @ q.T + (2 * torch.rand(len(r), hw, generator=g) - 1) * row[:, None] * cell).to(
+            dtype
+        )
+        rounding = 2**-8 * (r.norm(dim=1) + row) if dtype == torch.bfloat16 else 1e-6
+        bound = screen_bounds.ScreenBound(exact_slack + rounding, exact_slack, row, cell)
+    else:
+        sim = (r.to(dtype) @ q.to(dtype).T).to(dtype)
+        slack = screen_bounds.screen_error_bound(C) * r.norm(dim=1)
+        bound = screen_bounds.ScreenBound(slack, exact_slack)
+    return r, q, sim, bound
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("residuals", [False, True])
+def test_screen_rows_equal_the_torch_screen(compiled, dtype, residuals):
+    r, q, sim, bound = screen_problem(dtype, residuals)
+    test = matching.RatioTest(6, 0.81)
+    best, cell, passed, undecided = native.screen_rows(r, sim, q, bound, test)
+    scratch = [torch.empty(sim.shape), torch.empty(sim.shape), torch.empty(sim.shape, dtype=bool)]
+    expected = matching._decide_torch(r, sim, q, bound, test, scratch)
+    assert torch.equal(passed, expected.passed) and torch.equal(undecided, expected.undecided)
     assert 0 < passed.float().mean() < 1 and undecided.any()
-    assert torch.equal(cell[passed], expected[1][passed])
-    torch.testing.assert_close(best, expected[0])
+    assert torch.equal(cell[passed], expected.cell[passed])
+    torch.testing.assert_close(best, expected.best)
     assert cell[-10:].eq(39).all()
     # the best cell of a passing row is its float32 maximum among all cells
-    exact = r @ q.T
-    assert torch.equal(cell[passed], exact[passed].argmax(dim=1))
-    with pytest.raises(ValueError, match="float32 rows"):
-        native.screen_rows(r.double(), sim, q, err, k, ratio2)
+    assert torch.equal(cell[passed], (r @ q.T)[passed].argmax(dim=1))
 
 
-def test_library_is_built_once_per_cache_and_optional(fresh_library, tmp_path, monkeypatch, caplog):
-    if native.shutil.which("cc") is None and native.shutil.which("gcc") is None:
-        pytest.skip("no C compiler")
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    monkeypatch.delenv("CC", raising=False)
-    assert fresh_library() is not None
-    built = list((tmp_path / "dran_lightning").iterdir())
-    assert len(built) == 1 and built[0].name.startswith("rowpass-")  # no temporary left
-    assert native.usable(torch.zeros(2, 3, dtype=torch.bfloat16))
-    assert not native.usable(torch.zeros(2, 3))  # float32: matching's own passes
-    assert not native.usable(torch.zeros(3, 2, dtype=torch.bfloat16).T)  # strided rows
+def test_shapes_are_checked_before_the_c_code(compiled):
+    r, q, sim, bound = screen_problem(torch.float32, residuals=True)
+    test = matching.RatioTest(6, 0.81)
+    cases = {
+        "points must be": (r[:-1], sim, q, bound),  # one row short
+        "cells must be": (r, sim, q[:, :32], bound),  # other channels
+        "bound.cell_residual": (r, sim, q, replace(bound, cell_residual=bound.cell_residual[1:])),
+        "contiguous rows": (r, sim, q.T.contiguous().T, bound),
+        "both residuals": (r, sim, q, replace(bound, cell_residual=None)),
+        "cannot read this block": (r, sim.T, q, bound),
+    }
+    for message, args in cases.items():
+        with pytest.raises(ValueError, match=message):
+            native.screen_rows(*args, test)
+    with pytest.raises(ValueError, match="float32"):
+        native.screen_rows(r.double(), sim, q, bound, test)
+    with pytest.raises(ValueError, match="k >= 1"):
+        native.screen_rows(r, sim, q, bound, matching.RatioTest(0, 0.81))
+    with pytest.raises(ValueError, match="reads a bfloat16 block"):
+        native.bf16_rows(sim, 1, 0.81)
 
-    fresh_library.cache_clear()  # a damaged cache file (never loaded: see _compile) is rebuilt
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "damaged"))
-    damaged = native.built_path(native.shutil.which("cc") or native.shutil.which("gcc"))
-    damaged.parent.mkdir(parents=True)
-    damaged.write_bytes(b"not a shared library")
-    assert fresh_library() is not None and damaged.read_bytes().startswith(b"\x7fELF")
 
-    fresh_library.cache_clear()
-    monkeypatch.setenv("DRAN_NATIVE", "0")
-    assert fresh_library() is None
-    assert not native.usable(torch.zeros(2, 3, dtype=torch.bfloat16))
+def test_native_is_optional_and_can_be_disabled(monkeypatch):
+    assert native.usable(torch.zeros(2, 3)) == native.available()
+    assert not native.usable(torch.zeros(3, 2).T)  # strided rows
+    assert not native.usable(torch.zeros(2, 3, dtype=torch.float64))
+    monkeypatch.setenv(native.NATIVE_ENV, "0")
+    assert not native.available() and not native.usable(torch.zeros(2, 3, dtype=torch.bfloat16))
+    assert "torch row passes" in native.status()
+    monkeypatch.setattr(native, "_rowpass", None)
+    monkeypatch.delenv(native.NATIVE_ENV)
+    assert not native.available() and "not built at install" in native.status()
 
-    fresh_library.cache_clear()
-    monkeypatch.setenv("DRAN_NATIVE", "1")
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "other"))
-    monkeypatch.setenv("CC", "false")  # a compiler that always fails
-    with caplog.at_level(logging.WARNING, logger=native.__name__):
-        assert fresh_library() is None
-    assert "torch passes" in caplog.text
-    assert not list((tmp_path / "other" / "dran_lightning").iterdir())
+
+def test_the_extension_lives_in_the_package(compiled):
+    module = Path(native._rowpass.__file__).resolve()
+    assert module.parent == Path(native.__file__).resolve().parent
+    assert module.name.startswith("_rowpass.")
+
+
+QUERY = """
+import torch
+from dran_lightning.localization import match_sparse_to_dense, native
+g = torch.Generator().manual_seed(0)
+q = torch.nn.functional.normalize(torch.randn(512, 12, 16, generator=g), dim=0)
+ref = q.flatten(1).T[:100] + 0.05 * torch.randn(100, 512, generator=g)
+for screen in ("none", "bfloat16", "subspace", "subspace_bf16"):
+    match_sparse_to_dense(ref[None], q, factor=0.1, center=True, screen=screen)
+match_sparse_to_dense(ref[None], q, factor=0.1, compute_dtype=torch.bfloat16)
+print(native.status())
+print(open("/proc/self/maps").read())
+"""
+
+
+def test_a_query_compiles_nothing_and_loads_nothing_from_caches(tmp_path):
+    """With compilers on the path that record every call, and shared libraries (with a
+    constructor that leaves a mark) in every cache directory the old loader read, a query runs
+    no compiler and maps none of those files."""
+    bin_dir, marks = tmp_path / "bin", tmp_path / "marks"
+    bin_dir.mkdir()
+    marks.mkdir()
+    for name in ("cc", "gcc", "clang", "c99", "ld"):
+        tool = bin_dir / name
+        tool.write_text(f"#!/bin/sh\ntouch {marks}/{name}-called\nexit 1\n")
+        tool.chmod(0o755)
+    home, cache = tmp_path / "home", tmp_path / "xdg"
+    planted = []
+    library = _library_with_constructor(tmp_path, marks / "loaded")
+    for folder in (home / ".cache" / "dran_lightning", cache / "dran_lightning"):
+        folder.mkdir(parents=True)
+        for name in ("rowpass.so", "rowpass-0123456789abcdef.so", "_rowpass.so"):
+            path = folder / name
+            path.write_bytes(library.read_bytes() if library else b"\x7fELF not a library")
+            planted.append(path)
+    env = {
+        **os.environ,
+        "PATH": f"{bin_dir}:{os.path.dirname(sys.executable)}",
+        "CC": str(bin_dir / "cc"),
+        "HOME": str(home),
+        "XDG_CACHE_HOME": str(cache),
+    }
+    run = subprocess.run(
+        [sys.executable, "-c", QUERY], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert run.returncode == 0, run.stderr
+    assert list(marks.iterdir()) == []  # no compiler ran, no planted library was loaded
+    assert not any(str(path) in run.stdout for path in planted)
+    if native.available():
+        assert run.stdout.startswith("compiled row passes")
+
+
+def _library_with_constructor(folder: Path, mark: Path) -> Path | None:
+    """A shared library that creates ``mark`` when loaded (None without a C compiler)."""
+    source = folder / "mark.c"
+    source.write_text(
+        textwrap.dedent(f"""
+        #include <stdio.h>
+        __attribute__((constructor)) static void mark(void) {{
+            FILE *f = fopen("{mark}", "w");
+            if (f) fclose(f);
+        }}
+        """)
+    )
+    target = folder / "mark.so"
+    for compiler in ("cc", "gcc"):
+        try:
+            done = subprocess.run(
+                [compiler, "-shared", "-fPIC", str(source), "-o", str(target)],
+                capture_output=True,
+                timeout=60,
+            )
+        except (OSError, subprocess.SubprocessError):
+            continue
+        if done.returncode == 0:
+            return target
+    return None
