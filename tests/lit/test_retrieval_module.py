@@ -34,19 +34,37 @@ def test_fast_dev_run_changes_the_encoder_not_the_decoder(tmp_path):
     )
 
 
-def test_contrastive_training_separates_places_on_a_fixed_batch():
-    torch.manual_seed(0)
+def _separation(module, batch) -> float:
+    """Mean over the queries of the batch of sim(query, positive) - sim(query, hardest other
+    place): positive once the places are told apart."""
+    with torch.no_grad():
+        descriptors = module(batch["images"])  # (B, T, D)
+    query, positive, place = descriptors[:, 0], descriptors[:, 1], batch["place"]
+    similarity = query @ descriptors.flatten(0, 1).T  # (B, B * T)
+    other = place.flatten()[None] != place[:, :1]
+    hardest = similarity.masked_fill(~other, -2.0).amax(dim=-1)
+    return float(((query * positive).sum(dim=-1) - hardest).mean())
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_contrastive_training_separates_places_on_a_fixed_batch(seed):
+    """What training must achieve, with margins that hold across CPU kernels (AVX2, AVX-512,
+    AMX) and seeds: the trajectories differ (hard negatives are mined from the current model),
+    the outcome does not."""
+    torch.manual_seed(seed)
     module = DRANRetrievalModule(width=0.125, lr=1e-3, num_negatives=3)
     batch = next(iter(StubRetrievalDataModule(batch_size=4).train_dataloader()))
     optimizer = module.configure_optimizers()
+    before = _separation(module, batch)
     losses = []
-    for step in range(10):
+    for step in range(30):
         loss = module.training_step(batch, step)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         losses.append(loss.item())
-    assert losses[-1] < 0.5 * losses[0], losses
+    assert sum(losses[-5:]) / 5 < 0.25 * losses[0], losses
+    assert _separation(module, batch) > max(before, 0.0) + 0.1
 
 
 def test_validation_reports_recall_of_held_out_places(tmp_path):
