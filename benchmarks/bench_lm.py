@@ -12,6 +12,9 @@ random feature maps at strides 1, 4, 16 of the image, exact correspondences):
 * time per full 3-level solve (levels 2 -> 1 -> 0, 15 iterations each, training mode so that both
   variants do the same number of iterations), forward only (no grad) and forward + backward
   (gradients to the query maps and the damping, as in training);
+* the share of the solve spent in ``grid_sample`` (the sampling, the same work in both variants,
+  from ``torch.profiler``) and the ratio of the rest: where sampling dominates, the solve's ratio
+  stays near 1 and a shared machine's noise can tip it either way;
 * peak memory of the 3-level solve: on CUDA ``torch.cuda.max_memory_allocated``; on the CPU
   (Linux) the growth of the kernel's peak RSS (``VmHWM``, reset through ``/proc/self/clear_refs``)
   over the RSS before the call, each in a fresh subprocess with glibc's mmap threshold pinned to
@@ -149,6 +152,23 @@ def interleaved_medians(jobs: dict[str, dict], device, repeats) -> dict[str, dic
     return {v: {n: statistics.median(t) for n, t in ts.items()} for v, ts in times.items()}
 
 
+def sampling_seconds(fn, device) -> tuple[float, float]:
+    """(total, grid_sample) self seconds of one call of ``fn`` under ``torch.profiler`` (on CUDA
+    the kernels' device time)."""
+    activities = [torch.profiler.ProfilerActivity.CPU]
+    field = "self_cpu_time_total"
+    if device.type == "cuda":
+        activities.append(torch.profiler.ProfilerActivity.CUDA)
+        field = "self_device_time_total"
+    with torch.profiler.profile(activities=activities) as prof:
+        fn()
+        synchronize(device)
+    events = prof.key_averages()
+    total = sum(getattr(e, field) for e in events) / 1e6
+    sampling = sum(getattr(e, field) for e in events if "grid_sampler" in e.key) / 1e6
+    return total, sampling
+
+
 def _status_kib(field: str) -> int:
     with open("/proc/self/status") as f:
         return next(int(line.split()[1]) for line in f if line.startswith(field + ":"))
@@ -210,6 +230,14 @@ def main() -> None:
         naive = rows["autograd"][key]
         ratio = f"{naive / ours:>18.2f}x" if ours > 0 else f"{'n/a':>19}"
         print(f"{key:<20}{ours:>12.2f}{naive:>12.2f}{ratio}")
+    profiled = {v: sampling_seconds(jobs[v]["solve"], device) for v in VARIANTS}
+    share = {v: sampled / total for v, (total, sampled) in profiled.items()}
+    rest = {v: total - sampled for v, (total, sampled) in profiled.items()}
+    print(
+        f"solve (profiled once): grid_sample {share['analytic']:.0%} of the analytic solve, "
+        f"{share['autograd']:.0%} of the autograd one; the rest {rest['analytic'] * 1e3:.0f} ms "
+        f"vs {rest['autograd'] * 1e3:.0f} ms, {rest['autograd'] / rest['analytic']:.2f}x"
+    )
     ours, reference = sampling["one call"]["sample"], sampling["five calls"]["sample"]
     print(
         f"sampling values + gradients at level 0, fwd+bwd: one 5N-point grid_sample "

@@ -11,11 +11,20 @@ retrieved candidates, the same PnP and the same LM, so they must give the same p
   features are sampled at the points on the fly, one correlation per candidate, and the ratio
   test of every point in a Python loop (topk + item).
 
-Each (design, setting, size) runs in its own process so that the peak memory (ru_maxrss) is its
-own. Usage::
+Each (design, setting, size, screen) runs in its own process so that the peak memory
+(ru_maxrss) is its own, after one untimed query (``--warmup``: first-call costs). The header
+names the CPU, torch's CPU capability and the dispatch (``dran_lightning.hardware``); every row
+of ours names the matching path it ran. ``--screens`` forces the float32 correlation's screen
+each way (``none`` is the plain float32 product), so that a run shows that no path is slower
+than the plain product on this machine. The bfloat16 row runs only where bf16 is native
+(``DRAN_BF16=1`` forces it). Usage::
 
     python benchmarks/bench_localize.py            # 1024x768 and 640x480, full and light
     python benchmarks/bench_localize.py --quick    # 640x480, full only, 1 query
+    python benchmarks/bench_localize.py --sizes 1024x768 --settings full \
+        --screens auto none subspace bfloat16       # the dispatch forced each way
+    ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 python benchmarks/bench_localize.py
+                                                   # computes as an AVX2-only CPU (simulation)
     python benchmarks/bench_localize.py --device cuda --threads 16   # both designs on a GPU
 """
 
@@ -33,8 +42,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dran_lightning import hardware
+from dran_lightning.localization.matching import SCREENS
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+#: Environment variables that make a CPU compute as a lesser one (torch, oneDNN, MKL).
+ISA_VARIABLES = (
+    "ATEN_CPU_CAPABILITY",
+    "ONEDNN_MAX_CPU_ISA",
+    "MKL_ENABLE_INSTRUCTIONS",
+    "DRAN_BF16",
+)
 
 STAGES = ("network", "matching", "pnp", "refinement", "total")
 
@@ -147,6 +166,7 @@ def reference_query(loc, model, image_root, entry, candidates):
 
 def worker(args) -> dict:
     """Run one design on one benchmark in this process and report timings and peak memory."""
+    from dran_lightning.commands.localize import compute_summary
     from dran_lightning.io.colmap import read_model
     from dran_lightning.io.lists import read_query_list
     from dran_lightning.localization import Localizer, LocalizerOptions
@@ -154,7 +174,9 @@ def worker(args) -> dict:
     torch.set_num_threads(args.threads)
     bench = Path(args.bench)
     mode = "light" if args.setting == "light" else "full"
-    options = LocalizerOptions(mode=mode, lm_iters=args.lm_iters, compute_dtype=args.dtype)
+    options = LocalizerOptions(
+        mode=mode, lm_iters=args.lm_iters, compute_dtype=args.dtype, match_screen=args.screen
+    )
     loc = Localizer(make_model(args.checkpoint, args.width), options, device=args.device)
     build = 0.0
     if args.design == "ours":
@@ -166,19 +188,20 @@ def worker(args) -> dict:
         retrieved = json.loads(Path(args.candidates).read_text())
     entries = read_query_list(bench / "queries_with_intrinsics.txt")[: args.num_queries]
     model = read_model(bench / "sfm")
+
+    def run(entry):
+        if args.design == "reference":
+            return reference_query(loc, model, bench / "images", entry, retrieved[entry.name])
+        res = loc.localize_list([entry], bench / "images")[0]
+        retrieved[entry.name] = [model.index(n) for n in res.retrieved[: options.num_candidates]]
+        return res.q_from_world, res.timings
+
     timings, poses = [], {}
     with torch.no_grad():
+        for _ in range(args.warmup):  # first-call costs (allocator, oneDNN primitives): untimed
+            run(entries[0])
         for entry in entries:
-            if args.design == "ours":
-                res = loc.localize_list([entry], bench / "images")[0]
-                pose, t = res.q_from_world, res.timings
-                retrieved[entry.name] = [
-                    model.index(n) for n in res.retrieved[: options.num_candidates]
-                ]
-            else:
-                pose, t = reference_query(
-                    loc, model, bench / "images", entry, retrieved[entry.name]
-                )
+            pose, t = run(entry)
             timings.append({s: t[s] for s in STAGES})
             poses[entry.name] = pose.matrix().tolist()
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -188,15 +211,18 @@ def worker(args) -> dict:
         "peak_mb": peak_mb,
         "build_s": build,
         "retrieved": retrieved,
+        "paths": compute_summary(loc).split("; ", 1)[1],
     }
 
 
-def run_worker(bench, design, setting, dtype, args, candidates: dict | None = None) -> dict:
-    extra = []
+def run_worker(
+    bench, design, setting, dtype, args, candidates: dict | None = None, screen: str = "auto"
+) -> dict:
+    extra = ["--screen", screen]
     if candidates is not None:
         path = Path(bench) / "candidates.json"
         path.write_text(json.dumps(candidates))
-        extra = ["--candidates", str(path)]
+        extra += ["--candidates", str(path)]
     cmd = [
         sys.executable,
         __file__,
@@ -212,6 +238,8 @@ def run_worker(bench, design, setting, dtype, args, candidates: dict | None = No
         dtype,
         "--num-queries",
         str(args.num_queries),
+        "--warmup",
+        str(args.warmup),
         "--lm-iters",
         str(args.lm_iters),
         "--threads",
@@ -238,6 +266,17 @@ def pose_difference(a: dict, b: dict) -> tuple[float, float]:
     return worst_R, worst_t
 
 
+def machine_description(device: str) -> str:
+    """The CPU, its capability, the dispatch and the row passes (benchmark header)."""
+    from dran_lightning.localization import native
+
+    return f"{hardware.machine_summary(device)}; {native.status()}"
+
+
+def run_label(dtype: str, screen: str) -> str:
+    return "ours bfloat16" if dtype == "bfloat16" else f"ours f32 {screen}"
+
+
 def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -246,10 +285,19 @@ def main() -> None:
     p.add_argument("--checkpoint", default=None, help="'embedded', a path, or none: random DRAN")
     p.add_argument("--width", type=float, default=1.0, help="random DRAN width (no checkpoint)")
     p.add_argument("--num-queries", type=int, default=2)
+    p.add_argument("--warmup", type=int, default=1, help="untimed queries first (each design)")
     p.add_argument("--lm-iters", type=int, default=100)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--device", default="cpu", help="cpu or cuda (both designs run there)")
     p.add_argument("--no-bf16", action="store_true")
+    p.add_argument(
+        "--screens",
+        nargs="+",
+        choices=("auto", *SCREENS),
+        default=["auto"],
+        help="float32 rows, one per matching screen (auto: the dispatch's choice)",
+    )
+    p.add_argument("--screen", default="auto", help=argparse.SUPPRESS)
     p.add_argument("--sizes", nargs="+", default=["1024x768", "640x480"], help="WxH ...")
     p.add_argument("--settings", nargs="+", choices=("full", "light"), default=["full", "light"])
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
@@ -274,13 +322,18 @@ def main() -> None:
     settings = args.settings
     if args.quick:
         sizes, settings = [(640, 480)], ["full"]
-    dtypes = ["float32"] + ([] if args.no_bf16 else ["bfloat16"])
+    native_bf16 = hardware.capability(args.device).native_bf16
+    runs = [("float32", screen) for screen in args.screens]
+    runs += [] if args.no_bf16 or not native_bf16 else [("bfloat16", "none")]
     net = f"checkpoint {args.checkpoint}" if args.checkpoint else f"random DRAN width {args.width}"
     print(
         f"bench_localize: {net}, {args.device}, {args.threads} threads, "
         f"{args.num_queries} queries, N=5, "
         f"LM {args.lm_iters} iters/level; seconds per query (mean)"
     )
+    print(machine_description(args.device))
+    if not (args.no_bf16 or native_bf16):
+        print("no bfloat16 row: bf16 is not native here (DRAN_BF16=1 forces it)")
     with tempfile.TemporaryDirectory() as tmp:
         for size in sizes:
             bench = export_benchmark(
@@ -293,8 +346,10 @@ def main() -> None:
             )
             for setting in settings:
                 ours = [
-                    (f"ours {d}", run_worker(bench.root, "ours", setting, d, args)) for d in dtypes
-                ]
+                    (run_label(dtype, screen), run_worker(bench.root, "ours", setting, dtype, args,
+                                                         screen=screen))
+                    for dtype, screen in runs
+                ]  # fmt: skip
                 candidates = ours[0][1]["retrieved"]
                 ref = run_worker(bench.root, "reference", setting, "float32", args, candidates)
                 rows = [("reference", ref), *ours]
@@ -316,7 +371,8 @@ def main() -> None:
                     dR, dt = pose_difference(ref["poses"], r["poses"])
                     print(
                         f"  {label}: database build {r['build_s']:.1f} s for 8 keyframes (once); "
-                        f"max pose difference to the reference design {dR:.3g} deg, {dt:.3g} m"
+                        f"max pose difference to the reference design {dR:.3g} deg, {dt:.3g} m; "
+                        f"{r['paths']}"
                     )
 
 

@@ -3,7 +3,8 @@
 Compares, in the same run and on the same weights:
 - one pass computing global descriptor + hypercolumn + features (ours) against separate passes per
   output (what the reference does: encoder re-run for each);
-- float32 against bfloat16 autocast with channels-last input, with the largest output difference.
+- float32 against bfloat16 autocast with channels-last input, with the largest output difference
+  (only where bf16 is native, ``dran_lightning.hardware``; ``DRAN_BF16=1`` forces it).
 
 Each configuration runs in a fresh subprocess so that peak RSS (VmHWM minus the RSS before the
 forward) belongs to that forward alone.
@@ -92,14 +93,20 @@ def main() -> None:
     if args.child:
         print(json.dumps(child(**json.loads(args.child))))
         return
+    from dran_lightning import hardware
+
     sizes = [(320, 240)] if args.quick else [(1024, 768), (640, 480)]
     repeats = 1 if args.quick else args.repeats
+    dtypes = DTYPES if hardware.capability("cpu").native_bf16 else DTYPES[:1]
     print(f"DRANNet width 1.0, CPU, {args.threads} thread(s), median of {repeats}")
+    print(hardware.machine_summary("cpu"))
+    if len(dtypes) < len(DTYPES):
+        print("no bfloat16 rows: bf16 is not native here (DRAN_BF16=1 forces it)")
     print(f"{'size':>9} {'dtype':>8} {'mode':>8} {'time s':>8} {'peak MiB':>9} {'max|diff|':>10}"
           f" {'min cos':>8}")  # fmt: skip
     for width, height in sizes:
         rows = {}
-        for dtype in DTYPES:
+        for dtype in dtypes:
             for mode in MODES:
                 spec = dict(width=width, height=height, mode=mode, dtype=dtype, repeats=repeats,
                             threads=args.threads)  # fmt: skip
@@ -110,11 +117,13 @@ def main() -> None:
                 cos = f"{row['min_cosine']:.5f}" if "min_cosine" in row else "-"
                 print(f"{width}x{height:<4} {dtype:>8} {mode:>8} {row['time_s']:8.2f} "
                       f"{row['peak_mib']:9.0f} {diff:>10} {cos:>8}", flush=True)  # fmt: skip
-        for dtype in DTYPES:
+        for dtype in dtypes:
             single, separate = rows[dtype, "single"], rows[dtype, "separate"]
             print(f"  {width}x{height} {dtype}: separate / single time "
                   f"{separate['time_s'] / single['time_s']:.2f}x, peak memory "
                   f"{separate['peak_mib'] / max(single['peak_mib'], 1):.2f}x")  # fmt: skip
+        if len(dtypes) < len(DTYPES):
+            continue
         fp32, bf16 = rows["float32", "single"], rows["bfloat16", "single"]
         print(f"  {width}x{height} single pass: float32 / bfloat16 time "
               f"{fp32['time_s'] / bf16['time_s']:.2f}x, peak memory "

@@ -149,6 +149,20 @@ def capability(device: torch.device | str = "cpu") -> Capability:
     return _capability(*_device_key(device))
 
 
+#: Environment variables that make a CPU compute as a lesser one (torch, oneDNN, MKL), and ours.
+ISA_VARIABLES = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "MKL_ENABLE_INSTRUCTIONS", BF16_ENV)
+
+
+def machine_summary(device: torch.device | str = "cpu") -> str:
+    """The CPU, torch's CPU capability, the decision for ``device`` and the variables that limit
+    the instruction set (benchmark headers: which hardware gave the numbers)."""
+    limits = [f"{name}={os.environ[name]}" for name in ISA_VARIABLES if name in os.environ]
+    return (
+        f"CPU {cpu_name()}, torch CPU capability {torch.backends.cpu.get_cpu_capability()}; "
+        f"{capability(device).describe()}" + (f"; set: {' '.join(limits)}" if limits else "")
+    )
+
+
 def clear_cache() -> None:
     """Forget the decisions (tests that change the environment)."""
     _capability.cache_clear()

@@ -131,3 +131,11 @@ def test_the_run_summary_names_the_hardware_and_the_paths(monkeypatch, fresh):
     hardware.clear_cache()
     loc = Localizer(DRAN(width=0.125), LocalizerOptions(compute_dtype="bfloat16"))
     assert "compute bfloat16; matching the bf16 product's decisions" in compute_summary(loc)
+
+
+def test_the_machine_summary_names_the_cpu_and_the_limits(monkeypatch, fresh):
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
+    monkeypatch.setenv(hardware.BF16_ENV, "0")
+    text = hardware.machine_summary()
+    assert text.startswith(f"CPU {hardware.cpu_name()}, torch CPU capability ")
+    assert text.endswith("set: ONEDNN_MAX_CPU_ISA=AVX2 DRAN_BF16=0")
