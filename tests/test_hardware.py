@@ -119,14 +119,15 @@ def test_describe_names_the_device_and_the_decision(fresh):
 
 def test_the_run_summary_names_the_hardware_and_the_paths(monkeypatch, fresh):
     from dran_lightning.commands.localize import compute_summary
-    from dran_lightning.localization import Localizer, LocalizerOptions
+    from dran_lightning.localization import Localizer, LocalizerOptions, native
     from dran_lightning.models import DRAN
 
     monkeypatch.setenv(hardware.BF16_ENV, "0")
     loc = Localizer(DRAN(width=0.125), LocalizerOptions(compute_dtype="bfloat16"))
     line = compute_summary(loc)  # 256 channels: the subspace screen with the compiled passes
     assert "no native bf16 (DRAN_BF16=0); compute float32; matching float32 decisions" in line
-    assert line.endswith(("screen subspace, compiled row passes", "screen none, torch row passes"))
+    expected = "screen subspace, compiled" if native.available() else "screen none, torch row"
+    assert expected in line
     monkeypatch.setenv(hardware.BF16_ENV, "1")
     hardware.clear_cache()
     loc = Localizer(DRAN(width=0.125), LocalizerOptions(compute_dtype="bfloat16"))

@@ -31,8 +31,8 @@ Three paths compute it:
   the exact path in float32.
 
 Screened, the decisions are those of the plain float32 product (up to float32 rounding, like any
-other summation order); which screen is fastest depends on the hardware
-(``dran_lightning.hardware.match_screen``).
+other summation order); which screen is fastest depends on the hardware (:func:`resolve_screen`,
+``dran_lightning.hardware``).
 
 Memory and speed on the CPU: every product goes into a preallocated block (fresh pages for each
 block cost as much as a reduced product); the query cells are read as rows of a channels-last
@@ -201,8 +201,8 @@ def _decide_torch(
     n = len(sim)
     x = sim if sim.dtype == torch.float32 else scratch[0][:n].copy_(sim)  # (n, hw) float32
     best, cell = x.max(dim=-1)
-    upper = _entry_bounds(bound, slice(None), out=scratch[1][:n])
-    upper = torch.add(x, upper, out=scratch[1][:n])  # S' + e
+    entry = _entry_bounds(bound, slice(None), out=scratch[1][:n])
+    upper = torch.add(x, entry, out=scratch[1][:n])  # S' + e (in place of e where e is (n, hw))
     at_peak = (points * cells.index_select(0, cell)).sum(dim=-1)
     reach = (at_peak - bound.exact_slack).unsqueeze(-1)  # below the float32 maximum of the row
     mask = scratch[2][:n]
@@ -218,9 +218,9 @@ def _decide_torch(
         candidates = torch.ge(upper, reach, out=mask).logical_and_(passed.unsqueeze(-1))
         which, cols = candidates.nonzero(as_tuple=True)
         values = (points.index_select(0, which) * cells.index_select(0, cols)).sum(dim=-1)
-        rows = passed.nonzero().squeeze(1)
-        which, cols = torch.cat([rows, which]), torch.cat([cell[rows], cols])
-        values = torch.cat([at_peak[rows], values])
+        passing = passed.nonzero().squeeze(1)
+        which, cols = torch.cat([passing, which]), torch.cat([cell[passing], cols])
+        values = torch.cat([at_peak[passing], values])
         top = values.new_full((n,), -torch.inf).scatter_reduce(0, which, values, "amax")
         at_top = values == top[which]
         first = torch.full_like(cell, len(cells)).scatter_reduce(
@@ -371,16 +371,16 @@ def _match_rows(
     """The matches of ``points (n, C)`` in ``cells (hw, C)`` through the path ``screen`` names."""
     mean = cells.mean(dim=0) if center else None
     dtype = torch.float32 if screen != "none" else compute_dtype or points.dtype
-    points, cells = _as_rows(points, mean, dtype), _as_rows(cells, mean, dtype)
+    point_rows, cell_rows = _as_rows(points, mean, dtype), _as_rows(cells, mean, dtype)
     screened = None
     if screen == "bfloat16":
-        screened = screen_bfloat16(points, cells, test, max_chunk_bytes, unit_cells=center)
+        screened = screen_bfloat16(point_rows, cell_rows, test, max_chunk_bytes, center)
     elif screen in ("subspace", "subspace_bf16"):
-        dtype = torch.bfloat16 if screen == "subspace_bf16" else torch.float32
-        screened = screen_subspace(points, cells, test, max_chunk_bytes, dtype)
+        product_dtype = torch.bfloat16 if screen == "subspace_bf16" else torch.float32
+        screened = screen_subspace(point_rows, cell_rows, test, max_chunk_bytes, product_dtype)
     if screened is None:
-        return match_exact(points, cells, test, max_chunk_bytes)
-    return recompute(screened, points, cells, test, max_chunk_bytes)
+        return match_exact(point_rows, cell_rows, test, max_chunk_bytes)
+    return recompute(screened, point_rows, cell_rows, test, max_chunk_bytes)
 
 
 #: The ``"auto"`` screen of the CPU with the compiled passes, by native bf16 (``bench_localize.py

@@ -76,7 +76,7 @@ static inline int64_t argmax_bf16(const uint16_t *x, int64_t n) {
     return start;
 }
 
-/* The row maximum as an ordering key (see f32_key), and the first index that has it. */
+/* The row maximum as an ordering key (see f32_key). */
 static inline int32_t max_key(const float *x, int64_t n) {
     int32_t top = INT32_MIN;
     for (int64_t j = 0; j < n; ++j) {
@@ -84,6 +84,22 @@ static inline int32_t max_key(const float *x, int64_t n) {
         top = key > top ? key : top;
     }
     return top;
+}
+
+/* First index of the row maximum: the first block of BLOCK cells that reaches it, then the
+ * cell within that block. */
+static inline int64_t argmax_f32(const float *x, int64_t n) {
+    int32_t top = INT32_MIN;
+    int64_t start = 0;
+    for (int64_t b = 0; b < n; b += BLOCK) {
+        int32_t m = max_key(x + b, b + BLOCK < n ? BLOCK : n - b);
+        if (m > top) {
+            top = m;
+            start = b;
+        }
+    }
+    while (f32_key(x[start]) != top) ++start;
+    return start;
 }
 
 static inline float key_value(int32_t key) {
@@ -138,9 +154,7 @@ static inline void screen_row(const Pass *p, int64_t i, const float *x, float *u
     const float *r = p->r + i * p->ldr, *b = p->cell_res;
     const float c = p->slack[i], a = b ? p->row_res[i] : 0.0f;
     const int64_t n = p->cols;
-    int32_t peak_key = max_key(x, n);
-    int64_t peak = 0, maybe_above = 0;
-    while (f32_key(x[peak]) != peak_key) ++peak;
+    int64_t peak = argmax_f32(x, n), maybe_above = 0;
     float at_peak = dot(r, p->q + peak * p->ldq, p->channels);
     float reach = at_peak - p->exact_slack[i], t_pass = p->ratio2 * reach;
     if (b) {
