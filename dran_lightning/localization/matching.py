@@ -322,7 +322,7 @@ def screen_subspace(
     """The float32 ratio test decided from the product in a principal subspace
     (:func:`principal_basis`, :func:`subspace_operands`); None where the rows have no small
     subspace that captures them."""
-    basis = principal_basis(cells, points)
+    basis = principal_basis(cells, points, test.ratio2, test.k / len(cells))
     if basis is None:
         return None
     bound, reduced_points, reduced_cells = subspace_operands(points, cells, basis, product_dtype)

@@ -75,17 +75,19 @@ def norms(x: Tensor) -> Tensor:
     return torch.linalg.vector_norm(x, dim=-1)
 
 
-#: Rows of the cells and of the points (each) the principal directions are estimated from.
+#: Rows of the cells and of the points (each) the principal directions are estimated from; the
+#: first ``COST_POINTS`` of those points estimate the cost of each subspace dimension.
 BASIS_SAMPLES = 1024
-#: The subspace dimension grows in steps of ``SUBSPACE_STEP`` up to ``C / 4`` (and at most
-#: ``SUBSPACE_MAX``) until it captures ``SUBSPACE_ENERGY`` of the sample's energy; where even the
-#: largest captures less than ``SUBSPACE_MIN_ENERGY`` the screen would leave too many rows
-#: undecided, and the exact path runs instead.
+COST_POINTS = 128
+#: Subspace dimensions tried: multiples of ``SUBSPACE_STEP`` up to ``C / 4`` and ``SUBSPACE_MAX``.
 SUBSPACE_STEP = 32
 SUBSPACE_MAX = 256
-SUBSPACE_ENERGY = 0.93
-SUBSPACE_MIN_ENERGY = 0.8
 POWER_ITERATIONS = 2
+#: Cost of a candidate's exact similarity per channel, in multiply-adds of the reduced product
+#: (its cell's row is read from anywhere in memory). The screen runs where its estimated cost is
+#: below ``MAX_COST_FRACTION`` of the exact product's.
+CANDIDATE_COST = 16.0
+MAX_COST_FRACTION = 0.5
 
 
 def _evenly(x: Tensor, count: int) -> Tensor:
@@ -107,34 +109,65 @@ def _orthonormal(y: Tensor) -> Tensor:
     return basis.float()
 
 
-def principal_basis(cells: Tensor, points: Tensor) -> Tensor | None:
+def principal_basis(
+    cells: Tensor, points: Tensor, ratio2: float = 0.81, rank: float = 0.12
+) -> Tensor | None:
     """Orthonormal leading principal directions ``(C, d)`` of the rows of ``cells (hw, C)`` and
-    ``points (n, C)`` (second moments of evenly spaced samples of each, normalised:
-    ``POWER_ITERATIONS`` of subspace iteration from a fixed random start, then Rayleigh-Ritz),
-    ``d`` chosen by the ``SUBSPACE_*`` constants; None where no ``d <= C / 4`` captures
-    ``SUBSPACE_MIN_ENERGY``."""
+    ``points (n, C)``: second moments of evenly spaced samples of each, normalised (a row's
+    margins in the ratio test scale with its norm, as its residual), ``POWER_ITERATIONS`` of
+    subspace iteration from a fixed random start, then Rayleigh-Ritz. ``d`` is the dimension of
+    least estimated cost (:func:`screen_cost`, for the ratio test ``ratio2`` with ``k = rank *
+    hw``); None where no ``d <= C / 4`` costs less than ``MAX_COST_FRACTION`` of the exact
+    product."""
     channels = cells.shape[1]
     max_dim = min(SUBSPACE_MAX, channels // 4) // SUBSPACE_STEP * SUBSPACE_STEP
     if max_dim < SUBSPACE_STEP:
         return None
-    # directions only: a row's margins in the ratio test scale with its norm, as its residual
-    sample = torch.cat([_evenly(cells, BASIS_SAMPLES), _evenly(points, BASIS_SAMPLES)])
+    sample_cells, sample_points = _evenly(cells, BASIS_SAMPLES), _evenly(points, BASIS_SAMPLES)
+    sample = torch.cat([sample_cells, sample_points])
     sample = sample / norms(sample).clamp_min(1e-12).unsqueeze(-1)
     basis = torch.randn(channels, max_dim, generator=torch.Generator().manual_seed(0))
     basis = basis.to(sample.device)
     for _ in range(POWER_ITERATIONS):
         basis = _orthonormal(sample.T @ (sample @ basis))
-    projected = sample @ basis
-    energy, directions = torch.linalg.eigh(projected.T @ projected)  # ascending
-    captured = (energy.flip(0).cumsum(0) / torch.linalg.vector_norm(sample).square()).tolist()
-    if len(captured) < max_dim or captured[-1] < SUBSPACE_MIN_ENERGY:
+    if basis.shape[1] < max_dim:
         return None
-    dims = range(SUBSPACE_STEP, max_dim + 1, SUBSPACE_STEP)
-    dim = next(d for d in dims if d == max_dim or captured[d - 1] >= SUBSPACE_ENERGY)
-    return basis @ directions.flip(1)[:, :dim].float()
+    projected = sample @ basis
+    _, directions = torch.linalg.eigh(projected.T @ projected)  # ascending
+    basis = basis @ directions.flip(1)  # leading directions first
+    cells_n, points_n = sample[: len(sample_cells)], sample[len(sample_cells) :][:COST_POINTS]
+    costs = {
+        dim: screen_cost(cells_n, points_n, basis[:, :dim], ratio2, rank)
+        for dim in range(SUBSPACE_STEP, max_dim + 1, SUBSPACE_STEP)
+    }
+    dim = min(costs, key=costs.get)
+    return basis[:, :dim] if costs[dim] < MAX_COST_FRACTION * channels else None
 
 
-def _residualnorms(x_norms: Tensor, projected: Tensor, slack: float) -> Tensor:
+def screen_cost(cells: Tensor, points: Tensor, basis: Tensor, ratio2: float, rank: float) -> float:
+    """Estimated multiply-adds per entry of the subspace screen of unit ``points (s, C)`` against
+    unit ``cells (m, C)`` (samples) in ``basis (C, d)``: the reduced product (``d``), the exact
+    similarities of the candidates of the passing rows (``CANDIDATE_COST * C`` each) and the
+    recomputation of the undecided rows (``C`` per entry), as :func:`matching.decide_rows`
+    decides them (without the rounding slack)."""
+    channels, dim = basis.shape
+    exact = points @ cells.T  # (s, m)
+    point_proj, cell_proj = points @ basis, cells @ basis
+    point_res = (1 - norms(point_proj).square()).clamp_min(0).sqrt()
+    cell_res = (1 - norms(cell_proj).square()).clamp_min(0).sqrt()
+    screened = point_proj @ cell_proj.T
+    entry = point_res[:, None] * cell_res
+    upper, lower = screened + entry, screened - entry
+    at_peak = exact.gather(1, screened.argmax(dim=1, keepdim=True))
+    k = max(1.0, rank * len(cells))
+    passed = (upper > ratio2 * at_peak).sum(dim=1) < k
+    fails = (lower > ratio2 * upper.amax(dim=1, keepdim=True)).sum(dim=1) >= k
+    candidates = ((upper >= at_peak).sum(dim=1) * passed).sum() / (len(points) * len(cells))
+    undecided = (~passed & ~fails).float().mean()
+    return float(dim + CANDIDATE_COST * channels * candidates + channels * undecided)
+
+
+def _residual_norms(x_norms: Tensor, projected: Tensor, slack: float) -> Tensor:
     """Upper bounds of ``|x - P x_p|`` from ``|x|`` and ``x_p = P^T x`` (``subspace_operands``)."""
     square = x_norms.square()
     return (square - norms(projected).square()).clamp_min_(0).add_(slack * square).sqrt_()
@@ -170,7 +203,7 @@ def subspace_operands(
     bound = ScreenBound(
         slack=(gamma + product + projection) * point_norms * cell_norm,
         exact_slack=2 * gamma * point_norms * cell_norm,
-        row_residual=_residualnorms(point_norms, point_proj, residual_slack),
-        cell_residual=_residualnorms(cell_norms, cell_proj, residual_slack),
+        row_residual=_residual_norms(point_norms, point_proj, residual_slack),
+        cell_residual=_residual_norms(cell_norms, cell_proj, residual_slack),
     )
     return bound, point_proj.to(product_dtype), cell_proj.to(product_dtype)

@@ -21,9 +21,10 @@ def row_passes(request, monkeypatch):
 @pytest.fixture
 def small_subspaces(monkeypatch):
     """Subspace screens for the small channel counts of these tests (steps of 4 channels), run
-    even where the subspace captures little (then many rows are recomputed: still exact)."""
+    even where they cost more than the exact product (then many rows are recomputed: still
+    exact)."""
     monkeypatch.setattr(screen_bounds, "SUBSPACE_STEP", 4)
-    monkeypatch.setattr(screen_bounds, "SUBSPACE_MIN_ENERGY", 0.0)
+    monkeypatch.setattr(screen_bounds, "MAX_COST_FRACTION", float("inf"))
 
 
 @pytest.fixture
@@ -277,11 +278,12 @@ def test_subspace_screen_leaves_few_rows_for_low_rank_maps(monkeypatch):
 
 def test_subspace_needs_a_small_subspace():
     g = torch.Generator().manual_seed(7)
-    isotropic = torch.nn.functional.normalize(torch.randn(600, 256, generator=g), dim=1)
-    assert screen_bounds.principal_basis(isotropic, isotropic[:100]) is None
-    assert (
-        screen_bounds.principal_basis(isotropic[:, :64], isotropic[:100, :64]) is None
-    )  # C/4 < 32
+    """Isotropic cells and points (no cell much closer to a point than the others): no subspace
+    decides enough rows to cost less than the exact product."""
+    isotropic = torch.nn.functional.normalize(torch.randn(700, 256, generator=g), dim=1)
+    cells, points = isotropic[:600], isotropic[600:]
+    assert screen_bounds.principal_basis(cells, points) is None
+    assert screen_bounds.principal_basis(cells[:, :64], points[:, :64]) is None  # C/4 < 32
 
 
 def test_auto_screen_follows_the_hardware(monkeypatch):
