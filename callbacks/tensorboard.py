@@ -4,18 +4,29 @@
 steps and for the first ``num_val_batches`` validation batches (never during the sanity check):
 
 * ``{stage}/matches``: query | reference with the sparse-to-dense hypercolumn matches of the
-  reference points, green within ``inlier_px`` of the ground-truth projection, red otherwise;
+  reference points, green within ``inlier_px`` of the ground-truth projection, red otherwise,
+  1400 px wide with the counts in the title (matplotlib);
 * ``{stage}/features/level{l}``: each level's query | reference features, one PCA to RGB;
 * ``{stage}/confidence/level{l}``: query | reference confidence heat maps;
-* ``{stage}/lm_trace``: mean reprojection error (px) after each LM iteration, levels 2 -> 1 -> 0.
+* ``{stage}/lm_trace``: per LM iteration, levels 2 -> 1 -> 0, the mean reprojection error (px)
+  against the ground truth and the LM's own cost (matplotlib).
 
 Everything is computed under ``no_grad`` with the network in eval mode (BatchNorm statistics are
-left untouched), then the training mode is restored.
+left untouched), then the training mode is restored. The plots need matplotlib, the ``[viz]``
+extra: the callback says so when it is built without it.
+
+The LM trace shows two things per iteration: the error against the ground-truth projections,
+which the LM does not see, and the cost it minimises. A level can end with a larger error than it
+started with while its cost falls: its cost's minimum lies a little away from the truth, and an
+initial pose closer than that walks away from it; the finer levels then correct it. With the
+embedded model this happens mostly at the stride-16 level for initial errors of a few pixels
+(a fraction of one of its cells); ``scripts/doc_pictures.py`` measures it (README, Training).
 """
 
 from __future__ import annotations
 
 import copy
+from dataclasses import dataclass
 
 import numpy as np
 import pytorch_lightning as pl
@@ -27,41 +38,55 @@ from dran_lightning.lit.losses import masked_mean, squared_reprojection
 from dran_lightning.lit.two_view import LEVELS, level_inputs, sample_hypercolumn
 from dran_lightning.localization.matching import match_sparse_to_dense
 from dran_lightning.models import NetOutput
-
-from .drawing import (
+from dran_lightning.viz import require_matplotlib
+from dran_lightning.viz.figures import lm_trace_picture, matches_picture
+from dran_lightning.viz.images import (
     confidence_to_heatmap,
-    draw_lm_trace,
-    draw_matches,
     features_to_rgb,
     hstack_images,
     to_uint8_image,
 )
 
 
+@dataclass(frozen=True)
+class LMTrace:
+    """The LM levels iteration by iteration, per level in ``LEVELS`` order, ``(B, num_iters + 1)``
+    each: before the first iteration and after each one.
+
+    Attributes:
+        errors: mean reprojection error (px, full-resolution query) against the ground truth.
+        costs: the LM's own objective, the mean robust feature cost over the valid points.
+    """
+
+    errors: list[torch.Tensor]
+    costs: list[torch.Tensor]
+
+
 def lm_trace(model, out_ref, out_q, camera_ref, camera_q, p3d_ref, q_from_ref_init, q_from_ref_gt):
-    """Mean reprojection error (px, full-resolution query) before and after each LM iteration.
+    """Run the levels one LM iteration at a time and record error and cost (:class:`LMTrace`).
 
-    Runs each level's optimizer one iteration at a time (a copy with ``num_iters=1``), which
-    gives the same poses as one run without early stopping.
-
-    Returns:
-        list over ``LEVELS`` of (B, num_iters + 1) tensors.
+    Each level's optimizer runs as a copy with ``num_iters=1``, which gives the same poses as one
+    run without early stopping.
     """
     p2d_gt, mask = camera_q.project(q_from_ref_gt.transform(p3d_ref))
 
     def error(pose: Pose) -> torch.Tensor:
         return masked_mean(squared_reprojection(camera_q, p3d_ref, pose, p2d_gt).sqrt(), mask)
 
-    pose, trace = q_from_ref_init, []
+    pose, trace = q_from_ref_init, LMTrace([], [])
     for level in LEVELS:
         lm = copy.deepcopy(model.optimizer[level])
         iterations, lm.num_iters = lm.num_iters, 1
         x = level_inputs(out_ref, out_q, camera_ref, camera_q, p3d_ref, level, lm.pad)
-        errors = [error(pose)]
+        errors, costs = [error(pose)], []
         for _ in range(iterations):
-            pose = lm(x.p3d, x.F_ref, x.W_ref, x.F_q, x.C_q, x.camera, pose, mask=x.mask).pose
+            result = lm(x.p3d, x.F_ref, x.W_ref, x.F_q, x.C_q, x.camera, pose, mask=x.mask)
+            costs += [result.cost[:, 0]] if not costs else []
+            pose = result.pose
             errors.append(error(pose))
-        trace.append(torch.stack(errors, -1))
+            costs.append(result.cost[:, -1])
+        trace.errors.append(torch.stack(errors, -1))
+        trace.costs.append(torch.stack(costs, -1))
     return trace
 
 
@@ -94,10 +119,12 @@ def localization_pictures(module: pl.LightningModule, batch: dict, inlier_px: fl
         inlier = (p2d_q - p2d_gt).norm(dim=-1) < inlier_px
         keep = valid[0]
         pictures = {
-            "matches": draw_matches(
-                image_q, image_ref, p2d_q[0][keep], p2d_ref[0][keep], inlier[0][keep]
+            "matches": matches_picture(
+                image_q, image_ref, p2d_q[0][keep], p2d_ref[0][keep], inlier[0][keep],
+                title=f"query | reference: sparse-to-dense matches within {inlier_px:g} px of "
+                "the true projection",
             )
-        }
+        }  # fmt: skip
         for level in range(len(NetOutput.strides)):
             fq, fr = out_q.features[level][0], out_ref.features[level][0]
             pictures[f"features/level{level}"] = hstack_images(features_to_rgb([fq, fr]))
@@ -115,7 +142,9 @@ def localization_pictures(module: pl.LightningModule, batch: dict, inlier_px: fl
             Pose.from_matrix(sample["T_r2q_init"]),
             q_from_ref_gt,
         )
-        pictures["lm_trace"] = draw_lm_trace([t[0] for t in trace], LEVELS)
+        pictures["lm_trace"] = lm_trace_picture(
+            [e[0] for e in trace.errors], LEVELS, costs=[c[0] for c in trace.costs]
+        )
     finally:
         module.train(was_training)
     return pictures
@@ -141,6 +170,7 @@ class LocalizationImageLogger(pl.Callback):
 
     def __init__(self, every_n_steps: int = 500, num_val_batches: int = 1, inlier_px: float = 4.0):
         super().__init__()
+        require_matplotlib()
         if every_n_steps < 1 or num_val_batches < 0:
             raise ValueError(
                 f"expected every_n_steps >= 1 and num_val_batches >= 0; got {every_n_steps}, "

@@ -31,19 +31,23 @@ trainer:
     init_args: {save_dir: outputs/training, name: dran_megadepth}
   callbacks:
     - class_path: pytorch_lightning.callbacks.ModelCheckpoint
-      init_args: {monitor: val/loss, mode: min, save_last: true, filename: "best-{step}"}
+      init_args: {monitor: val/loss, mode: min, filename: "best-{step}"}
+    # last.ckpt every 250 steps, so that --ckpt_path .../last.ckpt resumes a killed run
+    - class_path: pytorch_lightning.callbacks.ModelCheckpoint
+      init_args: {save_last: true, save_top_k: 0, every_n_train_steps: 250}
     - class_path: pytorch_lightning.callbacks.LearningRateMonitor
     - class_path: dran_lightning.callbacks.LocalizationImageLogger
       init_args: {every_n_steps: 500, num_val_batches: 2}
 model:
   class_path: dran_lightning.lit.DRANLocalizationModule
   init_args:
-    width: 1.0
-    head_init: random
-    output_dims: [32, 128, 128]
-    decoder_dims: [64, 64, 64, 32]
-    num_iters: 15          # per level, training (spec 5.6)
-    pad: 2                 # MegaDepth training pad (spec 5.2)
+    network:  # DRANConfig: the network and its per-level LM
+      width: 1.0
+      head_init: random
+      output_dims: [32, 128, 128]
+      decoder_dims: [64, 64, 64, 32]
+      num_iters: 15          # per level, training (spec 5.6)
+      pad: 2                 # MegaDepth training pad (spec 5.2)
     lr: 5.0e-6
     damping_lr_scale: 100.0
     success_thresh: 3.0

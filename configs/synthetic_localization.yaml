@@ -30,16 +30,17 @@ trainer:
     init_args: {save_dir: outputs/training, name: synthetic_localization}
   callbacks:
     - class_path: pytorch_lightning.callbacks.ModelCheckpoint
-      init_args: {dirpath: outputs/training/synthetic_localization/checkpoints, save_last: true, save_top_k: 0, enable_version_counter: false}
+      init_args: {dirpath: outputs/training/synthetic_localization/checkpoints, save_last: true, save_top_k: 0, every_n_train_steps: 50, enable_version_counter: false}
     - class_path: dran_lightning.callbacks.LocalizationImageLogger
       init_args: {every_n_steps: 300, num_val_batches: 1}
 model:
   class_path: dran_lightning.lit.DRANLocalizationModule
   init_args:
-    width: 0.25
-    head_init: random
-    num_iters: 5
-    pad: 2
+    network:  # DRANConfig: the network and its per-level LM
+      width: 0.25
+      head_init: random
+      num_iters: 5
+      pad: 2
     lr: 3.0e-4
     damping_lr_scale: 100.0
     trainable: ^extractor\.(encoder\.[0-3]|head|decoder|adaptation|uncertainty)\.|^optimizer\.

@@ -22,14 +22,15 @@ trainer:
     init_args: {save_dir: outputs/training, name: synthetic_retrieval}
   callbacks:
     - class_path: pytorch_lightning.callbacks.ModelCheckpoint
-      init_args: {dirpath: outputs/training/synthetic_retrieval/checkpoints, save_last: true, save_top_k: 0, enable_version_counter: false}
+      init_args: {dirpath: outputs/training/synthetic_retrieval/checkpoints, save_last: true, save_top_k: 0, every_n_train_steps: 100, enable_version_counter: false}
 model:
   class_path: dran_lightning.lit.DRANRetrievalModule
   init_args:
-    width: 0.25
-    head_init: random
-    num_iters: 10
-    pad: 2
+    network:  # DRANConfig: the network and its per-level LM
+      width: 0.25
+      head_init: random
+      num_iters: 10
+      pad: 2
     lr: 3.0e-4
     pool_lr_scale: 10.0
     weight_decay: 1.0e-6

@@ -13,62 +13,95 @@
 from __future__ import annotations
 
 import argparse
-import functools
 import logging
-import sys
+import math
 import time
 from pathlib import Path
 
 import numpy as np
 
-STATUS_ORDER = ("refined", "pnp_only", "retrieval_only", "failed")
+from .arguments import positive_int, torch_device
+
 TIMING_STAGES = ("image", "network", "retrieval", "matching", "pnp", "refinement", "total")
+#: The embedded model's learned damping (trained with 5 LM iterations) stalls localization's 100:
+#: the demo uses a fixed one (and fewer iterations) unless told otherwise.
+DEMO_DEFAULTS = {"lm_damping": 1e-2, "lm_iters": 30}
 
 
-def _localizer_arguments(
-    p: argparse.ArgumentParser, lm_damping: float | None = None, lm_iters: int = 100
-) -> None:
-    p.add_argument("--checkpoint", type=Path, default=None, help="default: the embedded weights")
-    p.add_argument("--retrieval-top-k", type=int, default=5, help="keyframes retrieved (K)")
-    p.add_argument("--num-candidates", type=int, default=5, help="keyframes re-ranked (N)")
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ...")
-    p.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default="float32")
-    p.add_argument("--resize-max", type=int, default=1024, help="longer image side (px)")
-    p.add_argument("--batch-size", type=int, default=1, help="queries per forward pass")
-    p.add_argument("--lm-iters", type=int, default=lm_iters, help="LM iterations per level")
-    p.add_argument(
-        "--lm-damping",
-        type=float,
-        default=lm_damping,
-        help=f"fixed LM damping (default: {lm_damping or 'the learned one'})",
+def default_device() -> str:
+    """``cuda`` when a CUDA device is usable, else ``cpu`` (as Lightning's ``auto``)."""
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def _localizer_parser(
+    parser: argparse.ArgumentParser, exclude: tuple[str, ...] = (), defaults=None
+):
+    """The network, device and every Localizer/Database option of ``parser`` (a
+    :class:`~dran_lightning.commands.options.OptionsParser`)."""
+    from dran_lightning.localization.database import DatabaseOptions
+    from dran_lightning.localization.options import PRESETS, LocalizerOptions
+
+    from .options import OptionsParser
+
+    options = OptionsParser(parser, PRESETS)
+    options.add_argument(
+        "--checkpoint", type=Path, default=None, help="weights (default: the embedded model)"
     )
-
-
-def _guard(func):
-    """Report bad input (missing files, malformed lists, wrong checkpoints) without a traceback."""
-
-    @functools.wraps(func)
-    def run(args: argparse.Namespace) -> int:
-        try:
-            return func(args)
-        except (FileNotFoundError, ValueError) as err:
-            print(f"dran {args.command}: error: {err}", file=sys.stderr)
-            return 2
-
-    return run
+    options.add_argument(
+        "--device", type=torch_device, default=None, help="cpu, cuda, cuda:1 (default: cuda if any)"
+    )
+    options.add_argument(
+        "--batch-size", type=positive_int, default=1, help="queries per forward pass"
+    )
+    options.add_options(LocalizerOptions, exclude, defaults, "localizer options")
+    options.add_options(DatabaseOptions, DatabaseOptions.DERIVED, None, "map database options")
+    parser.set_defaults(_options=options)
+    return options
 
 
 def register(subparsers) -> None:
+    from dran_lightning.viz import pictures_folder
+
     loc = subparsers.add_parser("localize", help="localize query images in a COLMAP map")
-    loc.add_argument("--sfm", type=Path, required=True, help="COLMAP model directory")
-    loc.add_argument("--images", type=Path, required=True, help="image root of model and queries")
-    loc.add_argument("--queries", type=Path, required=True, help="name MODEL W H params... list")
-    loc.add_argument("--output", type=Path, required=True, help="POSES.txt to write")
-    loc.add_argument("--database", type=Path, default=None, help="map cache (.h5)")
-    loc.add_argument("--rebuild-database", action="store_true", help="even if built elsewise")
-    loc.add_argument("--mode", choices=("full", "R+A", "R+P", "light"), default="full")
-    _localizer_arguments(loc)
-    loc.set_defaults(func=_guard(run_localize))
+    options = _localizer_parser(loc)
+    options.add_argument("--sfm", type=Path, required=True, help="COLMAP model directory")
+    options.add_argument("--images", type=Path, required=True, help="image root of the map")
+    options.add_argument(
+        "--query-images", type=Path, default=None, help="image root of the queries (--images)"
+    )
+    options.add_argument(
+        "--queries", type=Path, nargs="+", required=True,
+        help="query lists 'name MODEL W H params...' or 'name' (camera from EXIF; paths or globs)",
+    )  # fmt: skip
+    options.add_argument("--output", type=Path, required=True, help="POSES.txt to write")
+    options.add_argument(
+        "--log", type=Path, default=None, help="JSONL record per query, written as it finishes"
+    )
+    options.add_argument(
+        "--resume", action="store_true", help="keep the outputs, skip the queries done"
+    )
+    options.add_argument(
+        "--pairs", type=Path, default=None,
+        help="hloc pairs 'query db' per line: re-rank these instead of our retrieval",
+    )  # fmt: skip
+    options.add_argument(
+        "--export-pairs", type=Path, default=None, help="write our retrieval as hloc pairs"
+    )
+    options.add_argument(
+        "--prior-poses", type=Path, default=None,
+        help="'name qw qx qy qz tx ty tz' poses to refine (retrieval and PnP skipped)",
+    )  # fmt: skip
+    options.add_argument("--database", type=Path, default=None, help="map cache (.h5)")
+    options.add_argument(
+        "--rebuild-database", action="store_true", help="even if built with other weights"
+    )
+    options.add_argument(
+        "--pictures", type=pictures_folder, default=None,
+        help="a picture per query, and a 3D view of the run, into this folder",
+    )  # fmt: skip
+    loc.set_defaults(func=run_localize)
 
     ev = subparsers.add_parser("evaluate", help="recall of estimated poses against GT")
     ev.add_argument("--gt", type=Path, required=True, help="name qw qx qy qz tx ty tz")
@@ -76,19 +109,24 @@ def register(subparsers) -> None:
     ev.add_argument(
         "--thresholds", nargs="+", default=["0.25,2", "0.5,5", "5,10"], help="METERS,DEGREES ..."
     )
-    ev.set_defaults(func=_guard(run_evaluate))
+    ev.set_defaults(func=run_evaluate)
 
     demo = subparsers.add_parser("demo", help="procedural street: map, localize, recall, pictures")
-    demo.add_argument("--output", type=Path, default=Path("outputs/demo"))
-    demo.add_argument("--quick", action="store_true", help="fewer, smaller images")
-    demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--num-db", type=int, default=None, help="default 40 (16 with --quick)")
-    demo.add_argument("--queries-per-condition", type=int, default=None, help="10 (4 quick)")
-    demo.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"))
-    # The embedded model's learned damping (trained with 5 LM iterations) stalls localization's
-    # 100: the demo uses a fixed one unless told otherwise.
-    _localizer_arguments(demo, lm_damping=1e-2, lm_iters=30)
-    demo.set_defaults(func=_guard(run_demo))
+    options = _localizer_parser(demo, exclude=("mode",), defaults=DEMO_DEFAULTS)
+    options.add_argument("--output", type=Path, default=Path("outputs/demo"))
+    options.add_argument("--quick", action="store_true", help="fewer, smaller images")
+    options.add_argument("--seed", type=int, default=0)
+    options.add_argument("--num-db", type=int, default=None, help="default 40 (16 with --quick)")
+    options.add_argument("--queries-per-condition", type=int, default=None, help="10 (4 quick)")
+    options.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"))
+    demo.set_defaults(func=run_demo)
+
+
+def _resolve(args: argparse.Namespace) -> argparse.Namespace:
+    """The command's arguments merged with its preset and config file (``OptionsParser``)."""
+    resolved = args._options.resolve(args)
+    resolved.device = resolved.device or default_device()
+    return resolved
 
 
 def _thresholds(values: list[str]) -> list[tuple[float, float]]:
@@ -97,51 +135,30 @@ def _thresholds(values: list[str]) -> list[tuple[float, float]]:
         try:
             t, r = (float(x) for x in v.split(","))
         except ValueError:
-            raise SystemExit(f"dran evaluate: threshold {v!r} is not METERS,DEGREES") from None
+            t = r = math.nan
+        if not (0 < t < math.inf and 0 < r < math.inf):
+            raise ValueError(
+                f"--thresholds: {v!r} is not METERS,DEGREES with two finite positive numbers"
+            )
         out.append((t, r))
     return out
 
 
-def _make_localizer(args, **options):
-    from dran_lightning.localization import Localizer
+def _make_localizer(args: argparse.Namespace, **changes):
+    """The Localizer of resolved ``args`` (``changes``: LocalizerOptions fields, e.g. the mode)."""
+    from dran_lightning.io.checkpoint import load_dran
+    from dran_lightning.localization import Localizer, LocalizerOptions
 
-    return Localizer.from_checkpoint(
-        args.checkpoint,
-        device=args.device,
-        retrieval_top_k=args.retrieval_top_k,
-        num_candidates=args.num_candidates,
-        compute_dtype=args.compute_dtype,
-        lm_iters=args.lm_iters,
-        lm_damping=args.lm_damping,
-        **options,
-    )
+    options = args._options.build(LocalizerOptions, args, **changes)
+    return Localizer(load_dran(args.checkpoint), options, args.device)
 
 
-def write_results(path: Path, results) -> int:
-    """Write the poses of ``results`` (skipping those without one); returns how many."""
-    from dran_lightning.io.lists import write_poses
+def _database_options(args: argparse.Namespace) -> dict:
+    """The DatabaseOptions fields set by resolved ``args`` (for ``Localizer.load_map``)."""
+    from dran_lightning.localization.database import DatabaseOptions
 
-    poses = {}
-    for r in results:
-        if r.q_from_world is not None:
-            q, t = r.q_from_world.to_colmap()
-            poses[r.name] = (q.numpy(), t.numpy())
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_poses(path, poses)
-    return len(poses)
-
-
-def summarize(results) -> str:
-    """``localized k / n (refined a, pnp_only b, ...)`` plus one line per failure."""
-    counts = {s: sum(r.status == s for r in results) for s in STATUS_ORDER}
-    located = len(results) - counts["failed"]
-    lines = [
-        f"localized {located} / {len(results)} queries ("
-        + ", ".join(f"{s} {counts[s]}" for s in STATUS_ORDER)
-        + ")"
-    ]
-    lines += [f"  failed {r.name}: {r.message}" for r in results if r.status == "failed"]
-    return "\n".join(lines)
+    names = args._options.groups[DatabaseOptions]
+    return {name: getattr(args, name) for name in names}
 
 
 def timing_table(results) -> str:
@@ -165,23 +182,65 @@ def compute_summary(localizer) -> str:
     return f"{hardware.capability(device).describe()}; compute {opts.compute_dtype}; {paths}"
 
 
-def run_localize(args: argparse.Namespace) -> int:
-    from dran_lightning.io.lists import read_query_list
+def _candidates_and_priors(args: argparse.Namespace, localizer) -> tuple[dict | None, dict | None]:
+    """The ``--pairs`` candidates (every name checked against the map) and ``--prior-poses``."""
+    from dran_lightning.geometry import Pose
+    from dran_lightning.io.lists import read_pairs, read_poses
 
+    candidates = priors = None
+    if args.pairs is not None:
+        candidates = read_pairs(args.pairs)
+        known = set(localizer.database.names)
+        unknown = sorted({n for names in candidates.values() for n in names} - known)
+        if unknown:
+            raise ValueError(
+                f"{args.pairs} names {len(unknown)} images that are not in the map {args.sfm}: "
+                f"{', '.join(unknown[:5])}"
+            )
+    if args.prior_poses is not None:
+        priors = {name: Pose.from_colmap(q, t) for name, (q, t) in
+                  read_poses(args.prior_poses).items()}  # fmt: skip
+    return candidates, priors
+
+
+def run_localize(args: argparse.Namespace) -> int:
+    from dran_lightning.io.lists import read_query_lists
+    from dran_lightning.io.result_files import ResultFiles
+
+    from .runs import localize_into, report
+
+    args = _resolve(args)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    entries = read_query_list(args.queries)
-    localizer = _make_localizer(args, mode=args.mode)
-    localizer.load_map(
-        args.sfm, args.images, args.database, rebuild=args.rebuild_database,
-        resize_max=args.resize_max,
-    )  # fmt: skip
-    results = localizer.localize_list(entries, args.images, args.batch_size, progress=True)
-    written = write_results(args.output, results)
-    print(summarize(results))
-    print(timing_table(results))
+    query_images = args.query_images or args.images
+    entries = read_query_lists(args.queries, query_images)
+    with ResultFiles(args.output, args.log, args.export_pairs, resume=args.resume) as files:
+        skipped = sum(e.name in files.done for e in entries)
+        localizer = _make_localizer(args)
+        localizer.load_map(
+            args.sfm, args.images, args.database, rebuild=args.rebuild_database,
+            **_database_options(args),
+        )  # fmt: skip
+        candidates, priors = _candidates_and_priors(args, localizer)
+        pictures = None
+        if args.pictures is not None:
+            from dran_lightning.viz.run import RunPictures
+
+            pictures = RunPictures(args.pictures, localizer, query_images)
+        run = localize_into(
+            localizer, entries, query_images, files, args.batch_size, candidates, priors,
+            on_result=pictures,
+        )  # fmt: skip
+    report(run, len(entries), skipped, args.output)
+    print(timing_table(run.results))
     print(compute_summary(localizer))
-    print(f"wrote {written} poses to {args.output}")
-    return 0
+    written = sum(r.q_from_world is not None for r in run.results)
+    print(
+        f"wrote {written} poses to {args.output}" + (f", the log to {args.log}" if args.log else "")
+    )
+    if pictures is not None:
+        pictures.finish(run.results, args.sfm)
+        print(f"wrote {len(run.results)} query pictures and the 3D view to {args.pictures}")
+    return run.exit_code
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
@@ -197,9 +256,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
 def run_demo(args: argparse.Namespace) -> int:
     from dran_lightning.datamodules.synthetic import export_benchmark
-    from dran_lightning.io.lists import read_poses, read_query_list
-    from dran_lightning.localization import evaluate_poses
+    from dran_lightning.io.lists import read_poses, read_query_list, write_poses
+    from dran_lightning.localization import evaluate_poses, summarize
 
+    args = _resolve(args)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     out = Path(args.output)
     size = tuple(args.image_size or ((320, 240) if args.quick else (640, 480)))
@@ -214,7 +274,7 @@ def run_demo(args: argparse.Namespace) -> int:
           f"{size[1]} in {time.perf_counter() - tic:.1f} s -> {bench.root}")  # fmt: skip
     localizer = _make_localizer(args, mode="full")
     tic = time.perf_counter()
-    localizer.load_map(bench.sfm, bench.images, out / "database.h5", resize_max=args.resize_max)
+    localizer.load_map(bench.sfm, bench.images, out / "database.h5", **_database_options(args))
     print(f"map database: {len(localizer.database)} keyframes in {time.perf_counter() - tic:.1f} s")
     print(compute_summary(localizer))
     entries, gt = read_query_list(bench.queries), read_poses(bench.gt_poses)
@@ -222,68 +282,26 @@ def run_demo(args: argparse.Namespace) -> int:
         results = localizer.with_options(mode=mode).localize_list(
             entries, bench.images, args.batch_size, return_details=mode == "full"
         )
-        write_results(out / f"poses_{title}.txt", results)
-        estimates = {
-            r.name: r.q_from_world.to_colmap() for r in results if r.q_from_world is not None
-        }
-        estimates = {k: (q.numpy(), t.numpy()) for k, (q, t) in estimates.items()}
+        estimates = {r.name: r.colmap_pose() for r in results if r.q_from_world is not None}
+        write_poses(out / f"poses_{title}.txt", estimates)
         print()
         print(evaluate_poses(gt, estimates).format(f"== {title}: {summarize(results)}"))
         print(timing_table(results))
         if mode == "full":
-            paths = write_pictures(
-                out / "pictures", localizer, results[:: max(1, len(results) // 4)]
-            )
-    print(f"\npictures: {', '.join(p.name for p in paths)} in {out / 'pictures'}")
+            _demo_pictures(out / "pictures", localizer, results, bench, gt)
     return 0
 
 
-def write_pictures(folder: Path, localizer, results) -> list[Path]:
-    """Per query (with details): matches to the winning keyframe (PnP inliers green), feature
-    PCA per level (query | keyframe) and confidence per level (image | levels 0, 1, 2), PNG."""
-    import cv2
-    import torch
+def _demo_pictures(folder: Path, localizer, results, bench, gt) -> None:
+    """Every query's picture, a quarter of them with features, and the 3D view (skipped, with
+    a word, without matplotlib)."""
+    try:
+        from dran_lightning.viz.run import write_run_pictures
 
-    from dran_lightning.callbacks.drawing import (
-        confidence_to_heatmap,
-        draw_matches,
-        features_to_rgb,
-        hstack_images,
-    )
-    from dran_lightning.geometry import Camera
-    from dran_lightning.io.images import read_image, write_image
-    from dran_lightning.localization.features import prepare_image
-
-    def fit(picture: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-        return cv2.resize(picture, size, interpolation=cv2.INTER_NEAREST)
-
-    db, written = localizer.database, []
-    for r in results:
-        d = r.details
-        if d is None:
-            continue
-        size = (d.image.shape[-1], d.image.shape[-2])
-        ref_image, ref_cam = prepare_image(
-            read_image(localizer.images_root / db.names[d.keyframe]),
-            Camera(db.cameras.data[d.keyframe]),
-            db.options.resize_max,
-        )
-        p2d_ref, _ = ref_cam.project(db.poses[d.keyframe].transform(torch.from_numpy(d.p3d)))
-        with torch.no_grad():
-            ref = localizer.model.extractor(
-                ref_image[None].to(localizer.device), outputs=("features",)
-            )
-        pictures = {"matches": draw_matches(d.image, ref_image, d.p2d, p2d_ref, d.inliers)}
-        for level in range(3):
-            pair = features_to_rgb([d.features[level], ref.features[level][0]])
-            pictures[f"features_l{level}"] = hstack_images([fit(p, size) for p in pair])
-        heat = [fit(confidence_to_heatmap(c), size) for c in d.confidences]
-        pictures["confidence"] = hstack_images(
-            [fit(pictures["matches"][:, : size[0]], size), *heat]
-        )
-        stem = r.name.replace("/", "_").rsplit(".", 1)[0]
-        for kind, picture in pictures.items():
-            path = folder / f"{stem}_{kind}.png"
-            write_image(path, picture)
-            written.append(path)
-    return written
+        some = {r.name for r in results[:: max(1, len(results) // 4)]}
+        paths = write_run_pictures(folder, localizer, results, bench.images, bench.sfm, gt,
+                                   features=some, progress=False)  # fmt: skip
+    except ImportError as err:
+        print(f"\npictures skipped: {err}")
+        return
+    print(f"\n{len(paths)} pictures in {folder} (queries/, features/, map_3d.png)")

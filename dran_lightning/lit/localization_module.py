@@ -14,22 +14,15 @@ Gradient clipping: set ``trainer.gradient_clip_val`` (e.g. 1.0) and
 from __future__ import annotations
 
 import logging
-from collections import defaultdict
 from collections.abc import Sequence
-from typing import Literal
 
 import pytorch_lightning as pl
 import torch
 
 from ..geometry import Camera, Pose
-from ..models import NetOutput
-from .losses import (
-    PoseErrors,
-    ReprojectionLoss,
-    pose_recall,
-    relative_pose_error,
-    reprojection_loss,
-)
+from ..models import DRANConfig, NetOutput
+from .losses import ReprojectionLoss, relative_pose_error, reprojection_loss
+from .metrics import PoseErrorSummary
 from .two_view import LEVELS, matching_loss, refine_two_view
 from .weights import build_dran, load_model_weights
 
@@ -43,8 +36,8 @@ class DRANLocalizationModule(pl.LightningModule):
     """Train DRAN's localization branch through the unrolled feature-metric LM.
 
     Args:
-        width, head_init, output_dims, decoder_dims, whitening_dim, num_iters, pad: the
-            network (``DRAN``) kwargs; ``num_iters`` and ``pad`` are the LM's per level.
+        network: the :class:`~dran_lightning.models.DRANConfig` (in a config:
+            ``network: {width: 0.25, num_iters: 5}``); ``num_iters`` and ``pad`` are the LM's.
         lr: Adam learning rate (5e-6 MegaDepth, 1e-5 CMU).
         damping_lr_scale: learning-rate factor of the ``dampingnet.const`` parameters.
         success_thresh: a level succeeds if its error < success_thresh * stride (px).
@@ -62,13 +55,7 @@ class DRANLocalizationModule(pl.LightningModule):
 
     def __init__(
         self,
-        width: float = 1.0,
-        head_init: Literal["random", "conv5"] = "random",
-        output_dims: Sequence[int] = (32, 128, 128),
-        decoder_dims: Sequence[int] = (64, 64, 64, 32),
-        whitening_dim: int = 0,
-        num_iters: int = 15,
-        pad: int = 2,
+        network: DRANConfig = DRANConfig(),  # noqa: B008 (frozen: immutable)
         lr: float = 5e-6,
         damping_lr_scale: float = 100.0,
         success_thresh: float = 3.0,
@@ -85,18 +72,12 @@ class DRANLocalizationModule(pl.LightningModule):
                 "expected lr, damping_lr_scale, match_temperature > 0 and match_weight >= 0; got "
                 f"{lr}, {damping_lr_scale}, {match_temperature}, {match_weight}"
             )
-        self.save_hyperparameters()
-        self.model = build_dran(
-            trainable,
-            width=width,
-            head_init=head_init,
-            output_dims=output_dims,
-            decoder_dims=decoder_dims,
-            whitening_dim=whitening_dim,
-            num_iters=num_iters,
-            pad=pad,
-        )
-        self._val_records: dict[str, list[torch.Tensor]] = defaultdict(list)
+        network = DRANConfig.of(network)  # a mapping when loaded from a checkpoint
+        self.save_hyperparameters(ignore=["network"])
+        # the config as plain data: checkpoints hold no pickled classes
+        self.save_hyperparameters({**self.hparams, "network": network.to_dict()})
+        self.model = build_dran(trainable, network)
+        self.val_summary = PoseErrorSummary(MEDIAN_KEYS, pose_recall_thresholds)
 
     def setup(self, stage: str) -> None:
         if stage == "fit" and self.hparams.init_from:
@@ -195,9 +176,10 @@ class DRANLocalizationModule(pl.LightningModule):
 
     def _eval_step(self, batch: dict, stage: str) -> None:
         results, loss, frames = self(batch)
-        for key, value in self._metrics(results, loss, frames).items():
-            self.log(f"{stage}/{key}", value.mean(), batch_size=len(value))
-            self._val_records[key].append(value.detach())
+        metrics = self._metrics(results, loss, frames)
+        for key, value in metrics.items():
+            self.log(f"{stage}/{key}", value.mean(), batch_size=len(value), sync_dist=True)
+        self.val_summary.update(metrics)
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         self._eval_step(batch, "val")
@@ -206,17 +188,11 @@ class DRANLocalizationModule(pl.LightningModule):
         self._eval_step(batch, "test")
 
     def _eval_epoch_end(self, stage: str) -> None:
-        if not self._val_records:
+        if self.val_summary.update_count == 0:
             return
-        records = {k: torch.cat(v) for k, v in self._val_records.items()}
-        self._val_records.clear()
-        for key in MEDIAN_KEYS:
-            self.log(f"{stage}/median/{key}", records[key].median())
-        recall = pose_recall(
-            PoseErrors(records["R_error"], records["t_error"]), self.hparams.pose_recall_thresholds
-        )
-        for (deg, t), value in recall.items():
-            self.log(f"{stage}/recall/{deg:g}deg_{t:g}", value)
+        for key, value in self.val_summary.compute().items():  # over every rank's samples
+            self.log(f"{stage}/{key}", value)
+        self.val_summary.reset()
 
     def on_validation_epoch_end(self) -> None:
         self._eval_epoch_end("val")

@@ -10,14 +10,14 @@ localization branch untouched), so the checkpoint initialises ``DRANLocalization
 
 from __future__ import annotations
 
-from collections import defaultdict
 from collections.abc import Sequence
-from typing import Literal
 
 import pytorch_lightning as pl
 import torch
 
-from .losses import contrastive_loss, hardest_negatives, recall_at_k
+from ..models import DRANConfig
+from .losses import contrastive_loss, hardest_negatives
+from .metrics import PlaceRecall
 from .weights import build_dran, load_model_weights
 
 TRAINABLE = r"^extractor\.(encoder|embedding)\."
@@ -27,8 +27,8 @@ class DRANRetrievalModule(pl.LightningModule):
     """Train the VGG16 encoder and GeM ``p`` with the contrastive loss and hard negatives.
 
     Args:
-        width, head_init, output_dims, decoder_dims, whitening_dim, num_iters, pad: the
-            ``DRAN`` kwargs (the localization branch is carried along untrained).
+        network: the :class:`~dran_lightning.models.DRANConfig` (the localization branch is
+            carried along untrained).
         lr: Adam learning rate of the encoder (cirtorch: 1e-6 when fine-tuning ImageNet VGG).
         pool_lr_scale: learning-rate factor of GeM ``p`` (cirtorch: 10).
         weight_decay: Adam weight decay of the encoder (cirtorch: 1e-6; 0 for ``p``).
@@ -41,13 +41,7 @@ class DRANRetrievalModule(pl.LightningModule):
 
     def __init__(
         self,
-        width: float = 1.0,
-        head_init: Literal["random", "conv5"] = "random",
-        output_dims: Sequence[int] = (32, 128, 128),
-        decoder_dims: Sequence[int] = (64, 64, 64, 32),
-        whitening_dim: int = 0,
-        num_iters: int = 15,
-        pad: int = 2,
+        network: DRANConfig = DRANConfig(),  # noqa: B008 (frozen: immutable)
         lr: float = 1e-6,
         pool_lr_scale: float = 10.0,
         weight_decay: float = 1e-6,
@@ -63,18 +57,12 @@ class DRANRetrievalModule(pl.LightningModule):
                 f"expected num_negatives >= 1, margin > 0 and lr > 0; got {num_negatives}, "
                 f"{margin}, {lr}"
             )
-        self.save_hyperparameters()
-        self.model = build_dran(
-            trainable,
-            width=width,
-            head_init=head_init,
-            output_dims=output_dims,
-            decoder_dims=decoder_dims,
-            whitening_dim=whitening_dim,
-            num_iters=num_iters,
-            pad=pad,
-        )
-        self._val_records: dict[str, list[torch.Tensor]] = defaultdict(list)
+        network = DRANConfig.of(network)  # a mapping when loaded from a checkpoint
+        self.save_hyperparameters(ignore=["network"])
+        # the config as plain data: checkpoints hold no pickled classes
+        self.save_hyperparameters({**self.hparams, "network": network.to_dict()})
+        self.model = build_dran(trainable, network)
+        self.val_recall = PlaceRecall(recall_ks)
 
     def setup(self, stage: str) -> None:
         if stage == "fit" and self.hparams.init_from:
@@ -122,25 +110,22 @@ class DRANRetrievalModule(pl.LightningModule):
 
     def optimizer_step(self, *args, **kwargs) -> None:
         super().optimizer_step(*args, **kwargs)
-        if self.hparams.head_init == "conv5":
+        if self.hparams.network["head_init"] == "conv5":
             self.model.extractor.init_head_from_conv5()
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         images, place = self._check_batch(batch)
         descriptors = self(images)
-        self._val_records["query"].append(descriptors[:, 0])
-        self._val_records["query_place"].append(place[:, 0])
-        self._val_records["db"].append(descriptors[:, 1:].flatten(0, 1))
-        self._val_records["db_place"].append(place[:, 1:].flatten())
+        self.val_recall.update(
+            descriptors[:, 0], place[:, 0], descriptors[:, 1:].flatten(0, 1), place[:, 1:].flatten()
+        )
 
     def on_validation_epoch_end(self) -> None:
-        if not self._val_records:
+        if self.val_recall.update_count == 0:
             return
-        r = {k: torch.cat(v) for k, v in self._val_records.items()}
-        self._val_records.clear()
-        for k in self.hparams.recall_ks:
-            recall = recall_at_k(r["query"], r["db"], r["query_place"], r["db_place"], k)
+        for k, recall in self.val_recall.compute().items():  # over every rank's tuples
             self.log(f"val/recall@{k}", recall, prog_bar=k == 1)
+        self.val_recall.reset()
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
         pool, others = [], []

@@ -23,9 +23,11 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
+import re
 import time
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import replace
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -33,19 +35,20 @@ import torch
 import torch.nn.functional as F
 
 from dran_lightning import hardware
-from dran_lightning.geometry import Camera
+from dran_lightning.geometry import Camera, Pose
 from dran_lightning.io.checkpoint import load_dran
 from dran_lightning.io.images import read_image
 from dran_lightning.io.lists import QueryEntry
 from dran_lightning.optim import FixedDamping
 
+from .checks import map_extent, refinement_problem
 from .database import DatabaseOptions, MapDatabase
 from .features import prepare_image
-from .matching import best_per_cell, match_sparse_to_dense
 from .options import LocalizerOptions
-from .pnp import PnPResult, estimate_pose_pnp
-from .refine import refine_pose
-from .results import QueryDetails, QueryResult
+from .refine import Refinement, refine_pose
+from .rerank import Candidate, candidate_matches, pnp_threshold
+from .rerank import rerank as rerank_candidates
+from .results import QueryDetails, QueryResult, QueryStatus
 
 logger = logging.getLogger(__name__)
 
@@ -56,7 +59,50 @@ def synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-PNP_REFERENCE_SIZE = 1024
+#: Images whose pixels vary less than this (in [0, 1] units) are blank.
+MIN_IMAGE_STD = 0.5 / 255
+#: From a prior pose: keyframes searched (nearest first), the largest angle between their optical
+#: axis and the prior's (degrees), the fewest map points they must show inside the query image
+#: (the reference's ``min_points_opt``).
+PRIOR_SEARCH_KEYFRAMES = 32
+PRIOR_MAX_ANGLE = 45.0
+MIN_PRIOR_POINTS = 10
+
+
+@dataclass(frozen=True)
+class PreparedQuery:
+    """A query ready for the network: name, ``(3, H, W)`` image, its camera, preparation seconds,
+    and what the caller knows: keyframe ``candidates`` (indices, best first: retrieval skipped)
+    or a ``prior`` world-to-query pose (retrieval and PnP skipped)."""
+
+    name: str
+    image: torch.Tensor
+    camera: Camera
+    seconds: float
+    candidates: tuple[int, ...] | None = None
+    prior: Pose | None = None
+
+
+@dataclass(frozen=True)
+class QueryMaps:
+    """The network outputs of one query: global descriptor ``(D,)``, hypercolumn ``(C, h, w)``,
+    features ``(C_l, H_l, W_l)`` and confidences ``(1, H_l, W_l)`` per level, fine to coarse."""
+
+    global_descriptor: torch.Tensor
+    hypercolumn: torch.Tensor
+    features: tuple[torch.Tensor, ...]
+    confidences: tuple[torch.Tensor, ...]
+
+
+@dataclass(frozen=True)
+class Retrieval:
+    """The top-K keyframe indices with their similarities (best first) and the first N of them,
+    the candidates re-ranked by matching and PnP."""
+
+    keyframes: tuple[int, ...]
+    scores: tuple[float, ...]
+    candidates: tuple[int, ...]
+    seconds: float
 
 
 class Localizer:
@@ -90,7 +136,6 @@ class Localizer:
         self.database: MapDatabase | None = None
         self.images_root: Path | None = None
         self._whitening: tuple[torch.Tensor, torch.Tensor] | None = None
-        self._db_descriptors: torch.Tensor | None = None
 
     @classmethod
     def from_checkpoint(cls, path: str | Path | None = None, device="cpu", **options) -> Localizer:
@@ -118,12 +163,12 @@ class Localizer:
 
         Args:
             sfm: COLMAP model directory; images: the image root.
-            database: cache file; default ``<sfm>/dran-<hypercolumn>.h5``.
+            database: cache file; default ``MapDatabase.default_path(sfm, images, kind)``.
             rebuild: rebuild a cache made with other weights instead of failing.
             database_options: :class:`DatabaseOptions` overrides (e.g. ``resize_max``, ``half``).
         """
         options = self.database_options(**database_options)
-        path = Path(database) if database else Path(sfm) / f"dran-{options.hypercolumn}.h5"
+        path = Path(database or MapDatabase.default_path(sfm, images, options.hypercolumn))
         self.database = MapDatabase.build(
             path,
             sfm,
@@ -140,15 +185,36 @@ class Localizer:
                 f"mode {self.options.mode!r} needs a {self.options.hypercolumn} hypercolumn "
                 f"database, {path} has {self.database.options.hypercolumn}"
             )
-        self.images_root = Path(images)
-        descriptors = self.database.global_descriptors
-        self._whitening = None
+        descriptors, whitening = self.database.global_descriptors, None
         if self.options.whitening and len(descriptors) > 2:
             from dran_lightning.models import fit_pca_whitening
 
-            self._whitening = tuple(t.to(self.device) for t in fit_pca_whitening(descriptors))
-        self._db_descriptors = self._whiten(descriptors)
+            whitening = tuple(t.to(self.device) for t in fit_pca_whitening(descriptors))
+        self._attach(self.database, images, whitening)
         return self.database
+
+    def _attach(self, database: MapDatabase, images: str | Path, whitening) -> None:
+        """Use ``database`` (its image root, a fitted whitening or None) and derive what queries
+        read of it: the whitened descriptors, name -> index, keyframe centres, the retrieval mask
+        of ``options.retrieval_filter``."""
+        self.database, self.images_root, self._whitening = database, Path(images), whitening
+        self._db_descriptors = self._whiten(database.global_descriptors)
+        self._keyframe_index = {name: i for i, name in enumerate(database.names)}
+        world_from_keyframe = database.poses.inv().to("cpu", torch.float64)
+        self._keyframe_centres = world_from_keyframe.t
+        self._keyframe_axes = database.poses.R[..., 2, :].to("cpu", torch.float64)  # z in world
+        sample = range(0, len(database), max(1, len(database) // 16))  # a few keyframes suffice
+        depth = float(np.median([self._median_depth([i], database.poses[i]) for i in sample]))
+        self._map_extent = map_extent(self._keyframe_centres, depth)
+        self._retrieval_mask, self._num_allowed = None, len(database)
+        pattern = self.options.retrieval_filter
+        if pattern is not None:
+            regex = re.compile(pattern)
+            allowed = [bool(regex.search(name)) for name in database.names]
+            if not any(allowed):
+                raise ValueError(f"retrieval filter {pattern!r} matches no keyframe of the map")
+            self._retrieval_mask = torch.tensor(allowed, device=self.device)
+            self._num_allowed = sum(allowed)
 
     def _whiten(self, x: torch.Tensor) -> torch.Tensor:
         if self._whitening is None:
@@ -156,155 +222,347 @@ class Localizer:
         weight, bias = self._whitening
         return F.normalize(x @ weight.T + bias, dim=-1)
 
-    def localize_list(
+    def _require_map(self) -> MapDatabase:
+        if self.database is None:
+            raise RuntimeError("no map loaded: call Localizer.load_map(sfm, images) first")
+        return self.database
+
+    def _prepare(
         self,
-        entries: list[QueryEntry],
+        entry: QueryEntry,
+        image_root: Path,
+        candidates: Mapping[str, Sequence[str]] | None,
+        priors: Mapping[str, Pose] | None,
+    ) -> PreparedQuery | QueryResult:
+        """Read and prepare one query of a list; a failure result when it cannot be."""
+        tic = time.perf_counter()
+        try:
+            hints = self._hints(
+                entry.name,
+                None if candidates is None else candidates.get(entry.name, ()),
+                None if priors is None else priors.get(entry.name, False),
+            )
+            image = read_image(image_root / entry.name)
+            tensor, camera = self._prepare_image(image, entry.camera())
+        except (FileNotFoundError, ValueError) as err:
+            logger.warning("query %s failed: %s", entry.name, err)
+            return QueryResult.failure(entry.name, str(err))
+        return PreparedQuery(entry.name, tensor, camera, time.perf_counter() - tic, *hints)
+
+    def _prepare_image(self, image: np.ndarray, camera: Camera) -> tuple[torch.Tensor, Camera]:
+        """``features.prepare_image`` at the database's size; a blank image (no texture at all:
+        black, white, one grey) is refused, since any pose found for it would be a guess."""
+        tensor, camera = prepare_image(image, camera, self.database.options.resize_max)
+        spread = float(tensor.std())
+        if spread < MIN_IMAGE_STD:
+            raise ValueError(f"the image is blank (pixel standard deviation {spread:.2g})")
+        return tensor, camera
+
+    def _hints(self, name: str, candidates, prior) -> tuple[tuple[int, ...] | None, Pose | None]:
+        """Keyframe indices of candidate names, and the prior (``False``: asked for, absent)."""
+        if prior is False:
+            raise ValueError("no prior pose given for this query")
+        if candidates is None:
+            return None, prior
+        if not candidates:
+            raise ValueError("no candidate keyframes given for this query")
+        unknown = [c for c in candidates if c not in self._keyframe_index]
+        if unknown:
+            raise ValueError(f"candidate keyframes not in the map: {', '.join(unknown[:5])}")
+        return tuple(self._keyframe_index[c] for c in candidates), prior
+
+    def iter_localize(
+        self,
+        entries: Sequence[QueryEntry],
         image_root: str | Path,
         batch_size: int = 1,
         progress: bool = False,
         return_details: bool = False,
-    ) -> list[QueryResult]:
-        """Localize every entry of a query list; unreadable images are reported failed."""
+        candidates: Mapping[str, Sequence[str]] | None = None,
+        priors: Mapping[str, Pose] | None = None,
+    ) -> Iterator[QueryResult]:
+        """Localize every entry of a query list, yielding each result as soon as it exists (in
+        list order); unreadable images and bad cameras are reported failed.
+
+        Args:
+            entries: the queries; image_root: the root their names are relative to.
+            batch_size: queries per forward pass.
+            progress: show a tqdm bar.
+            return_details: attach :class:`QueryDetails` to every result.
+            candidates: per query name, keyframe names to re-rank instead of our retrieval
+                (e.g. an hloc pairs file); a query missing from it is failed.
+            priors: per query name, a world-to-query pose to refine instead of retrieving and
+                running PnP; a query missing from it is failed.
+        """
         from tqdm import tqdm
 
+        self._require_map()
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         image_root = Path(image_root)
-        results: list[QueryResult] = []
-        for start in tqdm(
-            range(0, len(entries), batch_size), disable=not progress, desc="localize"
-        ):
-            batch = entries[start : start + batch_size]
-            prepared, failed = [], {}
-            for entry in batch:
-                t0 = time.perf_counter()
-                try:
-                    tensor, camera = prepare_image(
-                        read_image(image_root / entry.name),
-                        entry.camera(),
-                        self.database.options.resize_max,
-                    )
-                    prepared.append((entry.name, tensor, camera, time.perf_counter() - t0))
-                except (FileNotFoundError, ValueError) as err:
-                    logger.warning("query %s failed: %s", entry.name, err)
-                    failed[entry.name] = QueryResult(entry.name, "failed", None, message=str(err))
-            done = {r.name: r for r in self._localize_prepared(prepared, return_details)}
-            results += [failed.get(e.name) or done[e.name] for e in batch]
-        return results
+        with tqdm(total=len(entries), disable=not progress, desc="localize", unit="query") as bar:
+            for start in range(0, len(entries), batch_size):
+                batch = [
+                    self._prepare(e, image_root, candidates, priors)
+                    for e in entries[start : start + batch_size]
+                ]
+                prepared = [item for item in batch if isinstance(item, PreparedQuery)]
+                done = iter(self._localize_prepared(prepared, return_details))
+                for item in batch:
+                    bar.update()
+                    yield next(done) if isinstance(item, PreparedQuery) else item
+
+    def localize_list(self, entries: Sequence[QueryEntry], *args, **kwargs) -> list[QueryResult]:
+        """:meth:`iter_localize` (same arguments) as a list."""
+        return list(self.iter_localize(entries, *args, **kwargs))
 
     def localize(
-        self, image: np.ndarray, camera: Camera, name: str = "query", return_details: bool = False
+        self,
+        image: np.ndarray,
+        camera: Camera,
+        name: str = "query",
+        candidates: Sequence[str] | None = None,
+        prior: Pose | None = None,
+        return_details: bool = False,
     ) -> QueryResult:
-        """Localize one ``(H, W, 3)`` RGB float image with its (native-resolution) camera."""
-        t0 = time.perf_counter()
-        tensor, camera = prepare_image(image, camera, self.database.options.resize_max)
-        prepared = [(name, tensor, camera, time.perf_counter() - t0)]
-        return self._localize_prepared(prepared, return_details)[0]
+        """Localize one ``(H, W, 3)`` RGB float image with its (native-resolution) camera.
+
+        Args:
+            candidates: keyframe names to re-rank (best first) instead of our retrieval.
+            prior: a world-to-query pose to refine (tracking: the previous frame's pose);
+                retrieval and PnP are skipped. The status is ``refined`` when the refinement
+                passes its checks, else ``prior_only`` with the prior pose.
+        """
+        self._require_map()
+        tic = time.perf_counter()
+        hints = self._hints(name, candidates, prior)
+        tensor, camera = self._prepare_image(image, camera)
+        query = PreparedQuery(name, tensor, camera, time.perf_counter() - tic, *hints)
+        return self._localize_prepared([query], return_details)[0]
 
     @torch.no_grad()
-    def _localize_prepared(self, prepared, return_details: bool) -> list[QueryResult]:
-        if self.database is None:
-            raise RuntimeError("no map loaded: call Localizer.load_map(sfm, images) first")
-        results = []
-        groups: dict[tuple[int, int], list] = {}
-        for item in prepared:
-            groups.setdefault(tuple(item[1].shape[-2:]), []).append(item)
-        for items in groups.values():
-            t0 = time.perf_counter()
-            images = torch.stack([it[1] for it in items]).to(self.device)
-            images = images.contiguous(memory_format=torch.channels_last)  # see DRANNet.forward
-            out = self.model.extractor(
-                images,
-                outputs=("global", "hypercolumn", "features"),
-                hypercolumn=self.options.hypercolumn,
-                compute_dtype=self.options.torch_dtype,
+    def _network(self, images: torch.Tensor) -> list[QueryMaps]:
+        """One forward pass for a batch of same-size ``(B, 3, H, W)`` images."""
+        images = images.to(self.device).contiguous(memory_format=torch.channels_last)
+        out = self.model.extractor(
+            images,  # channels-last: see DRANNet.forward
+            outputs=("global", "hypercolumn", "features"),
+            hypercolumn=self.options.hypercolumn,
+            compute_dtype=self.options.torch_dtype,
+        )
+        synchronize(self.device)  # queued kernels belong to the network's seconds
+        return [
+            QueryMaps(
+                out.global_descriptor[b],
+                out.hypercolumn[b],
+                tuple(f[b] for f in out.features),
+                tuple(c[b] for c in out.confidences),
             )
-            synchronize(self.device)  # queued kernels belong to the network's seconds
-            t_net = (time.perf_counter() - t0) / len(items)
-            for b, (name, image, camera, t_image) in enumerate(items):
-                maps = (
-                    out.global_descriptor[b],
-                    out.hypercolumn[b],
-                    [f[b] for f in out.features],
-                    [c[b] for c in out.confidences],
-                )
-                timings = {"image": t_image, "network": t_net}
+            for b in range(len(images))
+        ]
+
+    @torch.no_grad()
+    def _localize_prepared(
+        self, prepared: list[PreparedQuery], return_details: bool
+    ) -> list[QueryResult]:
+        """Queries of the same size share a forward pass; results in the order given."""
+        self._require_map()
+        groups: dict[tuple[int, ...], list[int]] = {}
+        for i, query in enumerate(prepared):
+            groups.setdefault(tuple(query.image.shape), []).append(i)
+        results: list[QueryResult | None] = [None] * len(prepared)
+        for indices in groups.values():
+            tic = time.perf_counter()
+            maps = self._network(torch.stack([prepared[i].image for i in indices]))
+            seconds = (time.perf_counter() - tic) / len(indices)
+            for i, query_maps in zip(indices, maps):
+                query = prepared[i]
                 try:
-                    result = self._localize_one(name, image, camera, maps, timings, return_details)
+                    results[i] = self._localize_one(query, query_maps, seconds, return_details)
                 except (RuntimeError, ValueError) as err:  # per-query failure is data
-                    logger.exception("query %s failed", name)
-                    result = QueryResult(
-                        name, "failed", None, message=f"{type(err).__name__}: {err}"
-                    )
-                results.append(result)
-        order = {it[0]: i for i, it in enumerate(prepared)}
-        return sorted(results, key=lambda r: order[r.name])
+                    logger.exception("query %s failed", query.name)
+                    results[i] = QueryResult.failure(query.name, f"{type(err).__name__}: {err}")
+        return results
 
-    def _localize_one(self, name, image, camera, maps, timings, return_details) -> QueryResult:
+    def _retrieve(self, maps: QueryMaps, given: tuple[int, ...] | None = None) -> Retrieval:
+        """The top keyframes by global-descriptor similarity (among those the retrieval filter
+        allows), or the ``given`` ones in their order with their similarities."""
+        opts, tic = self.options, time.perf_counter()
+        scores = self._db_descriptors @ self._whiten(maps.global_descriptor[None].float())[0]
+        if given is not None:
+            keyframes, values = list(given), scores[list(given)].tolist()
+        else:
+            if self._retrieval_mask is not None:
+                scores = scores.masked_fill(~self._retrieval_mask, -torch.inf)
+            allowed = len(scores) if self._retrieval_mask is None else self._num_allowed
+            top = torch.topk(scores, min(max(opts.retrieval_top_k, opts.num_candidates), allowed))
+            keyframes, values = top.indices.tolist(), top.values.tolist()
+        return Retrieval(
+            keyframes=tuple(keyframes[: max(opts.retrieval_top_k, len(given or ()))]),
+            scores=tuple(values[: max(opts.retrieval_top_k, len(given or ()))]),
+            candidates=tuple(keyframes[: opts.num_candidates]),
+            seconds=time.perf_counter() - tic,
+        )
+
+    def _prior_observers(self, prior: Pose, camera: Camera) -> tuple[list[int], str]:
+        """The candidates of a prior pose: the nearest keyframes (by camera centre;
+        ``prior_candidates`` of them) that look the same way (optical axes within
+        ``PRIOR_MAX_ANGLE``: the features are not viewpoint invariant) and see at least
+        ``MIN_PRIOR_POINTS`` of their points inside the query image from the prior; and a
+        reason when there are none."""
+        prior = prior.to("cpu", torch.float64)
+        distance = torch.linalg.vector_norm(self._keyframe_centres - prior.inv().t, dim=-1)
+        cosine = self._keyframe_axes @ prior.R[2]
+        observers, best = [], 0
+        for index in torch.argsort(distance)[:PRIOR_SEARCH_KEYFRAMES].tolist():
+            if cosine[index] < math.cos(math.radians(PRIOR_MAX_ANGLE)):
+                continue
+            _, visible = camera.project(prior.transform(self.database.keyframe_points(index)))
+            count = int(visible.sum())
+            best = max(best, count)
+            if count >= MIN_PRIOR_POINTS:
+                observers.append(index)
+            if len(observers) == self.options.prior_candidates:
+                break
+        if not observers:
+            return [], (
+                f"from the prior, no keyframe looking the same way sees {MIN_PRIOR_POINTS} map "
+                f"points (at most {best})"
+            )
+        return observers, ""
+
+    def _localize_one(
+        self, query: PreparedQuery, maps: QueryMaps, network_seconds: float, return_details: bool
+    ) -> QueryResult:
+        """The candidates (retrieved, given, or the keyframes near a prior), their matches and
+        PnP, then the LM from the best PnP pose, or from the fallback start (the prior, else the
+        top-1 keyframe's pose) without one."""
         opts, db = self.options, self.database
-        descriptor, hypercolumn, features, confidences = maps
-        tic = time.perf_counter()
-        scores = self._db_descriptors @ self._whiten(descriptor[None].float())[0]
-        k = min(max(opts.retrieval_top_k, opts.num_candidates), len(db))
-        retrieved = torch.topk(scores, k).indices.tolist()
-        candidates = retrieved[: min(opts.num_candidates, k)]
-        timings["retrieval"] = time.perf_counter() - tic
-        names = tuple(db.names[i] for i in retrieved[: opts.retrieval_top_k])
-        top1 = candidates[0]
-
-        pnp: dict[int, tuple[PnPResult, torch.Tensor, torch.Tensor]] = {}
-        if opts.mode != "R+A":
-            pnp = self._rerank(candidates, hypercolumn, camera, timings)
+        subset = self.light_subset if opts.mode == "light" else None
+        if query.prior is not None:
+            retrieval = Retrieval((), (), (), 0.0)
+            candidates, message = self._prior_observers(query.prior, query.camera)
+            start, status = query.prior, QueryStatus.PRIOR_ONLY
         else:
-            timings["matching"] = timings["pnp"] = 0.0
-        successes = [c for c in candidates if c in pnp and pnp[c][0].success]
-        ranked = sorted(successes, key=lambda c: -pnp[c][0].num_inliers)  # stable: retrieval order
-        winner = ranked[0] if ranked else top1
-        if ranked:
-            T_init, status = pnp[winner][0].q_from_world, "pnp_only"
-            observers = ranked[: opts.refine_candidates]
-            message = ""
+            retrieval = self._retrieve(maps, query.candidates)
+            candidates, message = list(retrieval.candidates), ""
+            start, status = db.poses[candidates[0]], QueryStatus.RETRIEVAL_ONLY
+        rerank = None
+        if opts.mode != "R+A" and candidates:
+            rerank = rerank_candidates(db, candidates, maps.hypercolumn, query.camera, opts, subset)
+        ranked = rerank.ranked() if rerank else []
+        winner = ranked[0] if ranked else None
+        evidence: dict = {}
+        if winner is not None:
+            T_init, status, message = winner.pnp.q_from_world, QueryStatus.PNP_ONLY, ""
+            observers = [c.keyframe for c in ranked[: opts.refine_candidates]]
+            mask = torch.from_numpy(winner.pnp.inlier_mask)
+            evidence["inliers"] = (winner.p2d[mask], winner.p3d[mask])
         else:
-            T_init, status = db.poses[top1], "retrieval_only"
-            observers = [top1] if opts.mode == "R+A" else candidates
-            message = "" if opts.mode == "R+A" else "no candidate passed PnP"
-        pose = T_init
-        tic = time.perf_counter()
-        if opts.mode != "R+P":
-            refined, lm_message = refine_pose(
-                self.optimizers,
-                [db.keyframe(i) for i in observers],
-                features,
-                confidences,
-                camera,
-                T_init,
-                opts.levels,
-                self.light_subset if opts.mode == "light" else None,
-            )
-            if refined is not None:
-                pose, status = refined, "refined"
+            T_init = start
+            if query.prior is not None or opts.mode == "R+A":
+                observers = candidates[: opts.refine_candidates if query.prior is not None else 1]
             else:
-                message = "; ".join(m for m in (message, lm_message) if m)
-        timings["refinement"] = time.perf_counter() - tic
+                observers = candidates  # the reference's fallback: every candidate's points
+            if rerank is not None:
+                message = message or "no candidate passed PnP"
+                evidence["support"] = [(c.p2d, c.p3d) for c in rerank.candidates]
+        tic, refinement = time.perf_counter(), None
+        if opts.mode != "R+P" and observers:
+            refinement = self._refine(observers, maps, query.camera, T_init)
+        seconds = {"network": network_seconds, "refinement": time.perf_counter() - tic}
+        if rerank is None and refinement is not None and refinement.pose is not None:
+            tic = time.perf_counter()  # R+A: matches to check the refined pose against
+            evidence["support"] = candidate_matches(db, observers, maps.hypercolumn, opts, subset)
+            seconds["matching"] = time.perf_counter() - tic
+        keyframe = winner.keyframe if winner else (candidates[0] if candidates else None)
+        return self._result(
+            query, maps, T_init, status, message, refinement, evidence,
+            retrieval, rerank, keyframe, winner, seconds, return_details,
+        )  # fmt: skip
+
+    def _median_depth(self, keyframes: Sequence[int], q_from_world: Pose) -> float:
+        """Median depth of the keyframes' points in the frame of ``q_from_world``."""
+        pose = q_from_world.to("cpu", torch.float64)
+        points = torch.cat([self.database.keyframe_points(i) for i in keyframes])
+        return float(pose.transform(points)[:, 2].median())
+
+    def _result(
+        self, query, maps, T_init, status, message, refinement, evidence, retrieval, rerank,
+        keyframe, winner, seconds, return_details,
+    ) -> QueryResult:  # fmt: skip
+        """The :class:`QueryResult` of the stages' outcomes: ``refined`` when the refinement gave
+        a pose that passes ``checks.refinement_problem`` (with the ``evidence`` of its start),
+        else ``status`` with the initial pose and the reason."""
+        pose = T_init
+        if refinement is not None and refinement.pose is not None:
+            problem = refinement_problem(
+                refinement.pose, query.camera, self._keyframe_centres, self._map_extent,
+                pnp_threshold(self.options, query.camera), self.options.pnp_min_inliers,
+                **evidence,
+            )  # fmt: skip
+            if problem:
+                message = "; ".join(m for m in (message, f"refinement rejected: {problem}") if m)
+            else:
+                pose, status = refinement.pose, QueryStatus.REFINED
+        elif refinement is not None:
+            message = "; ".join(m for m in (message, refinement.message) if m)
+        timings = {
+            "image": query.seconds,
+            "network": seconds["network"],
+            "retrieval": retrieval.seconds,
+            "matching": (rerank.seconds_matching if rerank else 0.0) + seconds.get("matching", 0),
+            "pnp": rerank.seconds_pnp if rerank else 0.0,
+            "refinement": seconds["refinement"],
+        }
         timings["total"] = sum(timings.values())
-        details = None
-        if return_details:
-            p2d, p3d, inl = (
-                (pnp[winner][1].numpy(), pnp[winner][2].numpy(), pnp[winner][0].inlier_mask)
-                if winner in pnp
-                else (np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, bool))
-            )
-            details = QueryDetails(image, camera, features, confidences, winner, p2d, p3d, inl)
-        best = pnp.get(winner)
+        db = self.database
         return QueryResult(
-            name=name,
+            name=query.name,
             status=status,
             q_from_world=pose.to("cpu", torch.float64),
-            num_inliers=best[0].num_inliers if best and best[0].success else 0,
-            num_matches=best[0].num_matches if best else 0,
-            keyframe=db.names[winner],
-            retrieved=names,
+            q_from_world_init=T_init.to("cpu", torch.float64),
+            num_inliers=winner.pnp.num_inliers if winner else 0,
+            num_matches=winner.pnp.num_matches if winner else 0,
+            keyframe=None if keyframe is None else db.names[keyframe],
+            retrieved=tuple(db.names[i] for i in retrieval.keyframes),
+            retrieval_scores=retrieval.scores,
+            candidates=tuple(
+                (db.names[c.keyframe], c.pnp.num_inliers)
+                for c in (rerank.candidates if rerank else ())
+            ),
             timings=timings,
             message=message,
-            details=details,
+            refinement=refinement,
+            details=self._details(query, maps, winner, keyframe) if return_details else None,
+        )
+
+    @staticmethod
+    def _details(
+        query: PreparedQuery, maps: QueryMaps, winner: Candidate | None, keyframe: int | None
+    ) -> QueryDetails:
+        if winner is None:
+            p2d, p3d, inliers = np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, bool)
+        else:
+            p2d, p3d, inliers = winner.p2d.numpy(), winner.p3d.numpy(), winner.pnp.inlier_mask
+        return QueryDetails(
+            query.image, query.camera, list(maps.features), list(maps.confidences), keyframe,
+            p2d, p3d, inliers,
+        )  # fmt: skip
+
+    def _refine(
+        self, observers: list[int], maps: QueryMaps, camera: Camera, T_init: Pose
+    ) -> Refinement:
+        """Coarse-to-fine LM from ``T_init`` against the observers' cached features."""
+        return refine_pose(
+            self.optimizers,
+            [self.database.keyframe(i) for i in observers],
+            maps.features,
+            maps.confidences,
+            camera,
+            T_init,
+            self.options.levels,
+            self.light_subset if self.options.mode == "light" else None,
         )
 
     def light_subset(self, n: int) -> np.ndarray:
@@ -312,65 +570,6 @@ class Localizer:
         if n <= self.options.light_points:
             return np.arange(n)
         return np.sort(np.random.RandomState(0).choice(n, self.options.light_points, replace=False))
-
-    def _rerank(self, candidates, hypercolumn, camera, timings):
-        """Match all candidates' points at once, then PnP per candidate."""
-        opts, db = self.options, self.database
-        tic = time.perf_counter()
-        keyframes = [db.keyframe(i) for i in candidates]
-        light = opts.mode == "light"
-        subsets = [
-            self.light_subset(len(kf.p3d)) if light else np.arange(len(kf.p3d)) for kf in keyframes
-        ]
-        # the full mode takes every point: no indexed copy of the hypercolumns
-        ref = torch.cat(
-            [kf.hypercolumn[s] if light else kf.hypercolumn for kf, s in zip(keyframes, subsets)]
-        )
-        matches = match_sparse_to_dense(
-            ref[None],
-            hypercolumn,
-            factor=opts.ratio_factor,
-            ratio=opts.ratio,
-            max_chunk_bytes=opts.match_chunk_bytes,
-            center=opts.center_hypercolumns,
-            compute_dtype=opts.torch_dtype,
-            screen="none" if opts.torch_dtype else opts.match_screen,
-        )
-        p2d_all, valid_all = matches.p2d[0].cpu(), matches.valid[0].cpu()
-        cells_all, scores_all = matches.cell[0].cpu(), matches.score[0].cpu()
-        timings["matching"] = time.perf_counter() - tic
-        tic = time.perf_counter()
-        max_error = opts.pnp_max_error * float(camera.size.max()) / PNP_REFERENCE_SIZE
-        problems, start = [], 0
-        for kf, subset in zip(keyframes, subsets):
-            stop = start + len(subset)
-            valid = valid_all[start:stop].clone()
-            if opts.unique_cells:
-                index_valid = valid.nonzero().squeeze(1)
-                keep = best_per_cell(cells_all[start:stop][valid], scores_all[start:stop][valid])
-                valid[index_valid[~keep]] = False
-            problems.append((p2d_all[start:stop][valid], kf.p3d[subset].cpu()[valid]))
-            start = stop
-
-        def solve(problem):
-            return estimate_pose_pnp(
-                *problem,
-                camera,
-                max_error=max_error,
-                min_matches=opts.pnp_min_matches,
-                min_inliers=opts.pnp_min_inliers,
-            )
-
-        # pycolmap releases the GIL: the candidates' RANSACs run side by side (seeded: the same
-        # results as one after the other)
-        with ThreadPoolExecutor(max(1, min(len(problems), torch.get_num_threads()))) as pool:
-            results = list(pool.map(solve, problems))
-        out = {
-            index: (result, *problem)
-            for index, result, problem in zip(candidates, results, problems)
-        }
-        timings["pnp"] = time.perf_counter() - tic
-        return out
 
     def with_options(self, **changes) -> Localizer:
         """A localizer sharing this model and map with some options changed (e.g. the mode)."""
@@ -381,6 +580,6 @@ class Localizer:
                 "hypercolumns): build a new Localizer and call load_map"
             )
         other = Localizer(self.model, options, self.device)
-        other.database, other.images_root = self.database, self.images_root
-        other._whitening, other._db_descriptors = self._whitening, self._db_descriptors
+        if self.database is not None:
+            other._attach(self.database, self.images_root, self._whitening)
         return other

@@ -10,6 +10,7 @@ optimizing ``q_from_world`` directly, without float32 cancellation on large worl
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -22,6 +23,45 @@ from .database import Keyframe
 from .features import STRIDES
 
 
+@dataclass(frozen=True)
+class Refinement:
+    """Outcome of the coarse-to-fine refinement of one query pose.
+
+    Attributes:
+        pose: the refined world-to-query pose (float64), None when a level failed.
+        message: why it failed ("" on success).
+        levels: the levels run, coarse to fine; statuses: their :class:`LMStatus`.
+        costs: per level run, the mean robust cost over its valid points at the pose it
+            started from and at its final pose.
+        num_points: the points given to the LM; num_valid: those valid at the final pose of
+            the last level run.
+    """
+
+    pose: Pose | None
+    message: str
+    levels: tuple[int, ...]
+    statuses: tuple[LMStatus, ...]
+    costs: tuple[tuple[float, float], ...]
+    num_points: int
+    num_valid: int
+
+
+def _level_inputs(level, p3d, keyframes, picks, features, confidences, camera) -> LMLevel:
+    """The LM inputs of one level: the picked points (in the initial camera frame, ``(1, N, 3)``)
+    with the keyframes' cached samples, the query's maps and the camera at that level."""
+    device, dtype = p3d.device, p3d.dtype
+    return LMLevel(
+        p3d=p3d,
+        F_ref=torch.cat([kf.features[level][s] for kf, s in zip(keyframes, picks)])[None],
+        W_ref=torch.cat([kf.confidences[level][s] for kf, s in zip(keyframes, picks)])[None],
+        # channels-last (as bf16 compute gives them): the norm and grid_sample then read each
+        # point's channels contiguously, several times faster on the CPU
+        F_q=F.normalize(features[level][None].contiguous(memory_format=torch.channels_last), dim=1),
+        C_q=confidences[level][None],
+        camera=camera.scale(1.0 / STRIDES[level]).to(device, dtype).unsqueeze(0),
+    )
+
+
 @torch.no_grad()
 def refine_pose(
     optimizers: torch.nn.ModuleList,
@@ -32,7 +72,7 @@ def refine_pose(
     q_from_world_init: Pose,
     levels: Sequence[int] = (2, 1, 0),
     subset: Callable[[int], np.ndarray] | None = None,
-) -> tuple[Pose | None, str]:
+) -> Refinement:
     """Refine one query pose with the observations of ``keyframes`` (concatenated).
 
     Args:
@@ -46,7 +86,7 @@ def refine_pose(
         subset: optional ``n -> indices`` selecting points of each keyframe (light mode).
 
     Returns:
-        ``(pose, "")`` with the refined float64 pose, or ``(None, reason)`` when a level failed.
+        :class:`Refinement` (``pose`` None when a level failed).
     """
     device, dtype = features[0].device, features[0].dtype
     picks = [subset(len(kf.p3d)) if subset else slice(None) for kf in keyframes]
@@ -55,23 +95,23 @@ def refine_pose(
     p3d = init.transform(p3d_world).to(dtype)[None]
     inputs: list[LMLevel | None] = [None] * len(STRIDES)
     for level in levels:
-        inputs[level] = LMLevel(
-            p3d=p3d,
-            F_ref=torch.cat([kf.features[level][s] for kf, s in zip(keyframes, picks)])[None],
-            W_ref=torch.cat([kf.confidences[level][s] for kf, s in zip(keyframes, picks)])[None],
-            # channels-last (as bf16 compute gives them): the norm and grid_sample then read
-            # each point's channels contiguously, several times faster on the CPU
-            F_q=F.normalize(
-                features[level][None].contiguous(memory_format=torch.channels_last), dim=1
-            ),
-            C_q=confidences[level][None],
-            camera=camera.scale(1.0 / STRIDES[level]).to(device, dtype).unsqueeze(0),
-        )
+        inputs[level] = _level_inputs(level, p3d, keyframes, picks, features, confidences, camera)
     identity = Pose.identity(1, device=device, dtype=dtype)
     results = coarse_to_fine(optimizers, inputs, identity, levels_to_run=tuple(levels))
-    for level, result in zip(levels, results):
+    statuses = tuple(LMStatus(int(r.status[0])) for r in results)
+    pose, message = None, ""
+    for level, result, status in zip(levels, results, statuses):
         if bool(result.failed[0]):
-            status = LMStatus(int(result.status[0])).name
-            return None, f"refinement failed at level {level} ({status}, {p3d.shape[1]} points)"
-    q_from_init = results[-1].pose[0].to(torch.float64)
-    return q_from_init @ init, ""
+            message = f"refinement failed at level {level} ({status.name}, {p3d.shape[1]} points)"
+            break
+    else:
+        pose = results[-1].pose[0].to(torch.float64) @ init
+    return Refinement(
+        pose=pose,
+        message=message,
+        levels=tuple(levels),
+        statuses=statuses,
+        costs=tuple((float(r.cost[0, 0]), float(r.cost[0, -1])) for r in results),
+        num_points=int(p3d.shape[1]),
+        num_valid=int(results[-1].num_valid[0]),
+    )

@@ -11,6 +11,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from dran_lightning.geometry import Camera, Pose
 from dran_lightning.lit import DRANLocalizationModule
+from dran_lightning.models import DRANConfig
 from tests.lit.stub_data import StubPairsDataModule
 
 SIZE = 96
@@ -40,7 +41,7 @@ def test_event_file_holds_every_picture_with_its_shape(tmp_path):
         log_every_n_steps=1,
         callbacks=[LocalizationImageLogger(every_n_steps=2)],
     )
-    module = DRANLocalizationModule(width=0.125, num_iters=2, lr=1e-3)
+    module = DRANLocalizationModule(network=DRANConfig(width=0.125, num_iters=2), lr=1e-3)
     trainer.fit(module, StubPairsDataModule(size=SIZE, train_length=4, val_length=2))
     events = EventAccumulator(logger.log_dir, size_guidance={"images": 0})
     events.Reload()
@@ -54,18 +55,20 @@ def test_event_file_holds_every_picture_with_its_shape(tmp_path):
     assert [e.step for e in events.Images("val/matches")] == [2]
     shapes = {tag: (events.Images(tag)[0].height, events.Images(tag)[0].width) for tag in tags}
     gap = 4
-    assert shapes["train/matches"] == (SIZE, 2 * SIZE + gap)
+    # the matches 1400 px wide (the images side by side, 8 px apart, scaled up) plus a title
+    height, width = shapes["train/matches"]
+    assert width == 1400 and 1400 * SIZE / (2 * SIZE + 8) < height < 1400 * SIZE / (2 * SIZE) + 80
     assert shapes["val/features/level0"] == (SIZE, 2 * SIZE + gap)
     assert shapes["val/features/level1"] == (SIZE // 4, 2 * (SIZE // 4) + gap)
     assert shapes["val/confidence/level2"] == (SIZE // 16, 2 * (SIZE // 16) + gap)
-    assert shapes["val/lm_trace"] == (300, 480)
+    assert shapes["val/lm_trace"] == (500, 1200)
     scalars = set(events.Tags()["scalars"])
     assert {"train/loss", "val/loss", "val/median/reproj_px"} <= scalars
 
 
 def test_lm_trace_matches_one_full_run():
     torch.manual_seed(0)
-    module = DRANLocalizationModule(width=0.125, num_iters=4).train()
+    module = DRANLocalizationModule(network=DRANConfig(width=0.125, num_iters=4)).train()
     batch = next(iter(StubPairsDataModule(size=SIZE, batch_size=1).train_dataloader()))
     query, ref = batch["query"], batch["ref"]
     with torch.no_grad():
@@ -80,17 +83,21 @@ def test_lm_trace_matches_one_full_run():
             frames["init"],
             frames["gt"],
         )
-    assert [t.shape for t in trace] == [(1, 5)] * 3
-    torch.testing.assert_close(trace[0][:, 0], loss.px_init)
-    # The last error of each level is the error of that level's single-run result.
+    assert [t.shape for t in trace.errors + trace.costs] == [(1, 5)] * 6
+    torch.testing.assert_close(trace.errors[0][:, 0], loss.px_init)
+    # The last error of each level is the error of that level's single-run result, and the
+    # costs are the single run's costs iteration by iteration.
     torch.testing.assert_close(
-        torch.stack([t[:, -1] for t in trace], -1), loss.px, atol=1e-3, rtol=1e-3
+        torch.stack([t[:, -1] for t in trace.errors], -1), loss.px, atol=1e-3, rtol=1e-3
     )
+    for level, result in zip((2, 1, 0), results):
+        torch.testing.assert_close(trace.costs[(2, 1, 0).index(level)], result.cost, atol=1e-4,
+                                   rtol=1e-3)  # fmt: skip
     assert isinstance(results[0].pose, Pose)
 
 
 def test_pictures_leave_mode_and_batchnorm_statistics_alone():
-    module = DRANLocalizationModule(width=0.125, num_iters=2).train()
+    module = DRANLocalizationModule(network=DRANConfig(width=0.125, num_iters=2)).train()
     before = {k: v.clone() for k, v in module.state_dict().items()}
     batch = next(iter(StubPairsDataModule(size=SIZE, batch_size=2).train_dataloader()))
     pictures = localization_pictures(module, batch)
@@ -98,3 +105,14 @@ def test_pictures_leave_mode_and_batchnorm_statistics_alone():
     for key, value in module.state_dict().items():
         assert torch.equal(value, before[key]), key
     assert all(p.dtype.name == "uint8" and p.shape[-1] == 3 for p in pictures.values())
+
+
+def test_logger_names_the_extra_without_matplotlib(monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "matplotlib" else real(name)
+    )
+    with pytest.raises(ImportError, match=r"pip install 'dran-lightning\[viz\]'"):
+        LocalizationImageLogger()

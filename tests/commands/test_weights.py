@@ -52,6 +52,11 @@ def run(*argv) -> int:
     return cli.main([str(a) for a in argv])
 
 
+def run_debug(*argv) -> int:
+    """``run`` with --debug: errors propagate (their one-line form: tests/commands/test_errors)."""
+    return run(*argv, "--debug")
+
+
 def test_import_official_dran_places_every_tensor(tmp_path, capsys):
     source = official_checkpoint()
     torch.save(source, tmp_path / "checkpoint_best.tar")
@@ -163,7 +168,7 @@ def test_import_reports_bad_keys_by_name(tmp_path, damage, message):
     damage(source["model"])
     torch.save(source, tmp_path / "bad.tar")
     with pytest.raises(ValueError, match=message):
-        run("import-weights", "--dran", tmp_path / "bad.tar", "--output", tmp_path / "m.ckpt")
+        run_debug("import-weights", "--dran", tmp_path / "bad.tar", "--output", tmp_path / "m.ckpt")
     assert not (tmp_path / "m.ckpt").exists()
 
 
@@ -172,12 +177,16 @@ def test_import_rejects_foreign_keys_and_empty_calls(tmp_path):
     source["state_dict"]["features.30.weight"] = torch.zeros(1)
     torch.save(source, tmp_path / "c.pth")
     with pytest.raises(ValueError, match=r"unknown VGG16 keys: features\.30\.weight"):
-        run("import-weights", "--retrieval", tmp_path / "c.pth", "--output", tmp_path / "m.ckpt")
+        run_debug(
+            "import-weights", "--retrieval", tmp_path / "c.pth", "--output", tmp_path / "m.ckpt"
+        )
     with pytest.raises(ValueError, match="at least one of"):
-        run("import-weights", "--output", tmp_path / "m.ckpt")
+        run_debug("import-weights", "--output", tmp_path / "m.ckpt")
     with pytest.raises(ValueError, match="full-width"):
         save_dran(DRAN(width=0.125), tmp_path / "s.ckpt")
-        run("export-weights", "--checkpoint", tmp_path / "s.ckpt", "--output", tmp_path / "o.tar")
+        run_debug(
+            "export-weights", "--checkpoint", tmp_path / "s.ckpt", "--output", tmp_path / "o.tar"
+        )
 
 
 def test_extract_writes_network_outputs(tmp_path):
@@ -199,14 +208,17 @@ def test_extract_writes_network_outputs(tmp_path):
     np.testing.assert_allclose(data["features_1"], expected.features[1][0].numpy(), atol=1e-5)
     np.testing.assert_allclose(data["global_descriptor"], expected.global_descriptor[0], atol=1e-5)
     run("extract", "--image", tmp_path / "img.png", "--checkpoint", tmp_path / "s.ckpt",
-        "--resize", 28, "--hypercolumn", "light", "--output", tmp_path / "r.npz")  # fmt: skip
+        "--resize-max", 28, "--hypercolumn", "light", "--output", tmp_path / "r.npz")  # fmt: skip
     assert np.load(tmp_path / "r.npz")["hypercolumn"].shape == (160, 5, 7)
+    run("extract", "--image", tmp_path / "img.png", "--checkpoint", tmp_path / "s.ckpt",
+        "--resize-max", 64, "--output", tmp_path / "n.npz")  # fmt: skip
+    assert np.load(tmp_path / "n.npz")["hypercolumn"].shape == (256, 10, 14)  # not enlarged
 
 
 def test_extract_without_default_checkpoint(tmp_path, monkeypatch):
     monkeypatch.setattr(checkpoint, "DEFAULT_CHECKPOINT", tmp_path / "absent.ckpt")
     with pytest.raises(FileNotFoundError, match=r"absent\.ckpt"):
-        run("extract", "--image", tmp_path / "img.png", "--output", tmp_path / "o.npz")
+        run_debug("extract", "--image", tmp_path / "img.png", "--output", tmp_path / "o.npz")
 
 
 def test_dran_overrides_retrieval_and_keeps_its_whitening(tmp_path, capsys):
@@ -224,3 +236,26 @@ def test_dran_overrides_retrieval_and_keeps_its_whitening(tmp_path, capsys):
     assert torch.equal(
         state["extractor.embedding.whiten.bias"], retrieval["state_dict"]["whiten.bias"]
     )
+
+
+@pytest.mark.parametrize("data, pad, expected", [("cmu", 3, (2, 100)), ("megadepth", 2, (1, 150))])
+def test_import_official_dran_records_the_localization_settings(
+    tmp_path, capsys, data, pad, expected
+):
+    from dran_lightning.io.checkpoint import read_localization_settings
+
+    def imported(source):
+        torch.save(source, tmp_path / "checkpoint_best.tar")
+        run("import-weights", "--dran", tmp_path / "checkpoint_best.tar",
+            "--output", tmp_path / "m.ckpt")  # fmt: skip
+        return read_localization_settings(tmp_path / "m.ckpt")
+
+    source = official_checkpoint()
+    source["conf"]["model"]["optimizer"]["interpolation"]["pad"] = pad
+    source["conf"]["data"] = {"name": data}
+    settings = imported(source)
+    assert (settings.pad, settings.num_iters, settings.training_pad) == (*expected, pad)
+    assert load_dran(tmp_path / "m.ckpt").config["pad"] == pad  # training pad kept for training
+    assert "localization settings of the reference" in capsys.readouterr().out
+    del source["conf"]["data"]  # without the data set in the conf nothing is recorded
+    assert imported(source) is None

@@ -4,11 +4,13 @@ from pathlib import Path
 
 import pytest
 import torch
+from pytorch_lightning.callbacks import ModelCheckpoint
 from pytorch_lightning.cli import LightningCLI
 
 from dran_lightning.cli import main as dran_main
 from dran_lightning.commands.lightning import CLI_KWARGS, run_lightning_cli
 from dran_lightning.lit import DRANLocalizationModule, DRANRetrievalModule
+from dran_lightning.models import DRANConfig
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 OURS = {
@@ -17,6 +19,8 @@ OURS = {
     "synthetic_localization.yaml": DRANLocalizationModule,
     "synthetic_retrieval.yaml": DRANRetrievalModule,
 }
+LAST_EVERY = {"synthetic_localization.yaml": 50, "synthetic_retrieval.yaml": 100,
+              "dran_megadepth.yaml": 250, "dran_cmu.yaml": 250}  # fmt: skip
 TINY = {
     "synthetic_retrieval.yaml": [
         "--model.init_args.init_from=null",
@@ -28,7 +32,7 @@ TINY = {
     ],
     "synthetic_localization.yaml": [
         "--model.init_args.init_from=null",
-        "--model.init_args.num_iters=2",
+        "--model.init_args.network.num_iters=2",
         "--data.init_args.image_size=[96, 64]",
         "--data.init_args.max_num_points3D=64",
         "--data.init_args.batch_size=1",
@@ -73,6 +77,14 @@ def test_our_configs_instantiate(name, tmp_path):
     assert type(cli.model) is OURS[name]
     assert cli.trainer.gradient_clip_val == 1.0
     assert cli.trainer.gradient_clip_algorithm == "value"
+    # last.ckpt every N steps, so that a killed fit resumes (tests/configs/test_resume.py)
+    checkpoints = [c for c in cli.trainer.callbacks if isinstance(c, ModelCheckpoint)]
+    (last,) = [c for c in checkpoints if c.save_last]
+    assert last._every_n_train_steps == LAST_EVERY[name]
+    assert cli.trainer.max_steps % LAST_EVERY[name] == 0  # the final weights are in it too
+    if name.startswith("dran_"):  # the paper configs keep their best checkpoint by val/loss
+        best = [(c.monitor, c.mode) for c in checkpoints if not c.save_last]
+        assert best == [("val/loss", "min")]
 
 
 def test_paper_configs_hold_the_paper_set_up():
@@ -83,7 +95,7 @@ def test_paper_configs_hold_the_paper_set_up():
     assert megadepth.model.model.num_iters == cmu.model.model.num_iters == 15
     assert (megadepth.trainer.max_steps, cmu.trainer.max_steps) == (20000, 40000)
     assert (megadepth.datamodule.hparams.batch_size, cmu.datamodule.hparams.batch_size) == (6, 3)
-    assert megadepth.model.hparams.width == cmu.model.hparams.width == 1.0
+    assert megadepth.model.hparams.network["width"] == cmu.model.hparams.network["width"] == 1.0
 
 
 def test_print_config_through_the_dran_command(capsys):
@@ -100,9 +112,33 @@ def test_synthetic_config_fast_dev_run_through_the_cli(name, tmp_path):
     torch.manual_seed(0)
     cli = run_lightning_cli(
         ["fit", "--config", str(CONFIGS / name), "--trainer.fast_dev_run=true",
-         "--model.init_args.width=0.125", f"--trainer.default_root_dir={tmp_path}",
+         "--model.init_args.network.width=0.125", f"--trainer.default_root_dir={tmp_path}",
          f"--trainer.logger.init_args.save_dir={tmp_path}", *TINY[name]],
     )  # fmt: skip
     assert cli.trainer.state.finished
     assert cli.trainer.global_step == 1
     assert torch.isfinite(cli.trainer.callback_metrics["train/loss"])
+
+
+def test_a_short_synthetic_fit_is_reproducible(tmp_path):
+    """The training script's claim on a short run: the same config gives the same weights, bit
+    for bit (seed_everything, a seeded procedural dataset, one thread)."""
+
+    def fit(folder):
+        cli = run_lightning_cli(
+            ["fit", "--config", str(CONFIGS / "synthetic_localization.yaml"),
+             "--trainer.max_steps=3", "--trainer.limit_val_batches=0",
+             "--model.init_args.network.width=0.125", f"--trainer.default_root_dir={folder}",
+             f"--trainer.logger.init_args.save_dir={folder}",
+             "--trainer.callbacks=[]", "--trainer.enable_checkpointing=false",
+             *TINY["synthetic_localization.yaml"]],
+        )  # fmt: skip
+        assert cli.trainer.global_step == 3
+        return cli.model.state_dict()
+
+    first, second = fit(tmp_path / "a"), fit(tmp_path / "b")
+    assert first.keys() == second.keys()
+    changed = [k for k in first if not torch.equal(first[k], second[k])]
+    assert not changed, changed[:5]
+    initial = DRANLocalizationModule(network=DRANConfig(width=0.125)).state_dict()
+    assert any(not torch.equal(first[k], initial[k]) for k in first if "decoder" in k)

@@ -13,24 +13,12 @@ SMALL = {"width": 0.125, "output_dims": (8, 16, 16), "decoder_dims": (8, 8, 8, 4
 
 
 class LocModule(pl.LightningModule):
-    """The minimal LightningModule of the contract: network kwargs in, ``self.model = DRAN``."""
+    """The minimal LightningModule of the contract: ``network`` in, ``self.model = DRAN``."""
 
-    def __init__(
-        self,
-        width: float = 1.0,
-        head_init: str = "random",
-        output_dims=(32, 128, 128),
-        decoder_dims=(64, 64, 64, 32),
-        whitening_dim: int = 0,
-        num_iters: int = 15,
-        pad: int = 2,
-        lr: float = 1e-3,
-    ):
+    def __init__(self, network: dict | None = None, lr: float = 1e-3):
         super().__init__()
         self.save_hyperparameters()
-        self.model = DRAN(
-            width, head_init, output_dims, decoder_dims, whitening_dim, num_iters, pad
-        )
+        self.model = DRAN(network)
 
 
 def randomized(model: DRAN) -> DRAN:
@@ -71,12 +59,12 @@ def test_lightning_load_from_checkpoint_reads_our_file(tmp_path):
     model = randomized(DRAN(**SMALL))
     path = save_dran(model, tmp_path / "m.ckpt", lr=0.01)
     module = LocModule.load_from_checkpoint(path, map_location="cpu")
-    assert module.hparams.lr == 0.01 and module.hparams.width == 0.125
+    assert module.hparams.lr == 0.01 and module.hparams.network["width"] == 0.125
     assert_same_weights(model, module.model)
 
 
 def test_load_dran_reads_a_lightning_training_checkpoint(tmp_path):
-    module = LocModule(**SMALL, pad=3)
+    module = LocModule({**SMALL, "pad": 3})
     randomized(module.model)
     trainer = pl.Trainer(
         logger=False,
@@ -135,3 +123,79 @@ def test_missing_and_misshaped_keys_are_named(tmp_path):
 def test_metadata_must_be_primitive(tmp_path):
     with pytest.raises(ValueError, match="'note'"):
         save_dran(DRAN(**SMALL), tmp_path / "m.ckpt", note=object())
+
+
+def test_localization_settings_are_recorded_and_read_back(tmp_path):
+    from dran_lightning.io.checkpoint import (
+        LocalizationSettings,
+        read_localization_settings,
+        reference_localization,
+    )
+
+    # spec 5.2 / 5.6 / 8.2: localization pad and LM iterations per benchmark
+    assert reference_localization("aachen", 2) == LocalizationSettings("aachen", 1, 150, 2)
+    assert reference_localization("cmu", 3) == LocalizationSettings("cmu", 2, 100, 3)
+    assert reference_localization("robotcar") == LocalizationSettings("robotcar", 2, 100)
+    model = DRAN(**SMALL, pad=3)
+    path = save_dran(model, tmp_path / "m.ckpt", reference_localization("cmu", 3), source="x")
+    assert read_localization_settings(path) == LocalizationSettings("cmu", 2, 100, 3)
+    assert load_dran(path).config["pad"] == 3  # the network keeps its training pad
+    assert read_localization_settings(save_dran(model, tmp_path / "none.ckpt")) is None
+    assert read_localization_settings(None) is None  # the embedded procedural model
+    raw = torch.load(path, weights_only=True)
+    raw["dran_lightning"]["localization"]["benchmark"] = "kitti"
+    torch.save(raw, path)
+    with pytest.raises(ValueError, match=r"m\.ckpt: invalid localization settings.*'kitti'"):
+        read_localization_settings(path)
+    with pytest.raises(ValueError, match="benchmark must be one of"):
+        reference_localization("kitti")
+    with pytest.raises(ValueError, match="pad >= 0"):
+        LocalizationSettings("cmu", -1, 100)
+
+
+@pytest.mark.parametrize(
+    "conf, expected",
+    [
+        ({"data": {"name": "cmu"}}, ("cmu", 2, 100)),
+        ({"data": {"name": "megadepth"}}, ("aachen", 1, 150)),
+        ({"data": {"name": "7scenes"}}, None),
+        ({"model": {}}, None),
+        (None, None),
+    ],
+)
+def test_official_localization_follows_the_training_data(conf, expected):
+    from dran_lightning.io.checkpoint import official_localization
+
+    settings = official_localization({"model": {}, "conf": conf}, training_pad=3)
+    if expected is None:
+        assert settings is None
+    else:
+        assert (settings.benchmark, settings.pad, settings.num_iters) == expected
+        assert settings.training_pad == 3
+
+
+def test_files_with_the_config_at_the_top_level_still_load(tmp_path):
+    """Checkpoints written before ``network`` existed hold DRAN's fields next to the metadata."""
+    model = randomized(DRAN(**SMALL))
+    path = save_dran(model, tmp_path / "m.ckpt")
+    raw = torch.load(path, weights_only=True)
+    raw["hyper_parameters"] = {**raw["hyper_parameters"].pop("network"), "source": "old"}
+    torch.save(raw, path)
+    loaded = load_dran(path)
+    assert loaded.config == model.config
+    assert_same_weights(model, loaded)
+
+
+def test_the_config_defaults_are_the_network_defaults():
+    import inspect
+
+    from dran_lightning.models import DRANConfig, DRANNet
+
+    defaults = {
+        name: p.default for name, p in inspect.signature(DRANNet.__init__).parameters.items()
+        if name != "self"
+    }  # fmt: skip
+    assert DRANConfig().network() == defaults
+    assert DRAN().config == DRAN(DRANConfig()).config == DRAN(**DRAN().config).config
+    with pytest.raises(ValueError, match="unknown DRAN hyperparameters"):
+        DRANConfig.of({"widht": 0.5})

@@ -87,7 +87,7 @@ def test_refinement_reduces_error_from_perturbed_pose(localizer, small_map):
     for _ in range(5):
         delta = torch.cat([0.15 * torch.randn(3, generator=g), 0.03 * torch.randn(3, generator=g)])
         init = gt.retract(delta.double())
-        pose, message = refine_pose(
+        refinement = refine_pose(
             localizer.optimizers,
             [db.keyframe(i)],
             [f[0] for f in out.features],
@@ -95,7 +95,8 @@ def test_refinement_reduces_error_from_perturbed_pose(localizer, small_map):
             cam,
             init,
         )
-        assert pose is not None, message
+        pose = refinement.pose
+        assert pose is not None, refinement.message
         before.append(errors(init, gt))
         after.append(errors(pose, gt))
     before, after = np.array(before), np.array(after)
@@ -105,7 +106,7 @@ def test_refinement_reduces_error_from_perturbed_pose(localizer, small_map):
 
 def test_fallback_without_pnp_and_bad_queries(tmp_path, localizer, small_map):
     _, images, model = small_map
-    strict = localizer.with_options(pnp_min_inliers=10_000)
+    strict = localizer.with_options(pnp_min_matches=10_000)  # PnP never runs
     name = model.image_names[2]
     res = strict.localize(read_image(images / name), camera(model, 2), name)
     # no PnP success: refined from the top-1 keyframe's pose with all candidates' observations
@@ -196,3 +197,94 @@ def test_distorted_camera_models(tmp_path, stub_model, model_name, params):
     assert res.status == "refined" and res.num_inliers > 100
     dR, dt = errors(res.q_from_world, gt_pose(sfm_model, 2))
     assert dR < 0.3 and dt < 0.03
+
+
+def test_localize_before_load_map_names_the_missing_step(stub_model):
+    loc = Localizer(stub_model)
+    camera = Camera.from_model("PINHOLE", 64, 48, [50.0, 50.0, 32.0, 24.0])
+    with pytest.raises(RuntimeError, match="no map loaded"):
+        loc.localize(np.zeros((48, 64, 3), np.float32), camera)
+    with pytest.raises(RuntimeError, match="no map loaded"):
+        loc.localize_list([QueryEntry("q.png", "PINHOLE", 64, 48, (50.0, 50.0, 32.0, 24.0))], ".")
+
+
+def test_statuses_are_strings_and_summaries_count_them():
+    from dran_lightning.localization import QueryResult, QueryStatus, summarize
+
+    results = [
+        QueryResult("a", "refined", Pose.identity()),
+        QueryResult("b", QueryStatus.PNP_ONLY, Pose.identity()),
+        QueryResult.failure("c", "unreadable"),
+    ]
+    assert results[0].status is QueryStatus.REFINED and results[0].status == "refined"
+    assert f"{results[1].status}" == "pnp_only" and results[1].to_record()["status"] == "pnp_only"
+    with pytest.raises(ValueError):
+        QueryResult("d", "converged", None)
+    expected = (
+        "localized 2 / 3 queries (refined 1, pnp_only 1, retrieval_only 0, prior_only 0, "
+        "failed 1)\n"
+        "  failed c: unreadable"
+    )
+    assert summarize(results) == expected
+    assert summarize([r.to_record() for r in results]) == expected
+
+
+def test_given_candidates_replace_the_retrieval(localizer, small_map):
+    _, images, model = small_map
+    name, other = model.image_names[1], model.image_names[3]
+    given = [other, name]  # not the retrieval's order
+    res = localizer.localize(read_image(images / name), camera(model, 1), name, candidates=given)
+    assert res.retrieved == tuple(given) and res.keyframe == name  # most inliers wins
+    assert res.status == "refined" and res.num_inliers > 100
+    dR, dt = errors(res.q_from_world, gt_pose(model, 1))
+    assert dR < 0.5 and dt < 0.05
+    with pytest.raises(ValueError, match=r"not in the map: db/999\.png"):
+        localizer.localize(read_image(images / name), camera(model, 1), candidates=["db/999.png"])
+    entries = [
+        QueryEntry(n, "PINHOLE", 320, 240, (200.0, 200.0, 160.0, 120.0))
+        for n in model.image_names[:2]
+    ]
+    results = localizer.localize_list(entries, images, candidates={entries[0].name: [other]})
+    assert results[0].retrieved == (other,)
+    assert results[1].status == "failed" and "no candidate keyframes" in results[1].message
+
+
+def test_prior_poses_pick_the_candidates_instead_of_the_retrieval(localizer, small_map):
+    _, images, model = small_map
+    name, gt = model.image_names[2], gt_pose(model, 2)
+    prior = gt.retract(torch.tensor([0.3, -0.2, 0.3, 0.05, -0.08, 0.06], dtype=torch.float64))
+    res = localizer.localize(read_image(images / name), camera(model, 2), name, prior=prior)
+    assert res.status == "refined" and res.retrieved == ()
+    picked = [c for c, _ in res.candidates]  # the two keyframes nearest to the prior
+    assert len(picked) == 2 and "db/002.png" in picked
+    assert res.num_inliers > 100  # the start is the PnP pose of those keyframes
+    assert errors(res.q_from_world, gt)[1] < 0.1 * errors(prior, gt)[1]
+    # without a PnP pose the prior itself is refined, and checked against the same matches
+    no_pnp = localizer.with_options(pnp_min_matches=10_000)
+    res = no_pnp.localize(read_image(images / name), camera(model, 2), name, prior=prior)
+    assert torch.allclose(res.q_from_world_init.matrix(), prior.matrix())
+    assert res.status in ("refined", "prior_only")
+    if res.status == "refined":
+        assert errors(res.q_from_world, gt)[1] < errors(prior, gt)[1]
+    else:
+        assert "refinement rejected" in res.message
+    # from a pose looking away from the whole map: nothing to refine against
+    away = Pose.from_aa(torch.tensor([0.0, np.pi, 0.0]).double(), torch.zeros(3).double()) @ gt
+    res = localizer.localize(read_image(images / name), camera(model, 2), name, prior=away)
+    assert res.status == "prior_only" and "looking the same way" in res.message
+    assert torch.allclose(res.q_from_world.matrix(), away.matrix())
+    entry = QueryEntry(name, "PINHOLE", 320, 240, (200.0, 200.0, 160.0, 120.0))
+    (missing,) = localizer.localize_list([entry], images, priors={})
+    assert missing.status == "failed" and "no prior pose" in missing.message
+
+
+def test_retrieval_filter_restricts_the_keyframes(localizer, small_map):
+    _, images, model = small_map
+    name = model.image_names[0]
+    only = localizer.with_options(retrieval_filter=r"00[23]\.png$", num_candidates=2)
+    res = only.localize(read_image(images / name), camera(model, 0), name)
+    assert set(res.retrieved) <= {"db/002.png", "db/003.png"} and len(res.retrieved) == 2
+    with pytest.raises(ValueError, match="matches no keyframe"):
+        localizer.with_options(retrieval_filter="^query/")
+    with pytest.raises(ValueError, match="retrieval_filter"):
+        LocalizerOptions(retrieval_filter="(")

@@ -1,0 +1,126 @@
+"""Running a query list into result files, interruptibly (``dran localize``, ``dran benchmark``).
+
+Every result is written as soon as it exists (``io.result_files.ResultFiles``); SIGINT and SIGTERM
+end the run after the query in progress, with what was done written and the summary printed, and
+the command exits with ``128 + signal``; a rerun with ``--resume`` skips the queries done.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+
+class Interrupted(BaseException):
+    """A signal asked the run to stop (a ``BaseException``, as ``KeyboardInterrupt``, so that no
+    ``except Exception`` on the way turns it into an error)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+@contextmanager
+def _handling_signals(handler) -> Iterator[None]:
+    previous = {s: signal.signal(s, handler) for s in SIGNALS}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+@contextmanager
+def stop_on_signals() -> Iterator[None]:
+    """Turn SIGINT and SIGTERM into :class:`Interrupted` inside the block (main thread only)."""
+
+    def stop(signum, frame):
+        raise Interrupted(signum)
+
+    with _handling_signals(stop):
+        yield
+
+
+@contextmanager
+def defer_signals() -> Iterator[list[int]]:
+    """Note SIGINT and SIGTERM inside the block without stopping it (for writing what must be
+    written); yields the list of the signals received."""
+    received: list[int] = []
+    with _handling_signals(lambda signum, frame: received.append(signum)):
+        yield received
+
+
+@dataclass
+class Run:
+    """What a run did: the results of this run (resumed queries excluded), the queries it had to
+    do, and the signal that stopped it (None when it finished)."""
+
+    results: list
+    todo: int
+    interrupted: int | None = None
+
+    @property
+    def exit_code(self) -> int:
+        return 0 if self.interrupted is None else 128 + self.interrupted
+
+
+def localize_into(
+    localizer,
+    entries: Sequence,
+    image_root: str | Path,
+    files,
+    batch_size: int = 1,
+    candidates: Mapping[str, Sequence[str]] | None = None,
+    priors: Mapping | None = None,
+    on_result: Callable | None = None,
+) -> Run:
+    """Localize the ``entries`` that ``files`` (a ``ResultFiles``) has not done yet, writing each
+    result as it comes; stops cleanly on SIGINT / SIGTERM. Each log record also says where the
+    query's camera came from (``"intrinsics"``: the entry's ``list``, ``exif`` or ``default``).
+
+    Args:
+        on_result: called with each result, with its ``details`` (e.g. to draw it), before the
+            details are dropped (the run keeps the results without them).
+    """
+    todo = [e for e in entries if e.name not in files.done]
+    intrinsics = {e.name: e.intrinsics for e in todo}
+    run = Run([], len(todo))
+    try:
+        with stop_on_signals():
+            for result in localizer.iter_localize(
+                todo, image_root, batch_size, progress=True, return_details=on_result is not None,
+                candidates=candidates, priors=priors,
+            ):  # fmt: skip
+                record = {**result.to_record(), "intrinsics": intrinsics[result.name]}
+                files.add(result.name, result.colmap_pose(), record, result.retrieved)
+                if on_result is not None:
+                    on_result(result)
+                run.results.append(replace(result, details=None))
+    except Interrupted as stop:
+        run.interrupted = stop.signum
+    return run
+
+
+def report(
+    run: Run, total: int, skipped: int, output: Path, hint: str = "rerun with --resume to finish"
+) -> None:
+    """Print the summary of a run (and, when it was interrupted, ``hint``: how to finish it)."""
+    from dran_lightning.localization import summarize
+
+    print(summarize(run.results))
+    if skipped:
+        print(f"resumed: {skipped} of {total} queries were already done")
+    if run.interrupted is not None:
+        name = signal.Signals(run.interrupted).name
+        print(
+            f"interrupted by {name} after {len(run.results)} of {run.todo} queries; their results "
+            f"are in {output}; {hint}",
+            file=sys.stderr,
+        )
