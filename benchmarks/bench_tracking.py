@@ -9,6 +9,9 @@ Two parts, with the embedded weights on the procedural street of ``dran demo``:
    localized by the full pipeline only when that refinement is not ``refined`` (the README's
    sequential example); per-frame seconds and recall against the full pipeline on every frame.
 
+The header names the CPU, torch's capability and the dispatch (``dran_lightning.hardware``), then
+the compute paths the localizer runs, as ``dran localize``'s summary does.
+
     python benchmarks/bench_tracking.py [--quick] [--threads 2]
 """
 
@@ -152,7 +155,11 @@ def main(argv: list[str] | None = None) -> None:
         torch.set_num_threads(args.threads)
     from dran_lightning.datamodules.synthetic import export_benchmark
 
+    from dran_lightning import hardware
+    from dran_lightning.commands.localize import compute_summary
     from dran_lightning.localization import Localizer
+
+    print(f"bench_tracking: {torch.get_num_threads()} threads; {hardware.machine_summary()}")
 
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
@@ -164,6 +171,7 @@ def main(argv: list[str] | None = None) -> None:
         loc = Localizer.from_checkpoint(None, lm_iters=30, lm_damping=1e-2)
         loc.load_map(bench.sfm, bench.images, folder / "db.h5", progress=False)
         print(f"map: {len(loc.database)} keyframes ({time.perf_counter() - tic:.0f} s)")
+        print(compute_summary(loc))
         prior_part(loc, bench, args)
         tracking_part(loc, bench, args, folder)
 
