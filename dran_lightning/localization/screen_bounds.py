@@ -97,13 +97,28 @@ def _evenly(x: Tensor, count: int) -> Tensor:
     return x[torch.linspace(0, len(x) - 1, count, device=x.device).long()]
 
 
+def _eigh(matrix: Tensor) -> tuple[Tensor, Tensor]:
+    """``torch.linalg.eigh`` of a small symmetric matrix (here at most ``SUBSPACE_MAX`` square),
+    on one thread on the CPU: at this size LAPACK's threads gain nothing, and where other
+    processes share the cores they wait for each other at every step of the factorisation, which
+    then takes orders of magnitude longer."""
+    if matrix.device.type != "cpu":
+        return torch.linalg.eigh(matrix)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return torch.linalg.eigh(matrix)
+    finally:
+        torch.set_num_threads(threads)
+
+
 def _orthonormal(y: Tensor) -> Tensor:
     """An orthonormal basis ``(C, m')`` of the columns of ``y (C, m)``, ``m' <= m``: two rounds of
     Gram-matrix orthogonalisation (``y V L^-1/2`` from ``eigh(y^T y)``) in float64, dropping the
     directions of negligible energy (far cheaper than a QR factorisation on the CPU)."""
     basis = y.double()
     for _ in range(2):
-        energy, vectors = torch.linalg.eigh(basis.T @ basis)
+        energy, vectors = _eigh(basis.T @ basis)
         keep = energy > 1e-12 * energy[-1]
         basis = basis @ (vectors[:, keep] / energy[keep].sqrt())
     return basis.float()
@@ -116,7 +131,7 @@ def principal_basis(
     ``points (n, C)``: second moments of evenly spaced samples of each, normalised (a row's
     margins in the ratio test scale with its norm, as its residual), ``POWER_ITERATIONS`` of
     subspace iteration from a fixed random start, then Rayleigh-Ritz. ``d`` is the dimension of
-    least estimated cost (:func:`screen_cost`, for the ratio test ``ratio2`` with ``k = rank *
+    least estimated cost (:func:`screen_costs`, for the ratio test ``ratio2`` with ``k = rank *
     hw``); None where no ``d <= C / 4`` costs less than ``MAX_COST_FRACTION`` of the exact
     product."""
     channels = cells.shape[1]
@@ -133,38 +148,43 @@ def principal_basis(
     if basis.shape[1] < max_dim:
         return None
     projected = sample @ basis
-    _, directions = torch.linalg.eigh(projected.T @ projected)  # ascending
+    _, directions = _eigh(projected.T @ projected)  # ascending
     basis = basis @ directions.flip(1)  # leading directions first
     cells_n, points_n = sample[: len(sample_cells)], sample[len(sample_cells) :][:COST_POINTS]
-    costs = {
-        dim: screen_cost(cells_n, points_n, basis[:, :dim], ratio2, rank)
-        for dim in range(SUBSPACE_STEP, max_dim + 1, SUBSPACE_STEP)
-    }
+    costs = screen_costs(cells_n, points_n, basis, ratio2, rank)
     dim = min(costs, key=costs.get)
-    return basis[:, :dim] if costs[dim] < MAX_COST_FRACTION * channels else None
+    return basis[:, :dim].contiguous() if costs[dim] < MAX_COST_FRACTION * channels else None
 
 
-def screen_cost(cells: Tensor, points: Tensor, basis: Tensor, ratio2: float, rank: float) -> float:
+def screen_costs(
+    cells: Tensor, points: Tensor, basis: Tensor, ratio2: float, rank: float
+) -> dict[int, float]:
     """Estimated multiply-adds per entry of the subspace screen of unit ``points (s, C)`` against
-    unit ``cells (m, C)`` (samples) in ``basis (C, d)``: the reduced product (``d``), the exact
-    similarities of the candidates of the passing rows (``CANDIDATE_COST * C`` each) and the
-    recomputation of the undecided rows (``C`` per entry), as :func:`matching.decide_rows`
-    decides them (without the rounding slack)."""
-    channels, dim = basis.shape
+    unit ``cells (m, C)`` (samples) in the leading ``d`` columns of ``basis (C, D)``, for each
+    ``d`` in steps of ``SUBSPACE_STEP``: the reduced product (``d``), the exact similarities of
+    the candidates of the passing rows (``CANDIDATE_COST * C`` each) and the recomputation of
+    the undecided rows (``C`` per entry), as :func:`matching.decide_rows` decides them (without
+    the rounding slack)."""
+    channels = basis.shape[0]
     exact = points @ cells.T  # (s, m)
-    point_proj, cell_proj = points @ basis, cells @ basis
-    point_res = (1 - norms(point_proj).square()).clamp_min(0).sqrt()
-    cell_res = (1 - norms(cell_proj).square()).clamp_min(0).sqrt()
-    screened = point_proj @ cell_proj.T
-    entry = point_res[:, None] * cell_res
-    upper, lower = screened + entry, screened - entry
-    at_peak = exact.gather(1, screened.argmax(dim=1, keepdim=True))
+    point_proj, cell_proj = points @ basis, cells @ basis  # (s, D), (m, D)
+    # squared norms of the projections on the leading d directions, for every d: (s, D), (m, D)
+    point_energy, cell_energy = point_proj.square().cumsum(1), cell_proj.square().cumsum(1)
     k = max(1.0, rank * len(cells))
-    passed = (upper > ratio2 * at_peak).sum(dim=1) < k
-    fails = (lower > ratio2 * upper.amax(dim=1, keepdim=True)).sum(dim=1) >= k
-    candidates = ((upper >= at_peak).sum(dim=1) * passed).sum() / (len(points) * len(cells))
-    undecided = (~passed & ~fails).float().mean()
-    return float(dim + CANDIDATE_COST * channels * candidates + channels * undecided)
+    costs = {}
+    for dim in range(SUBSPACE_STEP, basis.shape[1] + 1, SUBSPACE_STEP):
+        point_res = (1 - point_energy[:, dim - 1]).clamp_min(0).sqrt()
+        cell_res = (1 - cell_energy[:, dim - 1]).clamp_min(0).sqrt()
+        screened = point_proj[:, :dim] @ cell_proj[:, :dim].T
+        entry = point_res[:, None] * cell_res
+        upper, lower = screened + entry, screened - entry
+        at_peak = exact.gather(1, screened.argmax(dim=1, keepdim=True))
+        passed = (upper > ratio2 * at_peak).sum(dim=1) < k
+        fails = (lower > ratio2 * upper.amax(dim=1, keepdim=True)).sum(dim=1) >= k
+        candidates = ((upper >= at_peak).sum(dim=1) * passed).sum() / exact.numel()
+        undecided = (~passed & ~fails).float().mean()
+        costs[dim] = float(dim + CANDIDATE_COST * channels * candidates + channels * undecided)
+    return costs
 
 
 def _residual_norms(x_norms: Tensor, projected: Tensor, slack: float) -> Tensor:
