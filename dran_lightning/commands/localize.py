@@ -91,7 +91,8 @@ def register(subparsers) -> None:
     )
     options.add_argument(
         "--prior-poses", type=Path, default=None,
-        help="'name qw qx qy qz tx ty tz' prior poses: their nearest keyframes replace the retrieval",
+        help="'name qw qx qy qz tx ty tz' prior poses: their nearest keyframes replace the "
+        "retrieval",
     )  # fmt: skip
     options.add_argument("--database", type=Path, default=None, help="map cache (.h5)")
     options.add_argument(
