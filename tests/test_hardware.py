@@ -135,6 +135,7 @@ def test_the_run_summary_names_the_hardware_and_the_paths(monkeypatch, fresh):
 
 
 def test_the_machine_summary_names_the_cpu_and_the_limits(monkeypatch, fresh):
+    monkeypatch.delenv("ATEN_CPU_CAPABILITY", raising=False)  # set in .ci/run's second pass
     monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
     monkeypatch.setenv(hardware.BF16_ENV, "0")
     text = hardware.machine_summary()
