@@ -170,6 +170,18 @@ def timing_table(results) -> str:
     return "median s/query: " + "  ".join(f"{s} {med[s]:.3f}" for s in TIMING_STAGES)
 
 
+def compute_summary(localizer) -> str:
+    """The hardware and the compute paths it selected, for the run summary."""
+    from dran_lightning import hardware
+    from dran_lightning.localization.matching import describe_paths
+    from dran_lightning.models.hypercolumn import hypercolumn_channels
+
+    opts, device = localizer.options, localizer.device
+    channels = hypercolumn_channels(opts.hypercolumn, localizer.model.extractor.width)
+    paths = describe_paths(opts.match_screen, device, channels, opts.compute_dtype)
+    return f"{hardware.capability(device).describe()}; compute {opts.compute_dtype}; {paths}"
+
+
 def _candidates_and_priors(args: argparse.Namespace, localizer) -> tuple[dict | None, dict | None]:
     """The ``--pairs`` candidates (every name checked against the map) and ``--prior-poses``."""
     from dran_lightning.geometry import Pose
@@ -220,6 +232,7 @@ def run_localize(args: argparse.Namespace) -> int:
         )  # fmt: skip
     report(run, len(entries), skipped, args.output)
     print(timing_table(run.results))
+    print(compute_summary(localizer))
     written = sum(r.q_from_world is not None for r in run.results)
     print(
         f"wrote {written} poses to {args.output}" + (f", the log to {args.log}" if args.log else "")
@@ -263,6 +276,7 @@ def run_demo(args: argparse.Namespace) -> int:
     tic = time.perf_counter()
     localizer.load_map(bench.sfm, bench.images, out / "database.h5", **_database_options(args))
     print(f"map database: {len(localizer.database)} keyframes in {time.perf_counter() - tic:.1f} s")
+    print(compute_summary(localizer))
     entries, gt = read_query_list(bench.queries), read_poses(bench.gt_poses)
     for mode, title in (("full", "R+P+A"), ("R+A", "R+A"), ("R+P", "R+P")):
         results = localizer.with_options(mode=mode).localize_list(
