@@ -65,9 +65,15 @@ from .features import (
     sample_at_points,
     select_points,
 )
-from .native import _cache_dir
 
 logger = logging.getLogger(__name__)
+
+
+def _cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/dran_lightning`` (default ``~/.cache/dran_lightning``)."""
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "dran_lightning"
+
 
 #: Seconds a process waits for another one that builds the same database without writing
 #: anything (``DRAN_DATABASE_LOCK_TIMEOUT`` overrides it); a build that progresses is waited for.

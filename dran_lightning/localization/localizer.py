@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from dran_lightning import hardware
 from dran_lightning.geometry import Camera, Pose
 from dran_lightning.io.checkpoint import (
     LocalizationSettings,
@@ -145,8 +146,10 @@ class Localizer:
         localization: LocalizationSettings | None = None,
         database_options: dict[str, Any] | None = None,
     ):
-        self.options = options or LocalizerOptions()
         self.device = torch.device(device)
+        options = options or LocalizerOptions()  # bfloat16 only where it is native
+        dtype = hardware.compute_dtype(options.compute_dtype, self.device)
+        self.options = replace(options, compute_dtype=dtype)
         self.model = model.eval().to(self.device)
         self.localization = localization
         self.default_database_options = dict(database_options or {})

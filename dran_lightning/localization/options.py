@@ -9,6 +9,7 @@ from typing import Any, Literal, get_args
 import torch
 
 from .features import MATCH_PIXELS, MatchPixel
+from .matching import SCREENS, Screen
 from .pnp import PNP_BACKENDS, PnPBackend
 
 Mode = Literal["full", "R+A", "R+P", "light"]
@@ -75,10 +76,15 @@ class LocalizerOptions:
             ``sfm120k_whiten_ms.pth`` for Aachen).
         whitening_file: the ``Lw`` file of ``whitening`` "file" (read only then).
         compute_dtype: "float32" or "bfloat16" (network under autocast + channels-last, and the
-            correlation; LM and PnP stay float32/float64).
-        match_screen: in float32, take the matching decisions of the float32 correlation from a
-            bfloat16 one, recomputing in float32 only the rows and cells it cannot decide
-            (``matching``; about 3x faster on CPUs with bf16 matrix units, the same matches).
+            correlation; LM and PnP stay float32/float64). bfloat16 runs only where the hardware
+            computes it natively; elsewhere the localizer warns and runs float32
+            (``dran_lightning.hardware``, override ``DRAN_BF16=0|1``).
+        match_screen: how the float32 correlation is screened (the matches are the plain
+            float32 product's either way, ``matching``): "auto" (the fastest on this hardware,
+            ``matching.resolve_screen``), "subspace" (a product in the rows' leading principal
+            directions, bounded by the residuals; "subspace_bf16": that product in bf16),
+            "bfloat16" (the full bf16 product with its rounding bound) or "none" (the plain
+            product). The bf16 screens are fast only where bf16 is native.
         match_chunk_bytes: bound on the similarity block held at once.
     """
 
@@ -106,7 +112,7 @@ class LocalizerOptions:
     whitening: Whitening = "none"
     whitening_file: str | None = None
     compute_dtype: ComputeDtype = "float32"
-    match_screen: bool = True
+    match_screen: Literal["auto", Screen] = "auto"
     match_chunk_bytes: int = 128 * 2**20
 
     def __post_init__(self):
@@ -117,6 +123,7 @@ class LocalizerOptions:
             ("match_pixel", MATCH_PIXELS),
             ("pnp_backend", tuple(PNP_BACKENDS)),
             ("whitening", get_args(Whitening)),
+            ("match_screen", ("auto", *SCREENS)),
         ):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")

@@ -45,7 +45,7 @@ def hypercolumns(net: torch.nn.Module, image: torch.Tensor) -> torch.Tensor:
         return net(image, outputs=("hypercolumn",)).hypercolumn[0]
 
 
-@pytest.mark.parametrize("screen", [False, True])
+@pytest.mark.parametrize("screen", ["none", "bfloat16", "subspace"])
 @pytest.mark.parametrize("network", ["random DRANNet", "zero-mean filters"])
 def test_ratio_test_on_raw_cosines_of_network_hypercolumns(network, screen):
     torch.manual_seed(0)
