@@ -10,7 +10,7 @@ condition of a query is the directory part of its name (``query/night`` for
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -161,3 +161,64 @@ def evaluate_poses(
         )
     errors = {n: (float(dt[i]), float(dR[i])) for i, n in enumerate(names)}
     return Evaluation(thresholds=thresholds, errors=errors, stats=stats)
+
+
+@dataclass(frozen=True)
+class SubsetStats:
+    """Accuracy of the queries a filter kept (e.g. the reliable ones), in one group.
+
+    Attributes:
+        num_queries: queries in the group; num_kept: of them, kept.
+        recall: fraction of the kept queries within each threshold pair (nan when none is kept).
+        kept_correct: per threshold pair, the fraction of the group's queries within it that
+            were kept (nan when none is within it).
+    """
+
+    num_queries: int
+    num_kept: int
+    recall: tuple[float, ...]
+    kept_correct: tuple[float, ...]
+
+    @property
+    def kept(self) -> float:
+        """The share of the group's queries kept."""
+        return self.num_kept / self.num_queries if self.num_queries else float("nan")
+
+
+def evaluate_subset(evaluation: Evaluation, kept: Collection[str]) -> dict[str, SubsetStats]:
+    """Recall over the queries of ``evaluation`` named in ``kept``, per group of its ``stats``
+    (``ALL`` and each condition); names of ``kept`` without ground truth are ignored."""
+    kept = set(kept)
+    out = {}
+    for group in evaluation.stats:
+        names = [n for n in evaluation.errors if group == ALL or condition_of(n) == group]
+        errors = np.array([evaluation.errors[n] for n in names], dtype=float).reshape(-1, 2)
+        chosen = np.array([n in kept for n in names], dtype=bool)
+        recall, kept_correct = [], []
+        for t, r in evaluation.thresholds:
+            correct = (errors[:, 0] <= t) & (errors[:, 1] <= r)
+            recall.append(float(correct[chosen].mean()) if chosen.any() else float("nan"))
+            kept_correct.append(float(chosen[correct].mean()) if correct.any() else float("nan"))
+        out[group] = SubsetStats(len(names), int(chosen.sum()), tuple(recall), tuple(kept_correct))
+    return out
+
+
+def format_subset(
+    stats: Mapping[str, SubsetStats], thresholds: Sequence[tuple[float, float]], title: str = ""
+) -> str:
+    """A fixed-width table of :func:`evaluate_subset`: per group the queries kept (share) and,
+    per threshold pair, the recall over them and the share of the correct queries kept."""
+    heads = [f"{t:.3g}m,{r:.3g}deg" for t, r in thresholds]
+    width = max([len(c) for c in stats] + [9])
+    lines = [title] if title else []
+    lines.append(
+        f"{'condition':<{width}} {'kept':>12} "
+        + " ".join(f"{h + ' recall / of correct':>30}" for h in heads)
+    )
+    for group, s in stats.items():
+        kept = f"{s.num_kept}/{s.num_queries} {100 * s.kept:3.0f}%"
+        cells = [
+            f"{100 * r:>14.1f}% / {100 * k:>5.1f}% kept" for r, k in zip(s.recall, s.kept_correct)
+        ]
+        lines.append(f"{group:<{width}} {kept:>12} " + " ".join(f"{c:>30}" for c in cells))
+    return "\n".join(lines)

@@ -4,7 +4,8 @@
   ``pycolmap.estimate_and_refine_absolute_pose`` always returns a pose (six "inliers" on pure
   noise), so the result is gated here: at least ``min_matches`` correspondences before RANSAC
   and at least ``min_inliers`` inliers after. With pycolmap the reference's gate of 5 inliers
-  would never fail, so the default inlier gate is 12.
+  would never fail, so the default inlier gate is 12. The pose comes with its covariance
+  (:func:`covariance_from_pycolmap`).
 - :func:`estimate_pose_opencv` (the reference, spec 4.2 step 8): OpenCV's classic
   ``solvePnPRansac`` with ``SOLVEPNP_P3P`` (5000 iterations, 12 px, confidence 0.99), run only on
   more than 12 matches; with at least 5 inliers the pose is refined by ``solvePnP``
@@ -43,6 +44,9 @@ class PnPResult:
         num_matches: correspondences given.
         num_inliers: RANSAC inliers (0 when not run).
         inlier_mask: ``(num_matches,)`` bool.
+        covariance: ``(6, 6)`` float64 covariance of the pose in the tangent space of
+            :meth:`Pose.retract` (translation first, left perturbation of ``q_from_world``),
+            scaled by the inliers' reprojection variance; None when the backend gives none.
     """
 
     success: bool
@@ -50,6 +54,7 @@ class PnPResult:
     num_matches: int
     num_inliers: int
     inlier_mask: np.ndarray
+    covariance: np.ndarray | None = None
 
 
 def _as_arrays(p2d, p3d) -> tuple[np.ndarray, np.ndarray]:
@@ -63,6 +68,43 @@ def _as_arrays(p2d, p3d) -> tuple[np.ndarray, np.ndarray]:
 
 def _not_run(num: int) -> PnPResult:
     return PnPResult(False, None, num, 0, np.zeros(num, dtype=bool))
+
+
+def covariance_from_pycolmap(
+    covariance: np.ndarray, q_from_world: Pose, squared_errors: np.ndarray, loss_scale: float
+) -> np.ndarray | None:
+    """Our ``(6, 6)`` pose covariance from the one pycolmap's PnP refinement returns.
+
+    pycolmap (Ceres) gives the covariance of ``(theta, dt_c)``: ``theta`` the rotation tangent
+    of Ceres' quaternion manifold (``R <- exp(2 theta) R``: half the rotation vector, on the
+    left), then the translation ``t <- t + dt_c``, for residuals of unit variance in pixels,
+    robustified by its Cauchy loss of scale ``a`` (weights ``1 / (1 + e^2 / a^2)``). Our tangent
+    is :meth:`Pose.retract`'s, ``R <- exp(w) R``, ``t <- exp(w) t + dt``: ``w = 2 theta`` and
+    ``dt = dt_c + t x w`` to first order. The result is then scaled by the weighted residual
+    variance ``sum_i w_i e_i^2 / (2 sum_i w_i - 6)`` of the inliers (``e_i`` their reprojection
+    errors at the refined pose), so that it predicts the spread of the pose under the actual
+    noise of the matches (``tests/localization/test_pnp.py`` checks it against repeated noisy
+    estimates).
+
+    Args:
+        covariance: pycolmap's ``(6, 6)``; q_from_world: the refined pose.
+        squared_errors: ``(K,)`` squared reprojection errors of the inliers, pixels^2.
+        loss_scale: the refinement's ``loss_function_scale`` (pixels).
+
+    Returns:
+        ``(6, 6)`` float64, None with fewer residuals than degrees of freedom.
+    """
+    weights = 1.0 / (1.0 + squared_errors / loss_scale**2)
+    dof = 2.0 * weights.sum() - 6.0
+    if not dof > 0:
+        return None
+    variance = float((weights * squared_errors).sum() / dof)
+    t = q_from_world.t.double().numpy()
+    t_cross = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    to_ours = np.zeros((6, 6))  # rows (dt, w), columns (theta, dt_c)
+    to_ours[:3, :3], to_ours[:3, 3:], to_ours[3:, :3] = 2.0 * t_cross, np.eye(3), 2.0 * np.eye(3)
+    converted = variance * to_ours @ np.asarray(covariance, dtype=np.float64) @ to_ours.T
+    return (converted + converted.T) / 2
 
 
 def estimate_pose_pnp(
@@ -105,15 +147,25 @@ def estimate_pose_pnp(
     estimation.ransac.random_seed = int(seed)
     refinement = pycolmap.AbsolutePoseRefinementOptions()
     ret = pycolmap.estimate_and_refine_absolute_pose(
-        Camera.pixels_to_colmap(p2d), p3d, camera.to_colmap(), estimation, refinement
-    )
+        Camera.pixels_to_colmap(p2d), p3d, camera.to_colmap(), estimation, refinement,
+        return_covariance=True,
+    )  # fmt: skip
     if ret is None:
         return _not_run(num)
     inliers = np.asarray(ret["inlier_mask"], dtype=bool)
     num_inliers = int(ret["num_inliers"])
     pose = Pose.from_pycolmap(ret["cam_from_world"])
+    covariance = None
+    if ret.get("covariance") is not None:
+        projected, _ = camera.to("cpu", torch.float64).project(
+            pose.transform(torch.from_numpy(p3d[inliers]))
+        )
+        squared = (projected.numpy() - p2d[inliers]) ** 2
+        covariance = covariance_from_pycolmap(
+            ret["covariance"], pose, squared.sum(-1), refinement.loss_function_scale
+        )
     success = num_inliers >= min_inliers and num_inliers >= min_inlier_ratio * num
-    return PnPResult(success, pose, num, num_inliers, inliers)
+    return PnPResult(success, pose, num, num_inliers, inliers, covariance)
 
 
 def opencv_intrinsics(camera: Camera) -> tuple[np.ndarray, np.ndarray]:

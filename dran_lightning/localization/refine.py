@@ -5,6 +5,9 @@ expressed in the initial camera frame (in float64, then cast) and the LM refines
 ``q_from_init`` from the identity; the result is ``q_from_init @ init_from_world``. The left
 retraction ``exp(delta) o T`` and the camera-frame Jacobians make the iterates the same as
 optimizing ``q_from_world`` directly, without float32 cancellation on large world coordinates.
+For the same reason a left perturbation of ``q_from_init`` is the same perturbation of
+``q_from_world``, so the LM's covariance at the last level (``FeatureMetricLM.covariance``) is
+the refined pose's.
 """
 
 from __future__ import annotations
@@ -35,6 +38,10 @@ class Refinement:
             started from and at its final pose.
         num_points: the points given to the LM; num_valid: those valid at the final pose of
             the last level run.
+        covariance: ``(6, 6)`` float64 covariance of ``pose`` from the last level's system at
+            its final pose (:class:`~dran_lightning.optim.LMCovariance`: translation first,
+            left perturbation of ``q_from_world``); None without a pose or where that system
+            is singular.
     """
 
     pose: Pose | None
@@ -44,6 +51,7 @@ class Refinement:
     costs: tuple[tuple[float, float], ...]
     num_points: int
     num_valid: int
+    covariance: np.ndarray | None = None
 
 
 def _level_inputs(level, p3d, keyframes, picks, features, confidences, camera) -> LMLevel:
@@ -99,13 +107,19 @@ def refine_pose(
     identity = Pose.identity(1, device=device, dtype=dtype)
     results = coarse_to_fine(optimizers, inputs, identity, levels_to_run=tuple(levels))
     statuses = tuple(LMStatus(int(r.status[0])) for r in results)
-    pose, message = None, ""
+    pose, message, covariance = None, "", None
     for level, result, status in zip(levels, results, statuses):
         if bool(result.failed[0]):
             message = f"refinement failed at level {level} ({status.name}, {p3d.shape[1]} points)"
             break
     else:
         pose = results[-1].pose[0].to(torch.float64) @ init
+        x = inputs[levels[-1]]
+        system = optimizers[levels[-1]].covariance(
+            x.p3d, x.F_ref, x.W_ref, x.F_q, x.C_q, x.camera, results[-1].pose, x.mask
+        )
+        if bool(torch.isfinite(system.covariance).all()):
+            covariance = system.covariance[0].cpu().numpy()
     return Refinement(
         pose=pose,
         message=message,
@@ -114,4 +128,5 @@ def refine_pose(
         costs=tuple((float(r.cost[0, 0]), float(r.cost[0, -1])) for r in results),
         num_points=int(p3d.shape[1]),
         num_valid=int(results[-1].num_valid[0]),
+        covariance=covariance,
     )

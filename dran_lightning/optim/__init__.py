@@ -5,6 +5,7 @@ from .costs import FixedDamping, LearnedDamping, scaled_cauchy
 from .lm import (
     FeatureMetricLM,
     JacobianFn,
+    LMCovariance,
     LMResult,
     LMStatus,
     analytic_jacobian,
@@ -16,6 +17,7 @@ __all__ = [
     "FeatureMetricLM",
     "FixedDamping",
     "JacobianFn",
+    "LMCovariance",
     "LMLevel",
     "LMResult",
     "LMStatus",

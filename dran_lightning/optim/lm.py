@@ -17,6 +17,10 @@ Failures are per element and cumulative (status codes :class:`LMStatus`): fewer 
 or non-finite values; failed elements take zero steps from then on, so their pose is returned as
 it was when they failed (unchanged when they fail at the first iteration). There is no host sync
 in the loop except the early-stop check, in eval mode only, at ``i % 10 == 0``.
+
+:meth:`FeatureMetricLM.covariance` evaluates the same system at a given pose (the final one of a
+solve) without changing the solve: the Gauss-Newton Hessian ``H`` and the pose covariance
+``sigma^2 H^-1`` (see :class:`LMCovariance`).
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from .costs import FixedDamping, LearnedDamping, scaled_cauchy
 __all__ = [
     "FeatureMetricLM",
     "JacobianFn",
+    "LMCovariance",
     "LMResult",
     "LMStatus",
     "analytic_jacobian",
@@ -74,6 +79,32 @@ class LMResult:
     def failed(self) -> torch.Tensor:
         """(B,) bool: too few points, singular or NaN."""
         return self.status >= LMStatus.TOO_FEW_POINTS
+
+
+@dataclass(frozen=True)
+class LMCovariance:
+    """The LM's system at one pose and the pose covariance it implies.
+
+    The cost ``sum_n c_n rho(|r_n|^2)`` (``c_n`` the confidences ``W_ref * C_q``) is read as
+    residuals ``r_n`` of ``C`` channels with variance ``sigma^2 / c_n`` per channel, downweighted
+    by the robust weights ``rho'_n``. With ``w_n = rho'_n c_n`` (the LM's weights):
+
+    * ``H = sum_n w_n J_n^T J_n``, the Gauss-Newton Hessian the LM solves with (undamped);
+    * ``sigma^2 = sum_n w_n |r_n|^2 / (C sum_n rho'_n - 6)``, the residual variance (the sums
+      over the valid points; the confidences' scale cancels in ``sigma^2 H^-1``);
+    * ``covariance = sigma^2 H^-1``, in the tangent space of :meth:`Pose.retract` (translation
+      first, left perturbation of the pose); inf where ``H`` is singular or there are fewer
+      residuals than degrees of freedom.
+
+    Attributes:
+        hessian: (B, 6, 6); covariance: (B, 6, 6) float64; sigma2: (B,) float64;
+        num_valid: (B,) valid points.
+    """
+
+    hessian: torch.Tensor
+    covariance: torch.Tensor
+    sigma2: torch.Tensor
+    num_valid: torch.Tensor
 
 
 #: ``(camera, pose, p3d, p3d_cam) -> J_p2d_pose (B, N, 2, 6)``, evaluated at ``pose``.
@@ -214,11 +245,9 @@ class FeatureMetricLM(nn.Module):
             T_init: initial ``q_from_src``, (B,).
             mask: optional extra validity of the points, (B, N) bool.
         """
-        self._check_inputs(p3d, F_ref, W_ref, F_q, C_q, camera, T_init, mask)
+        inputs, pose = self._inputs(p3d, F_ref, W_ref, F_q, C_q, camera, T_init, mask)
+        p3d, camera = inputs[0], inputs[5]
         dtype, device = F_q.dtype, F_q.device
-        p3d, F_ref, W_ref = (x.to(device, dtype) for x in (p3d, F_ref, W_ref))
-        camera, pose = camera.to(device, dtype), T_init.to(device, dtype)
-        inputs = (p3d, F_ref, W_ref, F_q, C_q, camera, mask)
         lambda_ = self.dampingnet().to(device, dtype)
         B = p3d.shape[0]
         failed = torch.zeros(B, dtype=torch.bool, device=device)
@@ -243,6 +272,43 @@ class FeatureMetricLM(nn.Module):
         status = torch.where(failed | ~stop, status, int(LMStatus.CONVERGED))
         status = torch.where(finite_pose, status, int(LMStatus.NAN))
         return LMResult(pose, status, torch.stack(costs, -1), valid.sum(-1))
+
+    def _inputs(self, p3d, F_ref, W_ref, F_q, C_q, camera, T_init, mask):
+        """The checked inputs on the device and dtype of ``F_q``: the tuple ``_residuals`` takes
+        after the pose, and the pose."""
+        self._check_inputs(p3d, F_ref, W_ref, F_q, C_q, camera, T_init, mask)
+        dtype, device = F_q.dtype, F_q.device
+        p3d, F_ref, W_ref = (x.to(device, dtype) for x in (p3d, F_ref, W_ref))
+        camera, pose = camera.to(device, dtype), T_init.to(device, dtype)
+        return (p3d, F_ref, W_ref, F_q, C_q, camera, mask), pose
+
+    @torch.no_grad()
+    def covariance(
+        self,
+        p3d: torch.Tensor,
+        F_ref: torch.Tensor,
+        W_ref: torch.Tensor,
+        F_q: torch.Tensor,
+        C_q: torch.Tensor,
+        camera: Camera,
+        pose: Pose,
+        mask: torch.Tensor | None = None,
+    ) -> LMCovariance:
+        """The system and pose covariance at ``pose`` (B,) (e.g. ``forward(...).pose``); the
+        arguments as in :meth:`forward`. See :class:`LMCovariance`."""
+        inputs, pose = self._inputs(p3d, F_ref, W_ref, F_q, C_q, camera, pose, mask)
+        r, dF, _, drho, w_unc, valid, p3d_cam = self._residuals(pose, *inputs, True)
+        J_p2d = self.jacobian_fn(inputs[5], pose, inputs[0], p3d_cam)
+        w = drho * w_unc
+        _, H = normal_equations(r, dF, J_p2d, w)
+        H64 = H.double()
+        dof = r.shape[-1] * torch.where(valid, drho, 0).double().sum(-1) - 6
+        sigma2 = (w * r.square().sum(-1)).double().sum(-1) / dof.clamp(min=1)
+        L, info = torch.linalg.cholesky_ex(H64)
+        inverse = torch.cholesky_inverse(L)
+        bad = (info != 0) | (dof <= 0) | ~torch.isfinite(sigma2)
+        covariance = torch.where(bad[:, None, None], torch.inf, sigma2[:, None, None] * inverse)
+        return LMCovariance(H, covariance, sigma2, valid.sum(-1))
 
     def _damped_step(self, g, H, lambda_, valid, failed, status):
         """The LM step (B, 6) from g (B, 6) and H (B, 6, 6), with the failure bookkeeping.
