@@ -29,9 +29,9 @@ from typing import Literal
 
 import numpy as np
 
-from dran_lightning.io.lists import QueryEntry
+from dran_lightning.io.images import IMAGE_SUFFIXES
+from dran_lightning.io.lists import QueryEntry, infer_query_entry
 
-IMAGE_SUFFIXES = (".bmp", ".jpeg", ".jpg", ".pgm", ".png", ".ppm", ".tif", ".tiff", ".webp")
 DATABASE_NAME = "database.db"
 Matcher = Literal["exhaustive", "sequential"]
 
@@ -144,19 +144,7 @@ def extract_and_match(
         groups = {(camera_model, None): list(names)}
         mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.AUTO
     else:
-        missing = [n for n in names if n not in cameras]
-        if missing:
-            raise ValueError(
-                f"no intrinsics for {len(missing)} images of {images}, e.g. {missing[0]!r}: the "
-                "camera list must name every image of the folder"
-            )
-        groups = {}
-        for name in names:
-            e = cameras[name]
-            groups.setdefault((e.model, ",".join(repr(float(p)) for p in e.params)), []).append(
-                name
-            )
-        mode = pycolmap.CameraMode.SINGLE
+        groups, mode = _camera_groups(images, names, cameras), pycolmap.CameraMode.SINGLE
     logger.info("extracting SIFT features of %d images in %s", len(names), images)
     for (model, params), group in groups.items():
         reader = pycolmap.ImageReaderOptions(camera_model=model)
@@ -175,6 +163,24 @@ def extract_and_match(
     logger.info("matching the features (%s) and verifying the pairs", matcher)
     match = pycolmap.match_exhaustive if matcher == "exhaustive" else pycolmap.match_sequential
     match(database, device=pycolmap.Device.cpu)
+
+
+def _camera_groups(
+    images: Path, names: Sequence[str], cameras: Mapping[str, QueryEntry]
+) -> dict[tuple[str, str], list[str]]:
+    """The images of ``names`` grouped by their intrinsics ``(model, "p1,p2,...")``."""
+    missing = [n for n in names if n not in cameras]
+    if missing:
+        raise ValueError(
+            f"no intrinsics for {len(missing)} images of {images}, e.g. {missing[0]!r}: the "
+            "camera list must name every image of the folder"
+        )
+    groups: dict[tuple[str, str], list[str]] = {}
+    for name in names:
+        entry = cameras[name]
+        key = (entry.model, ",".join(repr(float(p)) for p in entry.params))
+        groups.setdefault(key, []).append(name)
+    return groups
 
 
 def _check_extracted(
@@ -380,11 +386,7 @@ def build_map_from_poses(
 
 
 def _require_exif(images: Path, names: Sequence[str]) -> None:
-    import pycolmap
-
-    without = [
-        n for n in names if not pycolmap.infer_camera_from_image(images / n).has_prior_focal_length
-    ]
+    without = [n for n in names if infer_query_entry(images, n).intrinsics != "exif"]
     if without:
         raise ValueError(
             f"no intrinsics for {len(without)} of {len(names)} images (no EXIF focal length, "
