@@ -5,7 +5,9 @@
   line ``name qw qx qy qz tx ty tz`` (world-to-camera, qw >= 0) per query that has a pose, and a
   summary by status is printed (failures are listed with their reason, nothing is dropped).
 - ``evaluate``: recall at (meters, degrees) thresholds and median errors, overall and per
-  condition (the directory part of a query name); a missing pose is a failure.
+  condition (the directory part of a query name); a missing pose is a failure. With ``--log``
+  (``dran localize``'s), also the recall over the queries it calls reliable, the share of the
+  queries kept and the share of the correct ones kept.
 - ``demo``: the main job: a procedural street with day and night queries, its map database, the
   R+P+A / R+A / R+P recall table, per-stage timings and pictures, with the embedded weights.
 """
@@ -109,6 +111,10 @@ def register(subparsers) -> None:
     ev.add_argument(
         "--thresholds", nargs="+", default=["0.25,2", "0.5,5", "5,10"], help="METERS,DEGREES ..."
     )
+    ev.add_argument(
+        "--log", type=Path, default=None,
+        help="dran localize's JSON-lines log: also the recall over its reliable queries",
+    )  # fmt: skip
     ev.set_defaults(func=run_evaluate)
 
     demo = subparsers.add_parser("demo", help="procedural street: map, localize, recall, pictures")
@@ -238,7 +244,36 @@ def run_evaluate(args: argparse.Namespace) -> int:
         read_poses(args.gt), read_poses(args.poses), _thresholds(args.thresholds)
     )
     print(evaluation.format(f"{args.poses} against {args.gt}"))
+    if args.log is not None:
+        from dran_lightning.localization.evaluation import evaluate_subset, format_subset
+
+        subset = evaluate_subset(evaluation, _reliable_names(args.log))
+        title = (
+            f"\nreliable queries of {args.log}: kept, recall over them / share of the correct kept"
+        )
+        print(format_subset(subset, evaluation.thresholds, title))
     return 0
+
+
+def _reliable_names(path: Path) -> set[str]:
+    """The names of the records of a ``dran localize --log`` file whose ``reliable`` is true."""
+    import json
+
+    names = set()
+    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+            name, reliable = record["name"], record["reliable"]
+        except (json.JSONDecodeError, KeyError, TypeError) as err:
+            raise ValueError(
+                f"{path}, line {number}: not a dran localize log record with 'name' and "
+                f"'reliable' ({type(err).__name__}: {err})"
+            ) from None
+        if reliable:
+            names.add(name)
+    return names
 
 
 def run_demo(args: argparse.Namespace) -> int:

@@ -4,6 +4,7 @@ Entry point: :class:`Localizer` (``Localizer.from_checkpoint(path=None, device="
 then ``load_map(sfm, images)`` and ``localize`` / ``localize_list``).
 """
 
+from .confidence import Confidence, ReliabilityRule
 from .database import DatabaseOptions, MapDatabase
 from .evaluation import DEFAULT_THRESHOLDS, Evaluation, evaluate_poses, pose_errors
 from .localizer import Localizer
@@ -16,6 +17,7 @@ from .results import QueryDetails, QueryResult, QueryStatus, summarize
 __all__ = [
     "DEFAULT_THRESHOLDS",
     "MODES",
+    "Confidence",
     "DatabaseOptions",
     "Evaluation",
     "Localizer",
@@ -26,6 +28,7 @@ __all__ = [
     "QueryResult",
     "QueryStatus",
     "Refinement",
+    "ReliabilityRule",
     "SparseToDenseMatches",
     "estimate_pose_pnp",
     "evaluate_poses",

@@ -41,6 +41,7 @@ from dran_lightning.io.lists import QueryEntry
 from dran_lightning.optim import FixedDamping
 
 from .checks import map_extent, refinement_problem
+from .confidence import DEFAULT_RULE, measure
 from .database import DatabaseOptions, MapDatabase
 from .features import prepare_image
 from .options import LocalizerOptions
@@ -513,6 +514,20 @@ class Localizer:
             "refinement": seconds["refinement"],
         }
         timings["total"] = sum(timings.values())
+        covariance, confidence = None, None
+        if status == QueryStatus.REFINED:
+            covariance = refinement.covariance
+        elif status == QueryStatus.PNP_ONLY:
+            covariance = winner.pnp.covariance
+        if keyframe is not None:
+            confidence = measure(
+                pose, query.camera, covariance, self._median_depth([keyframe], pose),
+                winner.pnp.q_from_world if winner else None,
+                winner.pnp.covariance if winner else None, evidence.get("inliers"),
+                winner.pnp.num_matches if winner else 0,
+                refinement.costs[-1][1] if refinement and refinement.costs else math.nan,
+            )  # fmt: skip
+        reliability = DEFAULT_RULE.problem(status, confidence)
         db = self.database
         return QueryResult(
             name=query.name,
@@ -531,6 +546,10 @@ class Localizer:
             timings=timings,
             message=message,
             refinement=refinement,
+            covariance=covariance,
+            confidence=confidence,
+            reliable=not reliability,
+            reliability=reliability,
             details=self._details(query, maps, winner, keyframe) if return_details else None,
         )
 

@@ -13,6 +13,7 @@ import torch
 from dran_lightning.geometry import Camera, Pose
 
 if TYPE_CHECKING:
+    from .confidence import Confidence
     from .refine import Refinement
 
 
@@ -80,6 +81,15 @@ class QueryResult:
         message: why a stage failed or fell back ("" when all went well).
         refinement: the LM's :class:`~dran_lightning.localization.refine.Refinement` (per-level
             statuses and costs, valid points), None when it did not run.
+        covariance: ``(6, 6)`` float64 covariance of ``q_from_world`` in the tangent space of
+            :meth:`Pose.retract` (translation first, left perturbation of ``q_from_world``): the
+            LM's at its finest level when ``refined``, the PnP's when ``pnp_only``; None
+            otherwise or where it is singular.
+        confidence: the :class:`~dran_lightning.localization.confidence.Confidence` measures of
+            the pose (None iff failed).
+        reliable: whether the pose passes the ``ReliabilityRule``
+            (:mod:`~dran_lightning.localization.confidence`); reliability: why not ("" when it
+            does).
         details: :class:`QueryDetails` when asked for.
     """
 
@@ -96,6 +106,10 @@ class QueryResult:
     timings: dict[str, float] = field(default_factory=dict)
     message: str = ""
     refinement: Refinement | None = None
+    covariance: np.ndarray | None = None
+    confidence: Confidence | None = None
+    reliable: bool = False
+    reliability: str = ""
     details: QueryDetails | None = None
 
     def __post_init__(self):
@@ -104,12 +118,13 @@ class QueryResult:
     @classmethod
     def failure(cls, name: str, message: str) -> QueryResult:
         """A query without a pose, with the reason."""
-        return cls(name, QueryStatus.FAILED, None, message=message)
+        return cls(name, QueryStatus.FAILED, None, message=message, reliability="failed")
 
     def to_record(self) -> dict:
         """Plain-data view (JSON-serialisable): name, status, qvec/tvec (wxyz, or None) and those
         of the initial pose, counts, keyframe, retrieved with scores, candidates with inliers,
-        timings, message, and the LM's levels, statuses, costs and valid points."""
+        timings, message, the LM's levels, statuses, costs and valid points, the covariance (6
+        rows), the confidence measures, reliable and why not."""
         qvec, tvec = _colmap(self.q_from_world)
         qvec_init, tvec_init = _colmap(self.q_from_world_init)
         lm = None
@@ -138,6 +153,10 @@ class QueryResult:
             "timings": dict(self.timings),
             "message": self.message,
             "lm": lm,
+            "covariance": None if self.covariance is None else self.covariance.tolist(),
+            "confidence": None if self.confidence is None else self.confidence.to_record(),
+            "reliable": self.reliable,
+            "reliability": self.reliability,
         }
 
     def colmap_pose(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -156,20 +175,22 @@ def _colmap(pose: Pose | None) -> tuple[list[float] | None, list[float] | None]:
 
 
 def summarize(records: Iterable[QueryResult | Mapping]) -> str:
-    """``localized k / n queries (refined a, pnp_only b, ...)`` plus one line per failure.
+    """``localized k / n queries (refined a, pnp_only b, ...), reliable r`` plus one line per
+    failure.
 
     Args:
         records: :class:`QueryResult` objects or their :meth:`QueryResult.to_record` dicts.
     """
     rows = [
-        (r["name"], r["status"], r["message"])
+        (r["name"], r["status"], r["message"], r.get("reliable", False))
         if isinstance(r, Mapping)
-        else (r.name, r.status, r.message)
+        else (r.name, r.status, r.message, r.reliable)
         for r in records
     ]
-    counts = {s: sum(status == s for _, status, _ in rows) for s in QueryStatus}
+    counts = {s: sum(row[1] == s for row in rows) for s in QueryStatus}
     located = len(rows) - counts[QueryStatus.FAILED]
     by_status = ", ".join(f"{s} {counts[s]}" for s in QueryStatus)
-    lines = [f"localized {located} / {len(rows)} queries ({by_status})"]
-    lines += [f"  failed {name}: {msg}" for name, status, msg in rows if status == "failed"]
+    reliable = sum(row[3] for row in rows)
+    lines = [f"localized {located} / {len(rows)} queries ({by_status}), reliable {reliable}"]
+    lines += [f"  failed {name}: {msg}" for name, status, msg, _ in rows if status == "failed"]
     return "\n".join(lines)

@@ -85,7 +85,7 @@ def _keyframe_view(localizer, index: int):
 
 
 def _title(result, errors: dict[str, tuple[float, float]]) -> str:
-    head = f"{result.name}: {result.status}"
+    head = f"{result.name}: {result.status}, {'reliable' if result.reliable else 'not reliable'}"
     if result.num_matches:
         head += f", {result.num_inliers} PnP inliers of {result.num_matches} matches"
     if result.keyframe:
@@ -96,7 +96,8 @@ def _title(result, errors: dict[str, tuple[float, float]]) -> str:
         head += "; error " + ", ".join(
             f"{k} {dt:.3g} m / {dr:.2f}°" for k, (dt, dr) in errors.items()
         )
-    return head + (f"\n{result.message}" if result.message else "")
+    notes = [m for m in (result.message, result.reliability) if m]
+    return "\n".join([head, *notes])
 
 
 def pose_error(q_from_world: Pose, gt: tuple[np.ndarray, np.ndarray]) -> tuple[float, float]:

@@ -1,3 +1,4 @@
+import json
 import re
 
 import pytest
@@ -29,13 +30,13 @@ def localize_args(paths, ckpt, out, *extra):
 
 def test_localize_then_evaluate(bench, tmp_path, capsys):
     paths, ckpt = bench
-    out = tmp_path / "poses.txt"
+    out, log = tmp_path / "poses.txt", tmp_path / "log.jsonl"
     queries = paths.queries.read_text().splitlines()
     # one query image is missing: it is reported failed and the run goes on
     missing = queries[0].split()[0]
     (paths.images / missing).rename(tmp_path / "moved.png")
     try:
-        assert main(localize_args(paths, ckpt, out, "--batch-size", "2")) == 0
+        assert main(localize_args(paths, ckpt, out, "--batch-size", "2", "--log", str(log))) == 0
     finally:
         (tmp_path / "moved.png").rename(paths.images / missing)
     text = capsys.readouterr().out
@@ -52,6 +53,43 @@ def test_localize_then_evaluate(bench, tmp_path, capsys):
     assert set(rows) == {"all", "query/day", "query/night"}
     assert rows["all"][1] == "2"  # the missing query counts as a failure
     assert rows[missing.rsplit("/", 1)[0]][2] == "0.0%"
+
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    located = next(r for r in records if r["status"] != "failed")
+    assert {"covariance", "confidence", "reliable", "reliability"} <= set(located)
+    assert located["confidence"]["num_matches"] == located["num_matches"]
+    failed = next(r for r in records if r["status"] == "failed")
+    assert failed["reliable"] is False and failed["confidence"] is None
+    args = ["evaluate", "--gt", str(paths.gt_poses), "--poses", str(out), "--log", str(log)]
+    assert main(args) == 0
+    reliable = capsys.readouterr().out.split("reliable queries of")[1].splitlines()
+    rows = {line.split()[0]: line.split() for line in reliable[2:]}
+    assert set(rows) == {"all", "query/day", "query/night"}
+    assert rows["all"][1] == f"{sum(r['reliable'] for r in records)}/2"
+
+
+def test_evaluate_reports_the_reliable_subset_of_a_log(tmp_path, capsys):
+    identity, far = "1 0 0 0 0 0 0", "1 0 0 0 3 0 0"
+    names = [f"query/{c}/{i}.png" for c in ("day", "night") for i in range(2)]
+    gt, poses = tmp_path / "gt.txt", tmp_path / "poses.txt"
+    gt.write_text("".join(f"{n} {identity}\n" for n in names))
+    poses.write_text("".join(f"{n} {far if n.endswith('1.png') else identity}\n" for n in names))
+    log = tmp_path / "log.jsonl"
+    reliable = {"query/day/0.png", "query/day/1.png", "query/night/0.png"}
+    log.write_text("".join(json.dumps({"name": n, "reliable": n in reliable}) + "\n"
+                           for n in names))  # fmt: skip
+    assert main(["evaluate", "--gt", str(gt), "--poses", str(poses), "--log", str(log)]) == 0
+    table = capsys.readouterr().out.split("reliable queries of")[1].splitlines()
+    rows = {line.split()[0]: line.split() for line in table[2:]}
+    # day: both kept, one correct; night: the correct one kept, the wrong one not
+    assert rows["query/day"][1:5] == ["2/2", "100%", "50.0%", "/"]
+    assert rows["query/night"][1:5] == ["1/2", "50%", "100.0%", "/"]
+    assert rows["all"][1:5] == ["3/4", "75%", "66.7%", "/"]
+    assert rows["all"][5] == "100.0%"  # both correct queries were kept
+
+    log.write_text('{"name": "query/day/0.png"}\n')
+    assert main(["evaluate", "--gt", str(gt), "--poses", str(poses), "--log", str(log)]) == 2
+    assert f"{log}, line 1: not a dran localize log record" in capsys.readouterr().err
 
 
 def test_bad_inputs_give_clear_errors(bench, tmp_path, capsys):

@@ -32,6 +32,11 @@ def test_embedded_weights_pose_per_query_and_refinement(embedded):
     results = loc.localize_list(entries, bench.images)
     assert [r.name for r in results] == [e.name for e in entries]
     assert all(r.q_from_world is not None and r.status != "failed" for r in results)
+    for r in results:  # the covariance of the returned pose, from the LM or the PnP
+        if r.status in ("refined", "pnp_only"):
+            assert r.covariance.shape == (6, 6) and np.allclose(r.covariance, r.covariance.T)
+            assert np.linalg.eigvalsh(r.covariance).min() > 0, r.name
+        assert r.reliable == (r.reliability == "")
 
     # from a perturbed ground-truth pose, the refinement against the keyframe that sees most of
     # the query's points cuts the error
@@ -76,6 +81,7 @@ def test_junk_queries_are_never_refined(embedded, mode):
     for what, picture in junk.items():
         result = loc.localize(picture, entry.camera(), entry.name)
         assert result.status != "refined", (what, result.message)
+        assert not result.reliable and result.reliability, what
         if result.refinement is not None and result.refinement.pose is not None:
             assert "refinement rejected" in result.message, what
     params = list(entry.params)

@@ -1,4 +1,5 @@
 import logging
+import math
 
 import numpy as np
 import pytest
@@ -91,3 +92,25 @@ def test_the_vectorised_evaluation_equals_a_per_query_computation():
         assert s.median_t == pytest.approx(float(np.median([errors[m][0] for m in members])))
         assert s.median_R == pytest.approx(float(np.median([errors[m][1] for m in members])))
     assert 0 < ev.stats["all"].recall[0] < ev.stats["all"].recall[2] < 1  # the thresholds bite
+
+
+def test_subset_recall_kept_share_and_share_of_the_correct_kept():
+    from dran_lightning.localization.evaluation import evaluate_subset, format_subset
+
+    far = (np.array([1.0, 0, 0, 0]), np.array([3.0, 0, 0]))
+    gt = {f"q/{c}/{i}.png": IDENTITY for c in ("day", "night") for i in range(4)}
+    estimates = {**gt, "q/day/3.png": far, "q/night/2.png": far, "q/night/3.png": far}
+    kept = {"q/day/0.png", "q/day/1.png", "q/day/3.png", "q/night/0.png", "unknown.png"}
+    ev = evaluate_poses(gt, estimates)
+    stats = evaluate_subset(ev, kept)
+    assert list(stats) == ["all", "q/day", "q/night"]
+    day, night, every = stats["q/day"], stats["q/night"], stats["all"]
+    assert (day.num_queries, day.num_kept, day.kept) == (4, 3, 0.75)
+    assert day.recall[0] == pytest.approx(2 / 3) and day.kept_correct[0] == pytest.approx(2 / 3)
+    assert (night.num_kept, night.recall[0], night.kept_correct[0]) == (1, 1.0, 0.5)
+    assert (every.num_kept, every.recall[0]) == (4, 0.75)
+    assert every.kept_correct[0] == pytest.approx(3 / 5)
+    assert math.isnan(evaluate_subset(ev, set())["all"].recall[0])
+    table = format_subset(stats, ev.thresholds, "reliable")
+    assert table.splitlines()[0] == "reliable"
+    assert "3/4  75%" in table and "66.7% /  66.7% kept" in table

@@ -50,6 +50,13 @@ def test_keyframe_queries_all_modes(localizer, small_map):
             else:
                 assert res.status == "refined" and res.num_inliers > 100
                 assert dR < 0.3 and dt < 0.03
+            # the covariance of the returned pose: the LM's when refined, else the PnP's
+            if mode == "full":
+                assert res.covariance is res.refinement.covariance
+            assert res.covariance.shape == (6, 6)
+            assert res.confidence.num_inliers == res.num_inliers
+            # a keyframe's own image: reliable from the PnP; R+A has no PnP to support it
+            assert res.reliable == (mode != "R+A"), res.reliability
             assert set(res.timings) == {
                 "image",
                 "network",
@@ -212,7 +219,7 @@ def test_statuses_are_strings_and_summaries_count_them():
     from dran_lightning.localization import QueryResult, QueryStatus, summarize
 
     results = [
-        QueryResult("a", "refined", Pose.identity()),
+        QueryResult("a", "refined", Pose.identity(), reliable=True),
         QueryResult("b", QueryStatus.PNP_ONLY, Pose.identity()),
         QueryResult.failure("c", "unreadable"),
     ]
@@ -222,7 +229,7 @@ def test_statuses_are_strings_and_summaries_count_them():
         QueryResult("d", "converged", None)
     expected = (
         "localized 2 / 3 queries (refined 1, pnp_only 1, retrieval_only 0, prior_only 0, "
-        "failed 1)\n"
+        "failed 1), reliable 1\n"
         "  failed c: unreadable"
     )
     assert summarize(results) == expected

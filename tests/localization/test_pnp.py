@@ -176,3 +176,28 @@ def test_the_inlier_ratio_gate_fails_a_pose_its_matches_barely_support():
     refused = estimate_pose_pnp(p2d, p3d, camera, max_error=2.0, min_inlier_ratio=0.3)
     assert not refused.success and refused.num_inliers == kept.num_inliers
     np.testing.assert_allclose(refused.q_from_world.matrix(), kept.q_from_world.matrix())
+
+
+def test_pycolmap_covariance_predicts_the_spread_of_poses_from_noisy_matches():
+    # the covariance converted into our tangent (translation first, left perturbation of
+    # q_from_world) against the spread of the poses of 200 noise draws of 1 px
+    camera = Camera.from_model("PINHOLE", 640, 480, [500, 500, 320, 240])
+    p2d, p3d = scene(camera, 60)
+    rng = np.random.default_rng(1)
+    deltas, covariances = [], []
+    for _ in range(200):
+        result = estimate_pose_pnp(p2d + rng.normal(0, 1.0, p2d.shape), p3d, camera, max_error=8.0)
+        assert result.success and result.covariance.shape == (6, 6)
+        d = result.q_from_world @ Q_FROM_WORLD.inv()  # = exp(delta) in our retraction
+        deltas.append(np.concatenate([d.t.numpy(), cv2.Rodrigues(d.R.numpy())[0][:, 0]]))
+        covariances.append(result.covariance)
+    empirical, predicted = np.cov(np.array(deltas).T), np.mean(covariances, 0)
+    ratio = np.sqrt(np.diag(empirical) / np.diag(predicted))
+    assert ((ratio > 0.8) & (ratio < 1.25)).all(), ratio
+    # the translation-rotation correlations too (the conversion's cross terms)
+    s_emp, s_pred = np.sqrt(np.diag(empirical)), np.sqrt(np.diag(predicted))
+    np.testing.assert_allclose(
+        (empirical / np.outer(s_emp, s_emp))[:3, 3:],
+        (predicted / np.outer(s_pred, s_pred))[:3, 3:],
+        atol=0.15,
+    )

@@ -228,3 +228,76 @@ def test_bad_input_raises():
     with pytest.raises(ValueError, match="min < max"):
         FeatureMetricLM(log_range=(5, -6))
     assert math.isclose(FeatureMetricLM().dampingnet()[0].item(), 10**-0.5, rel_tol=1e-6)
+
+
+def _tangent(pose: Pose, reference: Pose) -> torch.Tensor:
+    """``delta`` (B, 6) with ``pose = reference.retract(delta)`` (translation first)."""
+    d = pose @ reference.inv()
+    cos = ((d.R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    angle = torch.acos(cos)
+    axis = torch.stack([d.R[:, 2, 1] - d.R[:, 1, 2], d.R[:, 0, 2] - d.R[:, 2, 0],
+                        d.R[:, 1, 0] - d.R[:, 0, 1]], -1)  # fmt: skip
+    w = axis * (angle / (2 * torch.sin(angle).clamp(min=1e-12)))[:, None]
+    return torch.cat([d.t, w], -1)
+
+
+def test_covariance_hessian_is_the_gauss_newton_hessian_of_finite_difference_jacobians():
+    # H = sum_n w_n J_n^T J_n with J_n = dF_n @ dp2d_n/ddelta: the map gradients dF as the LM
+    # takes them (interpolate's), the pixel Jacobian by central differences of the retraction
+    problem = make_problem(batch=2, num_points=128, channels=8, seed=21, dtype=torch.float64)
+    pose = perturb(problem.q_from_world, max_deg=1, max_dist=0.05, seed=22)  # non-zero residuals
+    optimizer = FeatureMetricLM()
+    p = problem
+    system = optimizer.covariance(p.p3d, p.F_ref, p.W_ref, p.F_q, p.C_q, p.camera, pose)
+    inputs = (p.p3d, p.F_ref, p.W_ref, p.F_q, p.C_q, p.camera, None)
+    r, dF, _, drho, w_unc, valid, _ = optimizer._residuals(pose, *inputs, True)
+    eps, columns = 1e-6, []
+    for k in range(6):
+        step = torch.zeros(2, 6, dtype=torch.float64)
+        step[:, k] = eps
+        plus = p.camera.project(pose.retract(step).transform(p.p3d))[0]
+        minus = p.camera.project(pose.retract(-step).transform(p.p3d))[0]
+        columns.append((plus - minus) / (2 * eps))
+    J = dF @ torch.stack(columns, -1)  # (B, N, C, 6)
+    w = drho * w_unc
+    H = torch.einsum("bn,bnci,bncj->bij", w, J, J)
+    torch.testing.assert_close(system.hessian, H, rtol=1e-6, atol=1e-9)
+    dof = 8 * torch.where(valid, drho, 0).sum(-1) - 6
+    torch.testing.assert_close(system.sigma2, (w * r.square().sum(-1)).sum(-1) / dof)
+    torch.testing.assert_close(
+        system.covariance, system.sigma2[:, None, None] * torch.linalg.inv(H), rtol=1e-6, atol=0
+    )
+    assert (system.num_valid == valid.sum(-1)).all()
+
+
+def test_covariance_predicts_the_spread_of_solutions_under_feature_noise():
+    base = make_problem(batch=1, num_points=256, channels=16, seed=23, dtype=torch.float64)
+    B, sigma = 128, 0.02
+    gen = torch.Generator().manual_seed(24)
+    expand = lambda x: x.expand(B, *x.shape[1:])  # noqa: E731
+    F_ref = expand(base.F_ref) + sigma * torch.randn(B, *base.F_ref.shape[1:], generator=gen,
+                                                     dtype=torch.float64)  # fmt: skip
+    p3d, W_ref, F_q, C_q = (expand(x) for x in (base.p3d, base.W_ref, base.F_q, base.C_q))
+    camera, truth = base.camera.expand(B), base.q_from_world.expand(B)
+    optimizer = FeatureMetricLM(num_iters=30, grad_stop=0, dt_stop=0, dR_stop=0,
+                                learned_damping=False, fixed_lambda=1e-6).eval()  # fmt: skip
+    with torch.no_grad():
+        result = optimizer(p3d, F_ref, W_ref, F_q, C_q, camera, truth)
+    system = optimizer.covariance(p3d, F_ref, W_ref, F_q, C_q, camera, result.pose)
+    assert not result.failed.any()
+    # the residual variance per channel is the noise's
+    assert (system.sigma2.sqrt() / sigma - 1).abs().max() < 0.15
+    spread = _tangent(result.pose, truth).std(0)
+    predicted = system.covariance.diagonal(dim1=-2, dim2=-1).mean(0).sqrt()
+    ratio = spread / predicted
+    assert ((ratio > 0.75) & (ratio < 1.33)).all(), ratio
+
+
+def test_covariance_is_inf_where_the_system_is_singular():
+    problem = make_problem(batch=2, num_points=64, channels=4, seed=25)
+    F_q = problem.F_q.clone()
+    F_q[1] = 0.5  # constant field: no information on the pose
+    p = problem
+    system = FeatureMetricLM().covariance(p.p3d, p.F_ref, p.W_ref, F_q, p.C_q, p.camera,
+                                          p.q_from_world)  # fmt: skip
+    assert torch.isfinite(system.covariance[0]).all() and torch.isinf(system.covariance[1]).all()
