@@ -89,44 +89,75 @@ def _estimates(result) -> dict:
 
 
 def rules():
-    """The default rule and, per bound, the rule with that bound relaxed."""
-    from dran_lightning.localization.confidence import DEFAULT_RULE, ReliabilityRule
+    """``(name, kept(record) -> bool)``: no rule, the status alone, the default rule and, per
+    bound, the default rule with that bound relaxed."""
+    from dran_lightning.localization.confidence import DEFAULT_RULE, Confidence, ReliabilityRule
+
+    def judge(rule):
+        def kept(r):
+            confidence = r["confidence"] and Confidence.from_record(r["confidence"])
+            return not rule.problem(r["status"], confidence)
+
+        return kept
 
     relaxed = {"min_inliers": 0, "min_inlier_ratio": 0.0}
-    out = [("default", DEFAULT_RULE)]
+    out = [("all queries", lambda r: True), ("status refined", lambda r: r["status"] == "refined"),
+           ("default rule", judge(DEFAULT_RULE))]  # fmt: skip
     for f in fields(ReliabilityRule):
         value = relaxed.get(f.name, math.inf)
-        out.append((f"{f.name} off", replace(DEFAULT_RULE, **{f.name: value})))
+        out.append((f"{f.name} off", judge(replace(DEFAULT_RULE, **{f.name: value}))))
     return out
 
 
 def table(records: list[dict]) -> str:
-    from dran_lightning.localization.confidence import Confidence
-
-    def judged(rule, r):
-        confidence = None if r["confidence"] is None else Confidence.from_record(r["confidence"])
-        return not rule.problem(r["status"], confidence)
-
     seeds = sorted({r["seed"] for r in records})
     groups = [(s, c) for s in seeds for c in ("day", "night")]
     head = f"{'rule':<26}" + "".join(f" {f'seed {s} {c}: kept recall of-correct':>36}"
                                      for s, c in groups) + f" {'junk kept':>10}"  # fmt: skip
     lines = [f"recall at ({THRESHOLD[0]} m, {THRESHOLD[1]} deg) over the kept queries", head]
-    for name, rule in [("all queries", None), *rules()]:
+    junk = [r for r in records if r["kind"] != "query"]
+    for name, kept_fn in rules():
         row = f"{name:<26}"
         for seed, condition in groups:
             group = [r for r in records if r["seed"] == seed and r["kind"] == "query"
                      and f"/{condition}/" in f"/{r['name']}"]  # fmt: skip
             correct = np.array([r["errors"][0] <= THRESHOLD[0] and r["errors"][1] <= THRESHOLD[1]
                                 for r in group])  # fmt: skip
-            kept = np.array([rule is None or judged(rule, r) for r in group])
+            kept = np.array([kept_fn(r) for r in group])
             recall = correct[kept].mean() if kept.any() else math.nan
             of_correct = kept[correct].mean() if correct.any() else math.nan
             cell = f"{kept.sum()}/{len(group)} {100 * recall:5.1f}% {100 * of_correct:5.1f}%"
             row += f" {cell:>36}"
-        junk = [r for r in records if r["kind"] != "query"]
-        kept_junk = sum(rule is None or judged(rule, r) for r in junk)
-        lines.append(row + f" {f'{kept_junk}/{len(junk)}':>10}")
+        lines.append(row + f" {f'{sum(kept_fn(r) for r in junk)}/{len(junk)}':>10}")
+    return "\n".join(lines)
+
+
+MEASURES = ("inlier_ratio", "num_inliers", "reprojection", "pnp_sigma_position",
+            "pnp_sigma_rotation", "shift_position", "shift_rotation", "cost")  # fmt: skip
+
+
+def ranges(records: list[dict]) -> str:
+    """Per measure, its range over the correct queries, the wrong ones and the junk ones (those
+    with a PnP pose; positions over the depth)."""
+
+    def kind(r):
+        if r["kind"] != "query":
+            return "junk"
+        ok = r["errors"][0] <= THRESHOLD[0] and r["errors"][1] <= THRESHOLD[1]
+        return "correct" if ok else "wrong"
+
+    groups = ("correct", "wrong", "junk")
+    lines = [f"{'measure (with a PnP pose)':<26}" + "".join(f" {k:>22}" for k in groups)]
+    for name in MEASURES:
+        row = f"{name:<26}"
+        for group in groups:
+            values = [r["confidence"][name] / (r["confidence"]["depth"] if "position" in name
+                                               else 1.0)
+                      for r in records if kind(r) == group and r["confidence"] is not None
+                      and r["confidence"]["num_inliers"] > 0]  # fmt: skip
+            cell = f"{min(values):.3g} - {max(values):.3g} ({len(values)})" if values else "-"
+            row += f" {cell:>22}"
+        lines.append(row)
     return "\n".join(lines)
 
 
@@ -138,6 +169,8 @@ def main() -> None:
                 localize_seed(seed, out, Path(tmp))
     records = [json.loads(line) for line in args.records.read_text().splitlines() if line]
     print(table(records))
+    print()
+    print(ranges(records))
 
 
 if __name__ == "__main__":

@@ -174,10 +174,10 @@ class ReliabilityRule:
     """
 
     min_inliers: int = 20
-    min_inlier_ratio: float = 0.13
-    max_reprojection: float = 6.0
-    max_sigma_position: float = 0.02
-    max_sigma_rotation: float = 1.0
+    min_inlier_ratio: float = 0.1
+    max_reprojection: float = 8.0
+    max_sigma_position: float = 0.007
+    max_sigma_rotation: float = 0.6
     max_shift_position: float = 0.1
     max_shift_rotation: float = 5.0
 
