@@ -123,7 +123,7 @@ def tracking_part(loc, bench, args, folder: Path) -> None:
             fallbacks += previous is not None
             result = loc.localize(image, camera, name)
         tracked.append(result)
-        previous = result.q_from_world if result.status != "failed" else None
+        previous = result.q_from_world if result.status == "refined" else None
     gt = {name: tuple(x.numpy() for x in T.to_colmap()) for name, _, T in frames}
     print(f"\n== tracking: {len(frames)} frames at {width}x{height}, 0.25 m apart")
     print(
@@ -134,7 +134,7 @@ def tracking_part(loc, bench, args, folder: Path) -> None:
     ratio = median_seconds(full[1:]) / float(np.median(per_frame))
     print(
         f"median s/frame: full {median_seconds(full[1:]):.2f}, tracking "
-        f"{float(np.median(per_frame)):.2f} ({ratio:.1f}x; retrieval and matching skipped)"
+        f"{float(np.median(per_frame)):.2f} ({ratio:.1f}x; retrieval skipped)"
     )
 
 
