@@ -1,6 +1,12 @@
 """Write a training checkpoint as a compact DRAN checkpoint (e.g. the embedded default weights).
 
 python -m dran_lightning.commands.export SOURCE.ckpt OUTPUT.ckpt [--half] [--description TEXT]
+    [--stage STAGE1.ckpt --stage STAGE2.ckpt ...]
+
+``--stage`` names the Lightning training checkpoints of the runs that made SOURCE, in order; what
+each says about its run (module and datamodule with their arguments, the steps trained, and for
+a COLMAP-map datamodule the map's size) is recorded as the ``training`` metadata: the recipe
+travels with the weights.
 """
 
 from __future__ import annotations
@@ -9,11 +15,58 @@ import argparse
 import copy
 from pathlib import Path
 
+import torch
+
 from ..io.checkpoint import load_dran, save_dran
+
+_NOT_RECORDED = ("_instantiator",)
+
+
+def stage_record(path: str | Path) -> dict:
+    """What a Lightning training checkpoint says about its run (plain data).
+
+    Returns:
+        ``{"checkpoint", "steps", "model": {"_class_path", init args...}, "data": {...}}``;
+        a datamodule with an ``sfm`` model that can still be read adds ``"map": {"images",
+        "points3D"}``.
+    Raises:
+        FileNotFoundError: no file. ValueError: not a Lightning training checkpoint of a run.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"training checkpoint not found: {path}")
+    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    keys = ("global_step", "hyper_parameters", "datamodule_hyper_parameters")
+    if not isinstance(checkpoint, dict) or any(k not in checkpoint for k in keys):
+        raise ValueError(
+            f"{path} is not a Lightning training checkpoint of a run: it needs "
+            f"{', '.join(keys)} (a checkpoint written by `dran fit`)"
+        )
+
+    def plain(hparams) -> dict:
+        return {k: v for k, v in dict(hparams).items() if k not in _NOT_RECORDED}
+
+    record = {
+        "checkpoint": str(path),
+        "steps": int(checkpoint["global_step"]),
+        "model": plain(checkpoint["hyper_parameters"]),
+        "data": plain(checkpoint["datamodule_hyper_parameters"]),
+    }
+    sfm, images = record["data"].get("sfm"), record["data"].get("images")
+    if sfm is not None and Path(sfm).is_dir():
+        from ..io.colmap import read_model
+
+        model = read_model(sfm, images)
+        record["map"] = {"images": model.num_images, "points3D": len(model.points3D)}
+    return record
 
 
 def export_checkpoint(
-    source: str | Path, output: str | Path, half: bool = False, description: str = ""
+    source: str | Path,
+    output: str | Path,
+    half: bool = False,
+    description: str = "",
+    stages: list[str | Path] = (),
 ) -> Path:
     """Read any DRAN checkpoint ``source`` (``load_dran``) and write it with ``save_dran``.
 
@@ -23,11 +76,17 @@ def export_checkpoint(
         half: store floating-point tensors as float16 (half the size); ``load_dran`` and
             ``load_from_checkpoint`` load them back into the float32 network.
         description: recorded as the checkpoint's ``source``.
+        stages: the training checkpoints of the runs that made ``source``, in order, recorded
+            as the ``training`` metadata (`stage_record`).
     """
+    records = [stage_record(stage) for stage in stages]
     model = load_dran(source)
     if half:
         model = copy.deepcopy(model).half()
-    return save_dran(model, output, source=description or f"exported from {Path(source).name}")
+    meta = {"training": records} if records else {}
+    return save_dran(
+        model, output, source=description or f"exported from {Path(source).name}", **meta
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -36,8 +95,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("output")
     parser.add_argument("--half", action="store_true", help="store float16 tensors")
     parser.add_argument("--description", default="", help="recorded as the checkpoint's source")
+    parser.add_argument(
+        "--stage", action="append", default=[],
+        help="a training checkpoint of the recipe (repeat, in order): recorded with the weights",
+    )  # fmt: skip
     args = parser.parse_args(argv)
-    export_checkpoint(args.source, args.output, args.half, args.description)
+    export_checkpoint(args.source, args.output, args.half, args.description, args.stage)
 
 
 if __name__ == "__main__":
