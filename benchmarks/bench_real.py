@@ -14,7 +14,11 @@ with the database images only. Then
 Errors are reported in metres and degrees; recall thresholds are scaled to the scene (fractions
 of the median distance of the database cameras to their centroid). Usage::
 
-    python benchmarks/bench_real.py [--checkpoint CKPT] [--sets temple tum ...] [--quick]
+    python benchmarks/bench_real.py [--checkpoint CKPT ...] [--sets temple tum ...] [--quick]
+
+Several checkpoints share one map and one baseline run; a summary ends the output: per set and
+model the recall at the tightest threshold and the medians against SIFT + PnP's (the targets:
+recall at least the baseline's, medians within 2x).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import argparse
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +43,8 @@ SETS = {
     "kitti": "kitti06_frames",
 }
 FRACTIONS = ((0.01, 2.0), (0.025, 5.0), (0.1, 10.0))
+EMBEDDED = "embedded"
+SIFT = "SIFT + PnP"
 
 
 def read_gt(folder: Path) -> list[dict]:
@@ -131,64 +138,191 @@ def baseline(db, ids, tri, query, db_rows, camera) -> tuple[np.ndarray, np.ndarr
     return np.array([w, x, y, z]), np.asarray(cfw.translation)
 
 
-def evaluate_set(key, args, localizer_factory) -> None:
+@dataclass(frozen=True)
+class SetResult:
+    """One model's (or the baseline's) accuracy on one set: recall at the tightest threshold
+    and the median errors (metres, degrees; missing poses count as infinite)."""
+
+    set: str
+    model: str
+    recall: float
+    median_t: float
+    median_R: float
+
+
+@dataclass(frozen=True)
+class StagedSet:
+    """A set prepared in ``work``: resized images in ``work/images`` (queries included), the
+    map of the database images in ``work/sfm``, the SIFT database (``db``, ``ids``: image id
+    per name) and the triangulated model ``tri``; ``entries`` the queries' list entries, ``gt``
+    their poses, ``thresholds`` the recall thresholds scaled to the scene."""
+
+    key: str
+    work: Path
+    queries: list
+    db_rows: list
+    entries: list
+    gt: dict
+    scale: float
+    thresholds: list
+    db: object
+    ids: dict
+    tri: object
+    seconds: float
+
+    def describe(self) -> str:
+        w, h = self.queries[0]["size"]
+        return (
+            f"{SETS[self.key]}: {len(self.db_rows)} db / {len(self.queries)} queries at {w}x{h}, "
+            f"{self.tri.num_points3D()} points; scene scale {self.scale:.3f} m; SIFT map "
+            f"{self.seconds:.1f} s"
+        )
+
+
+def stage_set(key: str, work: Path, every: int, max_size: int) -> StagedSet:
+    """Resize the set into ``work``, hold out every ``every``-th image as a query and
+    triangulate the map of the others from their ground-truth poses."""
+    rows = read_gt(DATA / SETS[key])
+    prepare(rows, work / "images", max_size)
+    queries = rows[every // 2 :: every]
+    db_rows = [r for r in rows if r not in queries]
+    tic = time.perf_counter()
+    db, ids, tri = build_map(rows, db_rows, work)
+    seconds = time.perf_counter() - tic
+    cameras = camera_entries(queries)
+    centres = np.stack([-Pose_R(r["q"]).T @ r["t"] for r in db_rows])
+    scale = float(np.median(np.linalg.norm(centres - centres.mean(0), axis=1)))
+    return StagedSet(
+        key, work, queries, db_rows, [cameras[r["name"]] for r in queries],
+        {r["name"]: (r["q"], r["t"]) for r in queries}, scale,
+        [(f * scale, deg) for f, deg in FRACTIONS], db, ids, tri, seconds,
+    )  # fmt: skip
+
+
+def localize_queries(staged: StagedSet, checkpoint: str, lm_iters: int, lm_damping, tag: str):
+    """The queries localized with ``checkpoint`` (``EMBEDDED``: the embedded weights) on the
+    staged map (its map database ``work/db_<tag>.h5``): the evaluations of the refined poses and
+    of the poses the refinement started from (PnP), and a title line."""
+    from dran_lightning.localization import Localizer, evaluate_poses
+
+    loc = Localizer.from_checkpoint(
+        None if checkpoint == EMBEDDED else checkpoint, lm_iters=lm_iters, lm_damping=lm_damping
+    )
+    work = staged.work
+    tic = time.perf_counter()
+    loc.load_map(work / "sfm", work / "images", work / f"db_{tag}.h5", progress=False)
+    t_db = time.perf_counter() - tic
+    tic = time.perf_counter()
+    results = loc.localize_list(staged.entries, work / "images")
+    t_query = (time.perf_counter() - tic) / len(staged.entries)
+    ours = {r.name: r.colmap_pose() for r in results if r.q_from_world is not None}
+    initial = {
+        r.name: tuple(x.numpy() for x in r.q_from_world_init.to_colmap())
+        for r in results
+        if r.q_from_world_init is not None
+    }
+    statuses = ", ".join(
+        f"{s} {sum(r.status == s for r in results)}"
+        for s in ("refined", "pnp_only", "retrieval_only", "failed")
+    )
+    title = f"-- DRAN ({checkpoint}) {statuses}: database {t_db:.1f} s, {t_query:.2f} s/query"
+    return (
+        evaluate_poses(staged.gt, ours, staged.thresholds),
+        evaluate_poses(staged.gt, initial, staged.thresholds),
+        title,
+    )
+
+
+def localize_sift(staged: StagedSet):
+    """The SIFT + PnP baseline on the staged map; the evaluation and a title line."""
     import pycolmap
 
-    from dran_lightning.io.lists import write_query_list
     from dran_lightning.localization import evaluate_poses
 
-    rows = read_gt(DATA / SETS[key])
-    with tempfile.TemporaryDirectory() as tmp:
-        work = Path(tmp)
-        prepare(rows, work / "images", args.max_size)
-        queries = rows[args.every // 2 :: args.every]
-        db_rows = [r for r in rows if r not in queries]
-        tic = time.perf_counter()
-        db, ids, tri = build_map(rows, db_rows, work)
-        t_map = time.perf_counter() - tic
-        cameras = camera_entries(queries)
-        entries = [cameras[r["name"]] for r in queries]
-        write_query_list(work / "queries.txt", entries)
-        gt = {r["name"]: (r["q"], r["t"]) for r in queries}
-        centres = np.stack([-Pose_R(r["q"]).T @ r["t"] for r in db_rows])
-        scale = float(np.median(np.linalg.norm(centres - centres.mean(0), axis=1)))
-        thresholds = [(f * scale, deg) for f, deg in FRACTIONS]
+    tic = time.perf_counter()
+    query = staged.queries[0]
+    camera = pycolmap.Camera(
+        model="PINHOLE", width=query["size"][0], height=query["size"][1], params=list(query["K"])
+    )
+    base = {
+        q["name"]: p
+        for q in staged.queries
+        if (p := baseline(staged.db, staged.ids, staged.tri, q, staged.db_rows, camera))
+    }
+    t_query = (time.perf_counter() - tic) / len(staged.entries)
+    title = f"-- {SIFT} (exhaustive, verified): {t_query:.2f} s/query"
+    return evaluate_poses(staged.gt, base, staged.thresholds), title
 
-        loc = localizer_factory()
-        tic = time.perf_counter()
-        loc.load_map(work / "sfm", work / "images", work / "db.h5", progress=False)
-        t_db = time.perf_counter() - tic
-        tic = time.perf_counter()
-        results = loc.localize_list(entries, work / "images")
-        t_ours = (time.perf_counter() - tic) / len(entries)
-        ours = {
-            r.name: tuple(x.numpy() for x in r.q_from_world.to_colmap())
-            for r in results
-            if r.q_from_world is not None
-        }
-        tic = time.perf_counter()
-        camera = pycolmap.Camera(
-            model="PINHOLE",
-            width=queries[0]["size"][0],
-            height=queries[0]["size"][1],
-            params=list(queries[0]["K"]),
+
+def per_query_table(evaluations: dict) -> str:
+    """Per query the translation (mm) and rotation (deg) error of every evaluation."""
+    lines = [
+        "per query: translation error (mm) / rotation error (deg)",
+        f"{'query':<20}" + "".join(f" {label(m):>24}" for m in evaluations),
+    ]
+    for name in next(iter(evaluations.values())).errors:
+        cells = [evaluations[m].errors[name] for m in evaluations]
+        lines.append(f"{name:<20}" + "".join(f" {1e3 * t:>13.2f} / {r:>7.3f}" for t, r in cells))
+    return "\n".join(lines)
+
+
+def evaluate_set(key, args, checkpoints: list[str]) -> list[SetResult]:
+    """Build the set's map once, localize its queries with every checkpoint and with the SIFT +
+    PnP baseline; print each one's table and the per-query errors."""
+    with tempfile.TemporaryDirectory() as tmp:
+        staged = stage_set(key, Path(tmp), args.every, args.max_size)
+        print(f"\n== {staged.describe()}")
+        evaluations = {}
+        initial = {}
+        for i, checkpoint in enumerate(checkpoints):
+            evaluations[checkpoint], initial[checkpoint], title = localize_queries(
+                staged, checkpoint, args.lm_iters, args.lm_damping, str(i)
+            )
+            print(evaluations[checkpoint].format(title))
+            print(initial[checkpoint].format("   its initial (PnP) poses:"))
+        evaluations[SIFT], title = localize_sift(staged)
+        print(evaluations[SIFT].format(title))
+    print(per_query_table({**evaluations, **{f"{m} PnP": e for m, e in initial.items()}}))
+    return set_results(key, evaluations)
+
+
+def set_results(key: str, evaluations: dict) -> list[SetResult]:
+    """The `SetResult` of every evaluation (model name -> `Evaluation`) of set ``key``."""
+    return [
+        SetResult(
+            key, m, e.stats["all"].recall[0], e.stats["all"].median_t, e.stats["all"].median_R
         )
-        base = {q["name"]: p for q in queries if (p := baseline(db, ids, tri, q, db_rows, camera))}
-        t_base = (time.perf_counter() - tic) / len(entries)
-        print(
-            f"\n== {SETS[key]}: {len(db_rows)} db / {len(queries)} queries at {rows[0]['size'][0]}x"
-            f"{rows[0]['size'][1]}, {tri.num_points3D()} points; scene scale {scale:.3f} m; "
-            f"SIFT map {t_map:.1f} s, our database {t_db:.1f} s"
-        )
-        statuses = ", ".join(
-            f"{s} {sum(r.status == s for r in results)}"
-            for s in ("refined", "pnp_only", "retrieval_only", "failed")
-        )
-        for title, est, t in (
-            ("DRAN (ours) " + statuses, ours, t_ours),
-            ("SIFT + PnP (exhaustive, verified)", base, t_base),
-        ):
-            print(evaluate_poses(gt, est, thresholds).format(f"-- {title}: {t:.2f} s/query"))
+        for m, e in evaluations.items()
+    ]
+
+
+def label(model: str) -> str:
+    """A model's name in a table column: the end of a long path."""
+    return model if len(model) <= 24 else "..." + model[-21:]
+
+
+def summary(results: list[SetResult]) -> str:
+    """Per set and model: recall at the tightest threshold and the medians against SIFT + PnP's,
+    and whether the targets hold (recall at least SIFT's, each median within 2x of SIFT's)."""
+    lines = [
+        "== summary: recall at the tightest threshold, medians (mm, deg) and their ratio to "
+        "SIFT + PnP's",
+        f"{'set':<9} {'model':<24} {'recall':>7} {'med t mm':>9} {'x SIFT':>7} {'med R deg':>10}"
+        f" {'x SIFT':>7}  targets (recall, t <= 2x, R <= 2x)",
+    ]
+    for key in dict.fromkeys(r.set for r in results):
+        rows = [r for r in results if r.set == key]
+        sift = next(r for r in rows if r.model == SIFT)
+        for r in rows:
+            ratio_t = r.median_t / sift.median_t if sift.median_t > 0 else np.inf
+            ratio_R = r.median_R / sift.median_R if sift.median_R > 0 else np.inf
+            met = [r.recall >= sift.recall, ratio_t <= 2, ratio_R <= 2]
+            lines.append(
+                f"{key:<9} {label(r.model):<24} {100 * r.recall:>6.1f}% "
+                f"{1e3 * r.median_t:>9.2f} {ratio_t:>7.2f} {r.median_R:>10.3f} {ratio_R:>7.2f}  "
+                + ("" if r.model == SIFT else " ".join("yes" if m else "no" for m in met))
+            )
+    return "\n".join(lines)
 
 
 def Pose_R(q: np.ndarray) -> np.ndarray:
@@ -201,7 +335,10 @@ def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--checkpoint", default=None, help="default: the embedded weights")
+    p.add_argument(
+        "--checkpoint", nargs="+", default=[EMBEDDED],
+        help=f"checkpoints compared in the same run ('{EMBEDDED}': the embedded weights)",
+    )  # fmt: skip
     p.add_argument(
         "--sets", nargs="+", choices=sorted(SETS), default=["temple", "fountain", "herzjesu", "tum"]
     )
@@ -216,19 +353,19 @@ def main() -> None:
         return
     if args.quick:
         args.sets = ["temple"]
-    from dran_lightning.localization import Localizer
+    import pycolmap
 
-    def factory():
-        return Localizer.from_checkpoint(
-            args.checkpoint, lm_iters=args.lm_iters, lm_damping=args.lm_damping
-        )
-
+    pycolmap.logging.minloglevel = pycolmap.logging.WARNING  # COLMAP's progress lines
     print(
-        f"bench_real: checkpoint {args.checkpoint or 'embedded'}; recall thresholds = "
+        f"bench_real: checkpoints {', '.join(args.checkpoint)}; LM {args.lm_iters} iterations; "
+        "recall thresholds = "
         f"{', '.join(f'{f:g} x scale, {d:g} deg' for f, d in FRACTIONS)}"
     )
+    results = []
     for key in args.sets:
-        evaluate_set(key, args, factory)
+        results += evaluate_set(key, args, args.checkpoint)
+    print()
+    print(summary(results))
 
 
 if __name__ == "__main__":
