@@ -1,24 +1,35 @@
 #!/usr/bin/env bash
-# Train the embedded default model from scratch on the procedural world, on the CPU (about 25
-# minutes on 2 cores: 15 + 10):
-#   1. localization training: encoder blocks 0-3 + head + decoder + damping, through the
-#      unrolled LM plus a dense hypercolumn matching loss (configs/synthetic_localization.yaml);
-#   2. retrieval training of conv5 + GeM on the frozen blocks (configs/synthetic_retrieval.yaml);
-#   3. export as a float16 DRAN checkpoint (python -m dran_lightning.commands.export), its
-#      description naming the recipe.
-# The configs explain why the order differs from the paper (no ImageNet/SfM-120k encoder here).
+# Train the embedded default model from scratch, on the CPU, one intra-op thread. RECIPE selects
+# what it learns from:
 #
-# RECIPE selects the world both stages train on:
-#   procedural (default)  procedural textures: the recipe of the shipped
-#                         dran_lightning/weights/dran_synthetic.ckpt (reproduced bit for bit),
-#                         runs in outputs/training/, written to that checkpoint;
-#   photos                surfaces textured with real photographs and real-camera effects in
-#                         every view (datamodules/synthetic/photos.py, appearance.photographic),
-#                         runs in outputs/photos/outputs/training/, written to
-#                         outputs/photos/dran_photos.ckpt.
+#   procedural (default)  the recipe of the shipped dran_lightning/weights/dran_synthetic.ckpt
+#                   (reproduced bit for bit), runs in outputs/training/, about 25 CPU minutes:
+#     1. localization training: encoder blocks 0-3 + head + decoder + damping, through the
+#        unrolled LM plus a dense hypercolumn matching loss (configs/synthetic_localization.yaml);
+#     2. retrieval training of conv5 + GeM on the frozen blocks (configs/synthetic_retrieval.yaml);
+#     then the float16 export (python -m dran_lightning.commands.export), its description naming
+#     the recipe and every stage's run recorded (--stage). The configs explain why the order
+#     differs from the paper (no ImageNet/SfM-120k encoder here).
+#   real            stages 1-2 as above (exported to outputs/real/dran_procedural.ckpt), then
+#                   the localization branch (head, decoder, damping) continues on real
+#                   appearance, in outputs/real/, written to outputs/real/dran_real.ckpt:
+#     3. the photo-textured world with real-camera effects (configs/photos_localization.yaml,
+#        PHOTO_STEPS, default 400);
+#     4. real photographs with SfM supervision: a map of the 10 Sacre-Coeur photos of
+#        ../shared/data (`dran map`, built once into MAP, default outputs/real/maps/sacre_coeur,
+#        and kept: pycolmap's multi-threaded SfM gives a slightly different map each build, so a
+#        rebuild changes the result; the checkpoint records the map's size) through
+#        configs/finetune_colmap.yaml (datamodules/colmap.py, MAP_STEPS, default 300);
+#     5. the float16 export with all four stages recorded.
+#     The encoder (blocks 0-3 from stage 1, conv5 + GeM from stage 2) stays frozen in stages
+#     3 and 4, so the retrieval descriptors keep their meaning and no retrieval stage follows.
+#   photos          stages 1 and 2 both on the photo-textured world with camera effects
+#                   (datamodules/synthetic/photos.py, appearance.photographic), in
+#                   outputs/photos/outputs/training/, written to outputs/photos/dran_photos.ckpt.
+#
 # OUTPUT overrides the checkpoint written. Usage:
 #   bash scripts/train_default_weights.sh
-#   RECIPE=photos bash scripts/train_default_weights.sh
+#   RECIPE=real PHOTO_STEPS=400 MAP_STEPS=300 bash scripts/train_default_weights.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
@@ -26,6 +37,7 @@ PYTHON=${PYTHON:-$ROOT/.venv/bin/python}
 # One intra-op thread: on a small shared CPU more threads are slower (spin contention).
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 RECIPE=${RECIPE:-procedural}
+PROCEDURAL=(synthetic_localization synthetic_retrieval)
 case "$RECIPE" in
   procedural)
     RUN_DIR=$ROOT
@@ -39,18 +51,46 @@ case "$RECIPE" in
     OUTPUT=${OUTPUT:-$RUN_DIR/dran_photos.ckpt}
     DESCRIPTION="scripts/train_default_weights.sh RECIPE=photos (configs/synthetic_*.yaml, textures: photos, camera_effects: true)"
     ;;
+  real)
+    RUN_DIR=$ROOT/outputs/real
+    WORLD=()
+    OUTPUT=${OUTPUT:-$RUN_DIR/dran_real.ckpt}
+    PHOTO_STEPS=${PHOTO_STEPS:-400}
+    MAP_STEPS=${MAP_STEPS:-300}
+    MAP=${MAP:-$RUN_DIR/maps/sacre_coeur}
+    DESCRIPTION="scripts/train_default_weights.sh RECIPE=real (configs/synthetic_*.yaml; configs/photos_localization.yaml $PHOTO_STEPS steps; configs/finetune_colmap.yaml on a map of ../shared/data/sacre_coeur, $MAP_STEPS steps)"
+    ;;
   *)
-    echo "RECIPE must be procedural or photos, got '$RECIPE'" >&2
+    echo "RECIPE must be procedural, photos or real, got '$RECIPE'" >&2
     exit 2
     ;;
 esac
 mkdir -p "$RUN_DIR"
 cd "$RUN_DIR"  # the configs write their runs to outputs/training/ under the working directory
 OUT=outputs/training
+fit() { "$PYTHON" -m dran_lightning.cli fit --config "$ROOT/configs/$1.yaml" "${@:2}"; }
 
-"$PYTHON" -m dran_lightning.cli fit --config "$ROOT/configs/synthetic_localization.yaml" "${WORLD[@]}"
-"$PYTHON" -m dran_lightning.cli fit --config "$ROOT/configs/synthetic_retrieval.yaml" "${WORLD[@]}" \
+fit synthetic_localization "${WORLD[@]}"
+fit synthetic_retrieval "${WORLD[@]}" \
   --model.init_args.init_from "$OUT/synthetic_localization/checkpoints/last.ckpt"
-"$PYTHON" -m dran_lightning.commands.export --half --description "$DESCRIPTION" \
-  "$OUT/synthetic_retrieval/checkpoints/last.ckpt" "$OUTPUT"
+STAGES=("${PROCEDURAL[@]}")
+if [ "$RECIPE" = real ]; then
+  "$PYTHON" -m dran_lightning.commands.export --half \
+    --description "scripts/train_default_weights.sh RECIPE=real, stages 1-2" \
+    "$OUT/synthetic_retrieval/checkpoints/last.ckpt" dran_procedural.ckpt
+  fit photos_localization --trainer.max_steps "$PHOTO_STEPS" \
+    --model.init_args.init_from dran_procedural.ckpt
+  if [ ! -f "$MAP/images.bin" ]; then
+    "$PYTHON" -m dran_lightning.cli map --images "$ROOT/../shared/data/sacre_coeur/images" \
+      --output "$MAP"
+  fi
+  fit finetune_colmap --trainer.max_steps "$MAP_STEPS" --trainer.enable_progress_bar false \
+    --data.init_args.sfm "$MAP" --data.init_args.images "$ROOT/../shared/data/sacre_coeur/images" \
+    --model.init_args.init_from "$OUT/photos_localization/checkpoints/last.ckpt"
+  STAGES+=(photos_localization finetune_colmap)
+fi
+RECORDS=()
+for stage in "${STAGES[@]}"; do RECORDS+=(--stage "$OUT/$stage/checkpoints/last.ckpt"); done
+"$PYTHON" -m dran_lightning.commands.export --half --description "$DESCRIPTION" "${RECORDS[@]}" \
+  "$OUT/${STAGES[-1]}/checkpoints/last.ckpt" "$OUTPUT"
 echo "wrote $OUTPUT ($RECIPE recipe)"

@@ -18,9 +18,11 @@ OURS = {
     "dran_cmu.yaml": DRANLocalizationModule,
     "synthetic_localization.yaml": DRANLocalizationModule,
     "synthetic_retrieval.yaml": DRANRetrievalModule,
+    "photos_localization.yaml": DRANLocalizationModule,
 }
 LAST_EVERY = {"synthetic_localization.yaml": 50, "synthetic_retrieval.yaml": 100,
-              "dran_megadepth.yaml": 250, "dran_cmu.yaml": 250}  # fmt: skip
+              "photos_localization.yaml": 50, "dran_megadepth.yaml": 250,
+              "dran_cmu.yaml": 250}  # fmt: skip
 TINY = {
     "synthetic_retrieval.yaml": [
         "--model.init_args.init_from=null",
@@ -39,6 +41,8 @@ TINY = {
         "--data.init_args.num_workers=0",
     ],
 }
+# stage 3 of the real recipe: the same tiny network on the photo-textured world
+TINY["photos_localization.yaml"] = TINY["synthetic_localization.yaml"]
 
 
 @pytest.fixture(autouse=True)
@@ -120,18 +124,18 @@ def test_synthetic_config_fast_dev_run_through_the_cli(name, tmp_path):
     assert torch.isfinite(cli.trainer.callback_metrics["train/loss"])
 
 
-def test_a_short_synthetic_fit_is_reproducible(tmp_path):
+@pytest.mark.parametrize("name", ["synthetic_localization.yaml", "photos_localization.yaml"])
+def test_a_short_synthetic_fit_is_reproducible(name, tmp_path):
     """The training script's claim on a short run: the same config gives the same weights, bit
-    for bit (seed_everything, a seeded procedural dataset, one thread)."""
+    for bit (seed_everything, a seeded procedural or photo-textured dataset, one thread)."""
 
     def fit(folder):
         cli = run_lightning_cli(
-            ["fit", "--config", str(CONFIGS / "synthetic_localization.yaml"),
+            ["fit", "--config", str(CONFIGS / name),
              "--trainer.max_steps=3", "--trainer.limit_val_batches=0",
              "--model.init_args.network.width=0.125", f"--trainer.default_root_dir={folder}",
              f"--trainer.logger.init_args.save_dir={folder}",
-             "--trainer.callbacks=[]", "--trainer.enable_checkpointing=false",
-             *TINY["synthetic_localization.yaml"]],
+             "--trainer.callbacks=[]", "--trainer.enable_checkpointing=false", *TINY[name]],
         )  # fmt: skip
         assert cli.trainer.global_step == 3
         return cli.model.state_dict()
