@@ -1,5 +1,6 @@
 """Every config in configs/ parses; ours instantiate; the synthetic ones fit through the CLI."""
 
+import re
 from pathlib import Path
 
 import pytest
@@ -9,6 +10,7 @@ from pytorch_lightning.cli import LightningCLI
 
 from dran_lightning.cli import main as dran_main
 from dran_lightning.commands.lightning import CLI_KWARGS, run_lightning_cli
+from dran_lightning.io.checkpoint import DEFAULT_CHECKPOINT
 from dran_lightning.lit import DRANLocalizationModule, DRANRetrievalModule
 from dran_lightning.models import DRANConfig
 
@@ -146,3 +148,22 @@ def test_a_short_synthetic_fit_is_reproducible(name, tmp_path):
     assert not changed, changed[:5]
     initial = DRANLocalizationModule(network=DRANConfig(width=0.125)).state_dict()
     assert any(not torch.equal(first[k], initial[k]) for k in first if "decoder" in k)
+
+
+def test_the_shipped_checkpoint_records_its_recipe():
+    """The embedded weights name the recipe that made them (the description the training script
+    gives that recipe's export) and stay a few MB: a width-0.25 network stored as float16. The
+    stages a recipe's export records name the configs the script runs, in order."""
+    raw = torch.load(DEFAULT_CHECKPOINT, map_location="cpu", weights_only=True)
+    source = raw["dran_lightning"]["source"]
+    assert raw["hyper_parameters"]["source"] == source
+    script = (CONFIGS.parent / "scripts" / "train_default_weights.sh").read_text()
+    recipes = re.findall(r'DESCRIPTION="([^"$]*)"', script)
+    assert source in recipes, (source, recipes)
+    assert raw["hyper_parameters"]["network"]["width"] == 0.25
+    tensors = [t for t in raw["state_dict"].values() if t.is_floating_point()]
+    assert {t.dtype for t in tensors} == {torch.float16}
+    assert DEFAULT_CHECKPOINT.stat().st_size < 5e6
+    for stage in raw["hyper_parameters"].get("training", []):
+        assert Path(stage["checkpoint"]).parts[-3] in script, stage["checkpoint"]
+        assert stage["steps"] > 0
