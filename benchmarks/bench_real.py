@@ -21,8 +21,6 @@ model the recall at the tightest threshold and the medians against SIFT + PnP's 
 recall at least the baseline's, medians within 2x).
 """
 
-from __future__ import annotations
-
 import argparse
 import sys
 import tempfile
