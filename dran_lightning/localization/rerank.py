@@ -76,7 +76,7 @@ def candidate_matches(
         max_chunk_bytes=options.match_chunk_bytes,
         center=options.center_hypercolumns,
         compute_dtype=options.torch_dtype,
-        screen=options.match_screen and options.torch_dtype is None,
+        screen="none" if options.torch_dtype else options.match_screen,
     )
     p2d_all, valid_all, cells_all, scores_all = (
         x[0].cpu() for x in (matches.p2d, matches.valid, matches.cell, matches.score)
