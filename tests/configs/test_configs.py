@@ -1,5 +1,6 @@
 """Every config in configs/ parses; ours instantiate; the synthetic ones fit through the CLI."""
 
+import re
 from pathlib import Path
 
 import pytest
@@ -9,6 +10,7 @@ from pytorch_lightning.cli import LightningCLI
 
 from dran_lightning.cli import main as dran_main
 from dran_lightning.commands.lightning import CLI_KWARGS, run_lightning_cli
+from dran_lightning.io.checkpoint import DEFAULT_CHECKPOINT
 from dran_lightning.lit import DRANLocalizationModule, DRANRetrievalModule
 from dran_lightning.models import DRANConfig
 
@@ -18,9 +20,11 @@ OURS = {
     "dran_cmu.yaml": DRANLocalizationModule,
     "synthetic_localization.yaml": DRANLocalizationModule,
     "synthetic_retrieval.yaml": DRANRetrievalModule,
+    "photos_localization.yaml": DRANLocalizationModule,
 }
 LAST_EVERY = {"synthetic_localization.yaml": 50, "synthetic_retrieval.yaml": 100,
-              "dran_megadepth.yaml": 250, "dran_cmu.yaml": 250}  # fmt: skip
+              "photos_localization.yaml": 50, "dran_megadepth.yaml": 250,
+              "dran_cmu.yaml": 250}  # fmt: skip
 TINY = {
     "synthetic_retrieval.yaml": [
         "--model.init_args.init_from=null",
@@ -39,6 +43,8 @@ TINY = {
         "--data.init_args.num_workers=0",
     ],
 }
+# stage 3 of the real recipe: the same tiny network on the photo-textured world
+TINY["photos_localization.yaml"] = TINY["synthetic_localization.yaml"]
 
 
 @pytest.fixture(autouse=True)
@@ -120,18 +126,18 @@ def test_synthetic_config_fast_dev_run_through_the_cli(name, tmp_path):
     assert torch.isfinite(cli.trainer.callback_metrics["train/loss"])
 
 
-def test_a_short_synthetic_fit_is_reproducible(tmp_path):
+@pytest.mark.parametrize("name", ["synthetic_localization.yaml", "photos_localization.yaml"])
+def test_a_short_synthetic_fit_is_reproducible(name, tmp_path):
     """The training script's claim on a short run: the same config gives the same weights, bit
-    for bit (seed_everything, a seeded procedural dataset, one thread)."""
+    for bit (seed_everything, a seeded procedural or photo-textured dataset, one thread)."""
 
     def fit(folder):
         cli = run_lightning_cli(
-            ["fit", "--config", str(CONFIGS / "synthetic_localization.yaml"),
+            ["fit", "--config", str(CONFIGS / name),
              "--trainer.max_steps=3", "--trainer.limit_val_batches=0",
              "--model.init_args.network.width=0.125", f"--trainer.default_root_dir={folder}",
              f"--trainer.logger.init_args.save_dir={folder}",
-             "--trainer.callbacks=[]", "--trainer.enable_checkpointing=false",
-             *TINY["synthetic_localization.yaml"]],
+             "--trainer.callbacks=[]", "--trainer.enable_checkpointing=false", *TINY[name]],
         )  # fmt: skip
         assert cli.trainer.global_step == 3
         return cli.model.state_dict()
@@ -142,3 +148,22 @@ def test_a_short_synthetic_fit_is_reproducible(tmp_path):
     assert not changed, changed[:5]
     initial = DRANLocalizationModule(network=DRANConfig(width=0.125)).state_dict()
     assert any(not torch.equal(first[k], initial[k]) for k in first if "decoder" in k)
+
+
+def test_the_shipped_checkpoint_records_its_recipe():
+    """The embedded weights name the recipe that made them (the description the training script
+    gives that recipe's export) and stay a few MB: a width-0.25 network stored as float16. The
+    stages a recipe's export records name the configs the script runs, in order."""
+    raw = torch.load(DEFAULT_CHECKPOINT, map_location="cpu", weights_only=True)
+    source = raw["dran_lightning"]["source"]
+    assert raw["hyper_parameters"]["source"] == source
+    script = (CONFIGS.parent / "scripts" / "train_default_weights.sh").read_text()
+    recipes = re.findall(r'DESCRIPTION="([^"$]*)"', script)
+    assert source in recipes, (source, recipes)
+    assert raw["hyper_parameters"]["network"]["width"] == 0.25
+    tensors = [t for t in raw["state_dict"].values() if t.is_floating_point()]
+    assert {t.dtype for t in tensors} == {torch.float16}
+    assert DEFAULT_CHECKPOINT.stat().st_size < 5e6
+    for stage in raw["hyper_parameters"].get("training", []):
+        assert Path(stage["checkpoint"]).parts[-3] in script, stage["checkpoint"]
+        assert stage["steps"] > 0
