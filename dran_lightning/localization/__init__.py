@@ -5,6 +5,7 @@ preset="ours", **options)``, then ``load_map(sfm, images)`` and ``localize`` / `
 the presets are ``options.PRESETS`` (ours and the reference's per benchmark).
 """
 
+from .confidence import Confidence, ReliabilityRule
 from .database import DatabaseOptions, MapDatabase
 from .evaluation import DEFAULT_THRESHOLDS, Evaluation, evaluate_poses, pose_errors
 from .localizer import Localizer
@@ -18,6 +19,7 @@ __all__ = [
     "DEFAULT_THRESHOLDS",
     "MODES",
     "PRESETS",
+    "Confidence",
     "DatabaseOptions",
     "Evaluation",
     "Localizer",
@@ -28,6 +30,7 @@ __all__ = [
     "QueryResult",
     "QueryStatus",
     "Refinement",
+    "ReliabilityRule",
     "SparseToDenseMatches",
     "estimate_pose_pnp",
     "evaluate_poses",
