@@ -5,4 +5,4 @@ retrieval_top_k: 10   # the reference's pairs files: 10 keyframes per query
 num_candidates: 5     # num_dbs
 ratio_factor: 0.12    # s2dhm_factor
 lm_iters: 100
-whitening: true       # PCA whitening learned on the database (here: each slice's map)
+whitening: pca        # PCA whitening learned on the database (here: each slice's map)

@@ -6,4 +6,4 @@ retrieval_top_k: 20   # the reference's pairs file: 20 keyframes per query
 num_candidates: 5     # num_dbs
 ratio_factor: 0.006   # s2dhm_factor: RobotCar's stricter ratio test
 lm_iters: 100
-whitening: true       # PCA whitening learned on the database
+whitening: pca        # PCA whitening learned on the database

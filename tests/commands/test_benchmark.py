@@ -210,11 +210,11 @@ def test_a_killed_run_resumes_to_the_same_submission(finished, tiny, tmp_path):
     ("name", "values"),
     [
         ("aachen", {"retrieval_top_k": 50, "num_candidates": 5, "ratio_factor": 0.12,
-                    "lm_iters": 150, "whitening": False}),
+                    "lm_iters": 150, "whitening": "none"}),
         ("cmu", {"retrieval_top_k": 10, "num_candidates": 5, "ratio_factor": 0.12,
-                 "lm_iters": 100, "whitening": True}),
+                 "lm_iters": 100, "whitening": "pca"}),
         ("robotcar", {"retrieval_top_k": 20, "num_candidates": 5, "ratio_factor": 0.006,
-                      "lm_iters": 100, "whitening": True}),
+                      "lm_iters": 100, "whitening": "pca"}),
     ],
 )  # fmt: skip
 def test_each_benchmark_runs_with_the_papers_settings(name, values, capsys, tmp_path):
