@@ -123,19 +123,22 @@ def query_picture(localizer, result, image_root: str | Path, gt=None):
     d, image_root = result.details, Path(image_root)
     image = to_uint8_image(d.image) if d is not None else _thumbnail(image_root / result.name)
     aspect = 0.75 if image is None else image.shape[0] / image.shape[1]
-    top = WIDTH_PX / 6 * aspect  # the two rows' image heights (the lower one: text only)
-    bottom = WIDTH_PX / 3 * aspect if d is not None else 120
-    height = round(top + bottom + 170)
-    figure = new_figure(WIDTH_PX, height)
-    grid = figure.add_gridspec(2, 6, height_ratios=(top, bottom), hspace=70 / height, wspace=0.04,
-                               left=0.01, right=0.99, top=1 - 80 / height, bottom=0.01)  # fmt: skip
     initial, initial_kind = initial_pose(result)
     errors = {}
     if gt is not None:
         for label, pose in (("initial", initial), ("final", result.q_from_world)):
             if pose is not None:
                 errors[label] = pose_error(pose, gt)
-    figure.suptitle(_title(result, errors), fontsize=13,
+    title = _title(result, errors)
+    title_px = 24 * (title.count("\n") + 1) + 20  # 13 pt lines at the figure's dpi, a margin
+    top = WIDTH_PX / 6 * aspect  # the two rows' image heights (the lower one: text only)
+    bottom = WIDTH_PX / 3 * aspect if d is not None else 120
+    height = round(top + bottom + 90 + title_px)
+    figure = new_figure(WIDTH_PX, height)
+    grid = figure.add_gridspec(2, 6, height_ratios=(top, bottom), hspace=70 / height, wspace=0.04,
+                               left=0.01, right=0.99, top=1 - title_px / height,
+                               bottom=0.01)  # fmt: skip
+    figure.suptitle(title, fontsize=13, y=1 - 8 / height, va="top",
                     color=STATUS_COLOURS.get(result.status, "black"))  # fmt: skip
     ax = figure.add_subplot(grid[0, 0])
     if image is None:
