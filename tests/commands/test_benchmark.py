@@ -209,11 +209,11 @@ def test_a_killed_run_resumes_to_the_same_submission(finished, tiny, tmp_path):
 @pytest.mark.parametrize(
     ("name", "values"),
     [
-        ("aachen", {"retrieval_top_k": 50, "num_candidates": 5, "ratio_factor": 0.12,
+        ("aachen", {"retrieval_top_k": 50, "num_candidates": 5, "ratio_factor": 0.003,
                     "lm_iters": 150, "whitening": "none"}),
-        ("cmu", {"retrieval_top_k": 10, "num_candidates": 5, "ratio_factor": 0.12,
+        ("cmu", {"retrieval_top_k": 10, "num_candidates": 5, "ratio_factor": 0.003,
                  "lm_iters": 100, "whitening": "pca"}),
-        ("robotcar", {"retrieval_top_k": 20, "num_candidates": 5, "ratio_factor": 0.006,
+        ("robotcar", {"retrieval_top_k": 20, "num_candidates": 5, "ratio_factor": 0.003,
                       "lm_iters": 100, "whitening": "pca"}),
     ],
 )  # fmt: skip
