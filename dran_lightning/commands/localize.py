@@ -105,6 +105,10 @@ def register(subparsers) -> None:
     )  # fmt: skip
     loc.set_defaults(func=run_localize)
 
+    _register_evaluate_and_demo(subparsers)
+
+
+def _register_evaluate_and_demo(subparsers) -> None:
     ev = subparsers.add_parser("evaluate", help="recall of estimated poses against GT")
     ev.add_argument("--gt", type=Path, required=True, help="name qw qx qy qz tx ty tz")
     ev.add_argument("--poses", type=Path, required=True, help="name qw qx qy qz tx ty tz")

@@ -97,6 +97,19 @@ class Evaluation:
         return "\n".join(lines)
 
 
+def _warn_unmatched(names: list[str], estimates: Mapping, index: Mapping, found: int) -> None:
+    """Warn when no pose was estimated, or when ``found`` of the estimates are not all."""
+    if not estimates:
+        logger.warning("no estimated pose: all %d queries count as failed", len(names))
+    elif found < len(estimates):
+        extra = next(n for n in estimates if n not in index)
+        logger.warning(
+            "%d estimated poses have no ground truth and are ignored (e.g. %r)",
+            len(estimates) - found,
+            extra,
+        )
+
+
 def evaluate_poses(
     gt: Mapping[str, tuple[np.ndarray, np.ndarray]],
     estimates: Mapping[str, tuple[np.ndarray, np.ndarray]],
@@ -129,15 +142,7 @@ def evaluate_poses(
             f"(estimates e.g. {extra!r}, ground truth e.g. {names[0]!r}): the names must "
             "be the same image paths"
         )
-    if not estimates:
-        logger.warning("no estimated pose: all %d queries count as failed", len(names))
-    elif len(found) < len(estimates):
-        extra = next(n for n in estimates if n not in index)
-        logger.warning(
-            "%d estimated poses have no ground truth and are ignored (e.g. %r)",
-            len(estimates) - len(found),
-            extra,
-        )
+    _warn_unmatched(names, estimates, index, len(found))
     dt = np.full(len(names), np.inf)
     dR = np.full(len(names), 180.0)
     missing = np.ones(len(names), bool)

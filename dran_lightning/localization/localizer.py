@@ -574,6 +574,20 @@ class Localizer:
         points = torch.cat([self.database.keyframe_points(i) for i in keyframes])
         return float(pose.transform(points)[:, 2].median())
 
+    @staticmethod
+    def _timings(query, retrieval, rerank, seconds) -> dict[str, float]:
+        """Seconds per stage of one query, and their ``total``."""
+        timings = {
+            "image": query.seconds,
+            "network": seconds["network"],
+            "retrieval": retrieval.seconds,
+            "matching": (rerank.seconds_matching if rerank else 0.0) + seconds.get("matching", 0),
+            "pnp": rerank.seconds_pnp if rerank else 0.0,
+            "refinement": seconds["refinement"],
+        }
+        timings["total"] = sum(timings.values())
+        return timings
+
     def _result(
         self, query, maps, T_init, status, message, refinement, evidence, retrieval, rerank,
         keyframe, winner, seconds, return_details,
@@ -594,15 +608,6 @@ class Localizer:
                 pose, status = refinement.pose, QueryStatus.REFINED
         elif refinement is not None:
             message = "; ".join(m for m in (message, refinement.message) if m)
-        timings = {
-            "image": query.seconds,
-            "network": seconds["network"],
-            "retrieval": retrieval.seconds,
-            "matching": (rerank.seconds_matching if rerank else 0.0) + seconds.get("matching", 0),
-            "pnp": rerank.seconds_pnp if rerank else 0.0,
-            "refinement": seconds["refinement"],
-        }
-        timings["total"] = sum(timings.values())
         covariance, confidence = None, None
         if status == QueryStatus.REFINED:
             covariance = refinement.covariance
@@ -632,7 +637,7 @@ class Localizer:
                 (db.names[c.keyframe], c.pnp.num_inliers)
                 for c in (rerank.candidates if rerank else ())
             ),
-            timings=timings,
+            timings=self._timings(query, retrieval, rerank, seconds),
             message=message,
             refinement=refinement,
             covariance=covariance,

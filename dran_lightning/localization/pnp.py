@@ -198,15 +198,13 @@ def estimate_pose_opencv(
     float32 and the 3D points as float64, as in the reference.
 
     Args:
-        p2d: ``(M, 2)`` pixel coordinates in the image of ``camera``.
-        p3d: ``(M, 3)`` world coordinates.
+        p2d: ``(M, 2)`` pixel coordinates in the image of ``camera``; p3d: ``(M, 3)`` world.
         camera: the query camera, unbatched (see :func:`opencv_intrinsics`).
         max_error: RANSAC reprojection threshold in pixels.
         min_matches: fewer matches than this is a failure without RANSAC.
         min_inliers: fewer RANSAC inliers than this is a failure (the RANSAC pose, unrefined,
             is still returned).
-        max_trials: RANSAC iterations.
-        confidence: RANSAC confidence.
+        max_trials, confidence: RANSAC's iterations and confidence.
         min_inlier_ratio: a smaller share of inliers among the matches is a failure too (not
             in the reference, whose value is 0; the RANSAC pose is still returned).
 
@@ -223,15 +221,9 @@ def estimate_pose_opencv(
     image_points = p2d.astype(np.float32)[:, None]
     object_points = p3d[:, None]
     found, rvec, tvec, inliers = cv2.solvePnPRansac(
-        object_points,
-        image_points,
-        K,
-        dist,
-        iterationsCount=int(max_trials),
-        reprojectionError=float(max_error),
-        confidence=float(confidence),
-        flags=cv2.SOLVEPNP_P3P,
-    )
+        object_points, image_points, K, dist, iterationsCount=int(max_trials),
+        reprojectionError=float(max_error), confidence=float(confidence), flags=cv2.SOLVEPNP_P3P,
+    )  # fmt: skip
     if not found or inliers is None:
         return _not_run(num)
     index = inliers.reshape(-1)
@@ -240,15 +232,9 @@ def estimate_pose_opencv(
     success = len(index) >= min_inliers and len(index) >= min_inlier_ratio * num
     if success:
         success, rvec, tvec = cv2.solvePnP(
-            object_points[index],
-            image_points[index],
-            K,
-            dist,
-            rvec,
-            tvec,
-            useExtrinsicGuess=True,
-            flags=cv2.SOLVEPNP_ITERATIVE,
-        )
+            object_points[index], image_points[index], K, dist, rvec, tvec,
+            useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE,
+        )  # fmt: skip
     R = torch.from_numpy(cv2.Rodrigues(rvec)[0])
     pose = Pose(R, torch.from_numpy(np.asarray(tvec, dtype=np.float64).reshape(3)))
     return PnPResult(bool(success), pose, num, len(index), mask)

@@ -83,6 +83,15 @@ def _level_inputs(level, p3d, keyframes, picks, features, confidences, camera) -
 
 
 @torch.no_grad()
+def _covariance(optimizer, x: LMLevel, pose: Pose) -> np.ndarray | None:
+    """The ``(6, 6)`` covariance of the LM's ``pose`` (B = 1) at level inputs ``x``, None when
+    its system is singular."""
+    system = optimizer.covariance(x.p3d, x.F_ref, x.W_ref, x.F_q, x.C_q, x.camera, pose, x.mask)
+    if not bool(torch.isfinite(system.covariance).all()):
+        return None
+    return system.covariance[0].cpu().numpy()
+
+
 def refine_pose(
     optimizers: torch.nn.ModuleList,
     keyframes: Sequence[Keyframe],
@@ -128,12 +137,7 @@ def refine_pose(
             break
     else:
         pose = results[-1].pose[0].to(torch.float64) @ init
-        x = inputs[levels[-1]]
-        system = optimizers[levels[-1]].covariance(
-            x.p3d, x.F_ref, x.W_ref, x.F_q, x.C_q, x.camera, results[-1].pose, x.mask
-        )
-        if bool(torch.isfinite(system.covariance).all()):
-            covariance = system.covariance[0].cpu().numpy()
+        covariance = _covariance(optimizers[levels[-1]], inputs[levels[-1]], results[-1].pose)
     return Refinement(
         pose=pose,
         message=message,
