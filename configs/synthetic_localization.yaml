@@ -12,8 +12,7 @@
 # Smaller than the paper's set-up for the CPU: 160x120 renders, 256 points, 5 LM iterations per
 # level (the unrolled LM's many small operations dominate a step: 5 instead of 10 iterations
 # make it 20 % faster at the same validation error). Night is drawn 3 times as often as each
-# other query condition: it is the hardest one (with the retrieval stage's changes, the demo's
-# night recall at (0.25 m, 2 deg) rose from 50 to 70 %).
+# other query condition: it is the hardest one.
 seed_everything: 0
 trainer:
   accelerator: cpu
