@@ -75,7 +75,7 @@ def reference_query(loc, model, image_root, entry, candidates):
     from dran_lightning.localization.database import Keyframe, process_keyframe
     from dran_lightning.localization.features import prepare_image
     from dran_lightning.localization.localizer import synchronize
-    from dran_lightning.localization.matching import ratio_test_k
+    from dran_lightning.localization.matching import best_per_cell, ratio_test_k
     from dran_lightning.localization.pnp import estimate_pose_pnp
     from dran_lightning.localization.refine import refine_pose
 
@@ -115,13 +115,19 @@ def reference_query(loc, model, image_root, entry, candidates):
             q_flat = torch.nn.functional.normalize(q_flat - mean[:, None], dim=0)
             r = torch.nn.functional.normalize(r - mean, dim=-1)
         corr = r @ q_flat
-        p2d, p3d = [], []
+        p2d, p3d, cells, scores = [], [], [], []
         for n in range(len(corr)):  # the reference's per-point loop
             top = torch.topk(corr[n], k)
             if opts.ratio**2 * top.values[0].item() >= top.values[-1].item():
                 a = top.indices[0].item()
                 p2d.append((4 * (a % w) + 1.5, 4 * (a // w) + 1.5))
                 p3d.append(kf.p3d[n].tolist())
+                cells.append(a)
+                scores.append(top.values[0].item())
+        if opts.unique_cells and p2d:  # as ours (rerank.py), so that the poses are the same
+            keep = best_per_cell(torch.tensor(cells), torch.tensor(scores)).tolist()
+            p2d = [x for x, kept in zip(p2d, keep) if kept]
+            p3d = [x for x, kept in zip(p3d, keep) if kept]
         t["matching"] += time.perf_counter() - tic
         tic = time.perf_counter()
         max_error = opts.pnp_max_error * float(camera.size.max()) / 1024
@@ -133,6 +139,7 @@ def reference_query(loc, model, image_root, entry, candidates):
                 max_error=max_error,
                 min_matches=opts.pnp_min_matches,
                 min_inliers=opts.pnp_min_inliers,
+                min_inlier_ratio=opts.pnp_min_inlier_ratio,
             ),
             kf,
         )
