@@ -43,6 +43,7 @@ import numpy as np
 import torch
 
 from dran_lightning import hardware
+from dran_lightning.localization import LocalizerOptions
 from dran_lightning.localization.matching import SCREENS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,7 +70,8 @@ def make_model(checkpoint: str | None, width: float):
 
 
 def reference_query(loc, model, image_root, entry, candidates):
-    """One query the reference way, on ``loc.device``; returns (pose, timings)."""
+    """One query the reference way, on ``loc.device``; returns (pose, initial pose, status,
+    timings): the refined pose is kept whatever it is, as the reference does."""
     from dran_lightning.geometry import Pose
     from dran_lightning.io.images import read_image
     from dran_lightning.localization.database import Keyframe, process_keyframe
@@ -168,7 +170,7 @@ def reference_query(loc, model, image_root, entry, candidates):
     ).pose
     t["refinement"] = time.perf_counter() - tic
     t["total"] = sum(t[s] for s in STAGES[:-1])
-    return (refined if refined is not None else init), t
+    return (refined if refined is not None else init), init, "refined", t
 
 
 def worker(args) -> dict:
@@ -181,9 +183,11 @@ def worker(args) -> dict:
     torch.set_num_threads(args.threads)
     bench = Path(args.bench)
     mode = "light" if args.setting == "light" else "full"
+    factor = {} if args.ratio_factor is None else {"ratio_factor": args.ratio_factor}
     options = LocalizerOptions(
-        mode=mode, lm_iters=args.lm_iters, compute_dtype=args.dtype, match_screen=args.screen
-    )
+        mode=mode, lm_iters=args.lm_iters, compute_dtype=args.dtype, match_screen=args.screen,
+        **factor,
+    )  # fmt: skip
     loc = Localizer(make_model(args.checkpoint, args.width), options, device=args.device)
     build = 0.0
     if args.design == "ours":
@@ -201,20 +205,24 @@ def worker(args) -> dict:
             return reference_query(loc, model, bench / "images", entry, retrieved[entry.name])
         res = loc.localize_list([entry], bench / "images")[0]
         retrieved[entry.name] = [model.index(n) for n in res.retrieved[: options.num_candidates]]
-        return res.q_from_world, res.timings
+        return res.q_from_world, res.q_from_world_init, str(res.status), res.timings
 
-    timings, poses = [], {}
+    timings, poses, initial, statuses = [], {}, {}, {}
     with torch.no_grad():
         for _ in range(args.warmup):  # first-call costs (allocator, oneDNN primitives): untimed
             run(entries[0])
         for entry in entries:
-            pose, t = run(entry)
+            pose, init, status, t = run(entry)
             timings.append({s: t[s] for s in STAGES})
             poses[entry.name] = pose.matrix().tolist()
+            initial[entry.name] = init.matrix().tolist()
+            statuses[entry.name] = status
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return {
         "timings": timings,
         "poses": poses,
+        "initial": initial,
+        "statuses": statuses,
         "peak_mb": peak_mb,
         "build_s": build,
         "retrieved": retrieved,
@@ -256,21 +264,39 @@ def run_worker(
         "--device",
         args.device,
     ] + (["--checkpoint", args.checkpoint] if args.checkpoint else [])
+    if args.ratio_factor is not None:
+        cmd += ["--ratio-factor", str(args.ratio_factor)]
     out = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if out.returncode:
         raise RuntimeError(f"worker {design}/{setting}/{dtype} failed:\n{out.stderr[-3000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def pose_difference(a: dict, b: dict) -> tuple[float, float]:
+def pose_difference(a: dict, b: dict, names=None) -> tuple[float, float]:
+    """The largest rotation (deg) and translation differences of the poses ``names`` (default
+    all) of two runs."""
     from dran_lightning.geometry import Pose
 
     worst_R = worst_t = 0.0
-    for name in a:
+    for name in a if names is None else names:
         pa, pb = (Pose.from_matrix(torch.tensor(x[name], dtype=torch.float64)) for x in (a, b))
         dR, dt = (pa.inv() @ pb).magnitude()
         worst_R, worst_t = max(worst_R, float(dR)), max(worst_t, float(dt))
     return worst_R, worst_t
+
+
+def parity(ref: dict, ours: dict) -> str:
+    """How far our poses are from the reference design's: the PnP poses (the same matches and
+    RANSAC give the same pose) and the final ones where ours accepted the refinement (the
+    reference keeps every refined pose; ours falls back to PnP where its checks reject one)."""
+    dR0, dt0 = pose_difference(ref["initial"], ours["initial"])
+    refined = [n for n, status in ours["statuses"].items() if status == "refined"]
+    line = f"max pose difference to the reference design: PnP {dR0:.3g} deg, {dt0:.3g} m"
+    if refined:
+        dR, dt = pose_difference(ref["poses"], ours["poses"], refined)
+        line += f"; refined ({len(refined)} of {len(ours['statuses'])}) {dR:.3g} deg, {dt:.3g} m"
+    kept = len(ours["statuses"]) - len(refined)
+    return line + (f"; {kept} refinement(s) rejected by our checks" if kept else "")
 
 
 def machine_description(device: str) -> str:
@@ -297,6 +323,13 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--device", default="cpu", help="cpu or cuda (both designs run there)")
     p.add_argument("--no-bf16", action="store_true")
+    p.add_argument(
+        "--ratio-factor",
+        type=float,
+        default=None,
+        help="ratio-test rank factor of both designs (default: LocalizerOptions'; the "
+        "reference's Aachen and CMU configurations use 0.12, RobotCar 0.006)",
+    )
     p.add_argument(
         "--screens",
         nargs="+",
@@ -335,7 +368,8 @@ def main() -> None:
     net = f"checkpoint {args.checkpoint}" if args.checkpoint else f"random DRAN width {args.width}"
     print(
         f"bench_localize: {net}, {args.device}, {args.threads} threads, "
-        f"{args.num_queries} queries, N=5, "
+        f"{args.num_queries} queries, N=5, ratio factor "
+        f"{args.ratio_factor or LocalizerOptions().ratio_factor}, "
         f"LM {args.lm_iters} iters/level; seconds per query (mean)"
     )
     print(machine_description(args.device))
@@ -375,12 +409,8 @@ def main() -> None:
                         + f"{base / mean['total']:>9.2f}x{r['peak_mb']:>9.0f}"
                     )
                 for label, r in rows[1:]:
-                    dR, dt = pose_difference(ref["poses"], r["poses"])
-                    print(
-                        f"  {label}: database build {r['build_s']:.1f} s for 8 keyframes (once); "
-                        f"max pose difference to the reference design {dR:.3g} deg, {dt:.3g} m; "
-                        f"{r['paths']}"
-                    )
+                    print(f"  {label}: {parity(ref, r)}; database build {r['build_s']:.1f} s for "
+                          f"8 keyframes (once); {r['paths']}")  # fmt: skip
 
 
 if __name__ == "__main__":
