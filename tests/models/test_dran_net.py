@@ -7,6 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from dran_lightning.models import DRAN, DRANNet, NetOutput, hypercolumn_channels, l2n
+from dran_lightning.models.decoder import DecoderBlock
 from dran_lightning.models.vgg import tv_to_block
 
 from .reference import REFERENCE_NUM_PARAMETERS, reference_shapes
@@ -305,3 +306,38 @@ def test_hypercolumn_gradient_path_matches_inference_path():
     torch.testing.assert_close(got, expected)
     (got[:, 0] * torch.arange(48.0).view(1, 8, 6)).sum().backward()
     assert all(leaf.grad is not None and leaf.grad.abs().sum() > 0 for leaf in leaves)
+
+
+def test_decoder_block_eval_path_is_concat_conv_batchnorm_relu():
+    """The eval path (split convolution, BatchNorm folded) computes the spec's block: bilinear
+    x2, top-left crop of the skip, concatenation, conv, BatchNorm with running statistics,
+    ReLU; values and gradients within float32 rounding."""
+    torch.manual_seed(0)
+    block = DecoderBlock(24, 16, 8).eval()
+    norm = block.layers[1]
+    with torch.no_grad():
+        norm.running_mean.uniform_(-0.5, 0.5)
+        norm.running_var.uniform_(0.3, 3.0)
+        norm.weight.uniform_(0.5, 1.5)
+        norm.bias.uniform_(-0.5, 0.5)
+    previous = torch.randn(2, 24, 5, 7, requires_grad=True)
+    skip = torch.randn(2, 16, 11, 15, requires_grad=True)  # cropped to 10 x 14
+
+    def formula():
+        up = F.interpolate(previous, scale_factor=2.0, mode="bilinear", align_corners=False)
+        x = torch.cat([up, skip[..., :10, :14]], dim=1)
+        y = F.conv2d(x, block.layers[0].weight, padding=1)
+        y = F.batch_norm(y, norm.running_mean, norm.running_var, norm.weight, norm.bias, False)
+        return y.relu()
+
+    expected, actual = formula(), block(previous, skip)
+    assert actual.shape == (2, 8, 10, 14)
+    assert (expected > 0).float().mean() > 0.2  # the ReLU leaves a good share of both signs
+    assert torch.allclose(actual, expected, atol=1e-5)
+    weights = torch.randn_like(expected)
+    grads = [
+        torch.autograd.grad((y * weights).sum(), (previous, skip, block.layers[0].weight))
+        for y in (expected, actual)
+    ]
+    for a, b in zip(*grads):
+        assert torch.allclose(a, b, atol=1e-4)
