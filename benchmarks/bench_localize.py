@@ -1,7 +1,9 @@
 """Per-query seconds by stage of the localization pipeline against the reference design.
 
 Both designs localize the same queries of a procedural benchmark with the same network, the same
-retrieved candidates, the same PnP and the same LM, so they must give the same poses (checked):
+retrieved candidates, the same options (the ratio-test factor the reference's Aachen and CMU
+configurations use, 0.12, unless ``--ratio-factor``), the same PnP and the same LM, so they must
+give the same PnP poses, and the same refined poses where ours accepts the refinement (checked):
 
 - ours: the map database cache (built once, not timed per query), one channels-last forward pass
   per query, all candidates matched in one batched product with the counting ratio test, the
@@ -43,8 +45,12 @@ import numpy as np
 import torch
 
 from dran_lightning import hardware
-from dran_lightning.localization import LocalizerOptions
 from dran_lightning.localization.matching import SCREENS
+from dran_lightning.localization.options import PRESETS
+
+#: The ratio-test factor of the reference's Aachen and CMU configurations (its RobotCar one is
+#: 0.006): its per-point top-k then takes k = 12 % of the cells.
+REFERENCE_RATIO_FACTOR = PRESETS["reference"]["ratio_factor"]
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -183,10 +189,9 @@ def worker(args) -> dict:
     torch.set_num_threads(args.threads)
     bench = Path(args.bench)
     mode = "light" if args.setting == "light" else "full"
-    factor = {} if args.ratio_factor is None else {"ratio_factor": args.ratio_factor}
     options = LocalizerOptions(
         mode=mode, lm_iters=args.lm_iters, compute_dtype=args.dtype, match_screen=args.screen,
-        **factor,
+        ratio_factor=args.ratio_factor,
     )  # fmt: skip
     loc = Localizer(make_model(args.checkpoint, args.width), options, device=args.device)
     build = 0.0
@@ -263,9 +268,9 @@ def run_worker(
         str(args.width),
         "--device",
         args.device,
+        "--ratio-factor",
+        str(args.ratio_factor),
     ] + (["--checkpoint", args.checkpoint] if args.checkpoint else [])
-    if args.ratio_factor is not None:
-        cmd += ["--ratio-factor", str(args.ratio_factor)]
     out = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if out.returncode:
         raise RuntimeError(f"worker {design}/{setting}/{dtype} failed:\n{out.stderr[-3000:]}")
@@ -326,9 +331,10 @@ def main() -> None:
     p.add_argument(
         "--ratio-factor",
         type=float,
-        default=None,
-        help="ratio-test rank factor of both designs (default: LocalizerOptions'; the "
-        "reference's Aachen and CMU configurations use 0.12, RobotCar 0.006)",
+        default=REFERENCE_RATIO_FACTOR,
+        help="ratio-test rank factor of both designs: the reference's Aachen and CMU "
+        "configurations use 0.12 (the default), RobotCar 0.006; LocalizerOptions' default is "
+        "0.003",
     )
     p.add_argument(
         "--screens",
@@ -369,7 +375,7 @@ def main() -> None:
     print(
         f"bench_localize: {net}, {args.device}, {args.threads} threads, "
         f"{args.num_queries} queries, N=5, ratio factor "
-        f"{args.ratio_factor or LocalizerOptions().ratio_factor}, "
+        f"{args.ratio_factor}, "
         f"LM {args.lm_iters} iters/level; seconds per query (mean)"
     )
     print(machine_description(args.device))
