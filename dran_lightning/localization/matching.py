@@ -24,8 +24,9 @@ Three paths compute it:
     ``C = 2048, d = 128``), bounded by Cauchy-Schwarz on the residuals: ``|r.q - r_p.q_p| <=
     |r_perp| |q_perp|`` plus float32 rounding. Where bf16 is native (``product_dtype``) the
     reduced product itself runs in bf16, its rounding added to the bound;
-  * ``"bfloat16"`` (:func:`screen_bfloat16`): the full product in bfloat16
-    (:func:`screen_error_bound`), fast only where bf16 is native;
+  * ``"bfloat16"`` (:func:`screen_bfloat16`): the full product in bfloat16, bounded by the
+    measured rounding residuals of both operands (:func:`bfloat16_operands`), fast only where
+    bf16 is native;
 
 - the recomputation (:func:`recompute`): the undecided rows (typically well under 1 %) through
   the exact path in float32.
@@ -64,14 +65,7 @@ from torch import Tensor
 from dran_lightning import hardware
 
 from . import native, screen_bounds
-from .screen_bounds import (
-    ScreenBound,
-    float32_error_bound,
-    norms,
-    principal_basis,
-    screen_error_bound,
-    subspace_operands,
-)
+from .screen_bounds import ScreenBound, bfloat16_operands, principal_basis, subspace_operands
 
 #: The paths of :func:`match_sparse_to_dense` (module docstring).
 Screen = Literal["none", "bfloat16", "subspace", "subspace_bf16"]
@@ -296,20 +290,12 @@ def _screen_blocks(
 
 
 def screen_bfloat16(
-    points: Tensor, cells: Tensor, test: RatioTest, max_chunk_bytes: int, unit_cells: bool
+    points: Tensor, cells: Tensor, test: RatioTest, max_chunk_bytes: int
 ) -> ScreenedRows:
-    """The float32 ratio test decided from the full bf16 product (bound: :func:`screen_error_bound`;
-    ``unit_cells``: the cells were just normalised, norm 1 within the bound's slack)."""
-    channels = points.shape[1]
-    cell_norm = 1.0 if unit_cells else float(norms(cells).max())
-    point_norms = norms(points) * cell_norm
-    bound = ScreenBound(
-        slack=screen_error_bound(channels) * point_norms,
-        exact_slack=2 * float32_error_bound(channels) * point_norms,
-    )
-    return _screen_blocks(
-        points, cells, points.bfloat16(), cells.bfloat16(), bound, test, max_chunk_bytes
-    )
+    """The float32 ratio test decided from the full bf16 product (bound:
+    :func:`~.screen_bounds.bfloat16_operands`)."""
+    bound, point_rows, cell_rows = bfloat16_operands(points, cells)
+    return _screen_blocks(points, cells, point_rows, cell_rows, bound, test, max_chunk_bytes)
 
 
 def screen_subspace(
@@ -374,7 +360,7 @@ def _match_rows(
     point_rows, cell_rows = _as_rows(points, mean, dtype), _as_rows(cells, mean, dtype)
     screened = None
     if screen == "bfloat16":
-        screened = screen_bfloat16(point_rows, cell_rows, test, max_chunk_bytes, center)
+        screened = screen_bfloat16(point_rows, cell_rows, test, max_chunk_bytes)
     elif screen in ("subspace", "subspace_bf16"):
         product_dtype = torch.bfloat16 if screen == "subspace_bf16" else torch.float32
         screened = screen_subspace(point_rows, cell_rows, test, max_chunk_bytes, product_dtype)

@@ -64,6 +64,53 @@ def screen_error_bound(num_channels: int) -> float:
     return 3.1 * _BF16_U + 2 * _BF16_U**2 + num_channels * _F32_U
 
 
+#: Rows converted to bfloat16 at a time by :func:`bfloat16_operands` (cache-sized float32 slices).
+_SPLIT_ROWS = 1024
+
+
+def _bfloat16_split(x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``x (n, C)`` rounded to bfloat16, the norms of its rows and of their rounding residuals
+    ``x - bf16(x)`` (exact in float32), a cache-sized slice at a time."""
+    rounded = x.new_empty(x.shape, dtype=torch.bfloat16)
+    row_norms, residual_norms = x.new_empty(len(x)), x.new_empty(len(x))
+    for i in range(0, len(x), _SPLIT_ROWS):
+        part = slice(i, i + _SPLIT_ROWS)
+        rounded[part].copy_(x[part])
+        row_norms[part] = norms(x[part])
+        residual_norms[part] = norms(x[part] - rounded[part].float())
+    return rounded, row_norms, residual_norms
+
+
+def bfloat16_operands(points: Tensor, cells: Tensor) -> tuple[ScreenBound, Tensor, Tensor]:
+    """The bound and the bf16 operands of the full bf16 product of ``points (n, C)`` and
+    ``cells (hw, C)``.
+
+    With ``x_h = bf16(x)`` and ``d_x = x - x_h``, ``a.b - a_h.b_h = d_a.b + a_h.d_b``, so rounding
+    the operands moves an entry by at most ``|d_a||b| + |a_h||d_b|`` (Cauchy-Schwarz), with the
+    residual norms measured: about ``0.42 u |x|`` for hypercolumns, against the worst case
+    ``u |x|`` per operand that :func:`screen_error_bound` assumes. The float32 accumulation of
+    the ``K`` exact bf16 products adds at most ``1.05 K 2^-24 |a_h||b_h|`` and the rounding of
+    the result to bf16 ``u`` of it, with ``|x_h| <= (1 + u)|x|``: ``(1.02 u + 1.1 K 2^-24)
+    |a||b|`` in all. The measured norms get 1 % for their own float32 rounding. The bound is
+    one slack per row (:class:`ScreenBound`, the cheapest for the row passes), with ``|b| <= max
+    |b|``, ``|d_b| <= max |d_b|`` (the residual norms of the cells vary little) and ``|a_h| <=
+    |a| + |d_a|``.
+    """
+    channels = points.shape[1]
+    point_h, point_norms, point_residuals = _bfloat16_split(points)
+    cell_h, cell_norms, cell_residuals = _bfloat16_split(cells)
+    cell_norm, cell_residual = (
+        float(x.max()) if len(cells) else 0.0 for x in (cell_norms, cell_residuals)
+    )
+    rounding = 1.02 * _BF16_U + 1.1 * channels * _F32_U
+    slack = (1.01 * point_residuals + rounding * point_norms) * cell_norm
+    slack += 1.01 * (point_norms + point_residuals) * cell_residual
+    bound = ScreenBound(
+        slack=slack, exact_slack=2 * float32_error_bound(channels) * point_norms * cell_norm
+    )
+    return bound, point_h, cell_h
+
+
 def float32_error_bound(num_channels: int) -> float:
     """Bound ``|float32 dot product - exact| <= g * |a| * |b|`` for ``K`` channels: ``K u``
     (recursive summation, first order, Cauchy-Schwarz), 5 % added for the second order."""

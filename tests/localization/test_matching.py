@@ -186,6 +186,31 @@ def test_screen_error_bound_holds():
     assert error.abs().max() > 0.1 * bound.max()  # the bound is not vacuous
 
 
+def test_bfloat16_operands_bound_holds_and_is_tighter():
+    """The bf16 screen's bound from the measured rounding residuals holds against the exact
+    product (rows equal to columns: every term positive, the worst case of Cauchy-Schwarz), is
+    attained to a good fraction somewhere, and is well below the worst-case bound."""
+    g = torch.Generator().manual_seed(3)
+    C = 512
+    cells = torch.randn(300, C, generator=g) * torch.rand(300, 1, generator=g) * 10
+    points = torch.cat([torch.randn(200, C, generator=g), cells[:100] * 0.3, cells[:20].abs()])
+    bound, point_h, cell_h = screen_bounds.bfloat16_operands(points, cells)
+    assert point_h.dtype == cell_h.dtype == torch.bfloat16
+    assert torch.equal(point_h, points.bfloat16()) and torch.equal(cell_h, cells.bfloat16())
+    screened = (point_h @ cell_h.T).double()  # rounded to bf16, as the screen's product
+    error = (screened - points.double() @ cells.double().T).abs()
+    assert bound.row_residual is None and bound.cell_residual is None  # one slack per row
+    entry = bound.slack[:, None].double()
+    assert (error <= entry).all()
+    assert (error / entry).max() > 0.3  # not vacuous
+    worst = screen_bounds.screen_error_bound(C) * points.norm(dim=1, keepdim=True)
+    assert (entry <= 0.75 * worst * cells.norm(dim=1).max()).all()
+    float32 = (points @ cells.T).double()
+    assert (
+        (float32 - points.double() @ cells.double().T).abs() <= bound.exact_slack[:, None] / 2
+    ).all()
+
+
 @pytest.mark.parametrize("product_dtype", [torch.float32, torch.bfloat16])
 def test_subspace_bound_holds(product_dtype):
     """|S' - S| <= a_i b_j + slack_i against the exact product, and every float32 product of
