@@ -2,8 +2,9 @@
 
 Localizes the ``dran demo`` street (``export_benchmark(seed, num_db=40, queries_per_condition=10,
 image_size=(640, 480))``, the embedded weights, ``lm_iters`` 30, ``lm_damping`` 1e-2, mode full)
-for each seed, plus junk queries (noise, mirrored and upside-down versions of some queries), and
-writes one record per query (``QueryResult.to_record`` with its errors) to ``--records``. The
+for each seed, plus junk queries (noise, left-right and top-bottom mirrored versions of some
+queries), and writes one record per query (``QueryResult.to_record`` with its errors) to
+``--records``. The
 table then re-judges the records with the default ``ReliabilityRule`` and with each of its
 bounds relaxed, so that what each bound contributes shows:
 
