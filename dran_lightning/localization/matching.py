@@ -28,8 +28,9 @@ Three paths compute it:
     measured rounding residuals of both operands (:func:`bfloat16_operands`), fast only where
     bf16 is native;
 
-- the recomputation (:func:`recompute`): the undecided rows (typically well under 1 %) through
-  the exact path in float32.
+- the recomputation (:func:`recompute`): the undecided rows (from well under 1 % to about 10 %
+  of them, by how many cells lie near a row's ratio-test threshold) through the exact path in
+  float32.
 
 Screened, the decisions are those of the plain float32 product (up to float32 rounding, like any
 other summation order); which screen is fastest depends on the hardware (:func:`resolve_screen`,
