@@ -28,6 +28,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import NamedTuple
 
 import torch
 from kornia.geometry.conversions import vector_to_skew_symmetric_matrix
@@ -79,6 +80,20 @@ class LMResult:
     def failed(self) -> torch.Tensor:
         """(B,) bool: too few points, singular or NaN."""
         return self.status >= LMStatus.TOO_FEW_POINTS
+
+
+class _System(NamedTuple):
+    """The Gauss-Newton system at one pose: gradient ``g (B, 6)``, Hessian ``H (B, 6, 6)``, and
+    the residuals ``r (B, N, C)``, ``rho``, ``drho`` (``rho'``), the LM's weights ``rho' c`` and
+    ``valid`` (each ``(B, N)``) it comes from."""
+
+    g: torch.Tensor
+    H: torch.Tensor
+    r: torch.Tensor
+    rho: torch.Tensor
+    drho: torch.Tensor
+    weights: torch.Tensor
+    valid: torch.Tensor
 
 
 @dataclass(frozen=True)
@@ -218,6 +233,15 @@ class FeatureMetricLM(nn.Module):
         w_unc = torch.where(valid, W_ref * sample_map(C_q, p2d)[..., 0], 0)
         return r, dF, rho, drho, w_unc, valid, p3d_cam
 
+    def _system(self, pose, inputs) -> _System:
+        """The undamped Gauss-Newton system at ``pose`` (``inputs`` as :meth:`_inputs` gives
+        them), the one every iteration solves and :meth:`covariance` inverts."""
+        r, dF, rho, drho, w_unc, valid, p3d_cam = self._residuals(pose, *inputs, True)
+        J_p2d = self.jacobian_fn(inputs[5], pose, inputs[0], p3d_cam)
+        weights = drho * w_unc
+        g, H = normal_equations(r, dF, J_p2d, weights)
+        return _System(g, H, r, rho, drho, weights, valid)
+
     @staticmethod
     def _mean_cost(rho: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         return torch.where(valid, rho, 0).sum(-1) / valid.sum(-1).clamp(min=1)
@@ -246,19 +270,18 @@ class FeatureMetricLM(nn.Module):
             mask: optional extra validity of the points, (B, N) bool.
         """
         inputs, pose = self._inputs(p3d, F_ref, W_ref, F_q, C_q, camera, T_init, mask)
-        p3d, camera = inputs[0], inputs[5]
         dtype, device = F_q.dtype, F_q.device
         lambda_ = self.dampingnet().to(device, dtype)
-        B = p3d.shape[0]
+        B = inputs[0].shape[0]
         failed = torch.zeros(B, dtype=torch.bool, device=device)
         status = torch.full((B,), int(LMStatus.MAX_ITERS), dtype=torch.long, device=device)
         costs = []
         for i in range(self.num_iters):
-            r, dF, rho, drho, w_unc, valid, p3d_cam = self._residuals(pose, *inputs, True)
-            costs.append(self._mean_cost(rho, valid))
-            J_p2d = self.jacobian_fn(camera, pose, p3d, p3d_cam)
-            g, H = normal_equations(r, dF, J_p2d, drho * w_unc)
-            delta, g, failed, status = self._damped_step(g, H, lambda_, valid, failed, status)
+            system = self._system(pose, inputs)
+            costs.append(self._mean_cost(system.rho, system.valid))
+            delta, g, failed, status = self._damped_step(
+                system.g, system.H, lambda_, system.valid, failed, status
+            )
             pose = pose.retract(delta)
 
             # |dw| is the angle of exp(dw): the reference's T_delta.magnitude() without arccos
@@ -297,18 +320,14 @@ class FeatureMetricLM(nn.Module):
         """The system and pose covariance at ``pose`` (B,) (e.g. ``forward(...).pose``); the
         arguments as in :meth:`forward`. See :class:`LMCovariance`."""
         inputs, pose = self._inputs(p3d, F_ref, W_ref, F_q, C_q, camera, pose, mask)
-        r, dF, _, drho, w_unc, valid, p3d_cam = self._residuals(pose, *inputs, True)
-        J_p2d = self.jacobian_fn(inputs[5], pose, inputs[0], p3d_cam)
-        w = drho * w_unc
-        _, H = normal_equations(r, dF, J_p2d, w)
-        H64 = H.double()
-        dof = r.shape[-1] * torch.where(valid, drho, 0).double().sum(-1) - 6
-        sigma2 = (w * r.square().sum(-1)).double().sum(-1) / dof.clamp(min=1)
-        L, info = torch.linalg.cholesky_ex(H64)
+        x = self._system(pose, inputs)
+        dof = x.r.shape[-1] * torch.where(x.valid, x.drho, 0).double().sum(-1) - 6
+        sigma2 = (x.weights * x.r.square().sum(-1)).double().sum(-1) / dof.clamp(min=1)
+        L, info = torch.linalg.cholesky_ex(x.H.double())
         inverse = torch.cholesky_inverse(L)
         bad = (info != 0) | (dof <= 0) | ~torch.isfinite(sigma2)
         covariance = torch.where(bad[:, None, None], torch.inf, sigma2[:, None, None] * inverse)
-        return LMCovariance(H, covariance, sigma2, valid.sum(-1))
+        return LMCovariance(x.H, covariance, sigma2, x.valid.sum(-1))
 
     def _damped_step(self, g, H, lambda_, valid, failed, status):
         """The LM step (B, 6) from g (B, 6) and H (B, 6, 6), with the failure bookkeeping.
