@@ -26,25 +26,32 @@
 #else
 #define CLONES
 #endif
+/* The helpers are forced inline, so that every clone compiles them for its own ISA (a plain
+ * `static inline` helper is compiled once, for the baseline ISA, and called from each clone). */
+#if defined(__GNUC__) || defined(__clang__)
+#define INLINE inline __attribute__((always_inline))
+#else
+#define INLINE inline
+#endif
 
 #define BLOCK 64 /* cells per vectorised step of the maximum and of the candidates' scan */
 #define LANES 16 /* partial sums of a float32 dot product */
 
 /* Integers that order like the values they encode (finite values; -0 ranks as +0). */
-static inline int16_t bf16_key(uint16_t bits) {
+static INLINE int16_t bf16_key(uint16_t bits) {
     int16_t s = (int16_t)bits;
     int16_t key = (int16_t)(s ^ ((s >> 15) & 0x7fff));
     return bits == 0x8000 ? 0 : key;
 }
 
-static inline int32_t f32_key(float f) {
+static INLINE int32_t f32_key(float f) {
     int32_t s;
     memcpy(&s, &f, sizeof s);
     int32_t key = s ^ ((s >> 31) & 0x7fffffff);
     return s == INT32_MIN ? 0 : key;
 }
 
-static inline float bf16_value(uint16_t bits) {
+static INLINE float bf16_value(uint16_t bits) {
     uint32_t u = (uint32_t)bits << 16;
     float f;
     memcpy(&f, &u, sizeof f);
@@ -52,7 +59,7 @@ static inline float bf16_value(uint16_t bits) {
 }
 
 /* First index of the row maximum. */
-static inline int64_t argmax_bf16(const uint16_t *x, int64_t n) {
+static INLINE int64_t argmax_bf16(const uint16_t *x, int64_t n) {
     int16_t top = INT16_MIN;
     int64_t start = 0, full = n - n % BLOCK;
     for (int64_t b = 0; b < full; b += BLOCK) {
@@ -77,7 +84,7 @@ static inline int64_t argmax_bf16(const uint16_t *x, int64_t n) {
 }
 
 /* The row maximum as an ordering key (see f32_key). */
-static inline int32_t max_key(const float *x, int64_t n) {
+static INLINE int32_t max_key(const float *x, int64_t n) {
     int32_t top = INT32_MIN;
     for (int64_t j = 0; j < n; ++j) {
         int32_t key = f32_key(x[j]);
@@ -88,7 +95,7 @@ static inline int32_t max_key(const float *x, int64_t n) {
 
 /* First index of the row maximum: the first block of BLOCK cells that reaches it, then the
  * cell within that block. */
-static inline int64_t argmax_f32(const float *x, int64_t n) {
+static INLINE int64_t argmax_f32(const float *x, int64_t n) {
     int32_t top = INT32_MIN;
     int64_t start = 0;
     for (int64_t b = 0; b < n; b += BLOCK) {
@@ -102,14 +109,14 @@ static inline int64_t argmax_f32(const float *x, int64_t n) {
     return start;
 }
 
-static inline float key_value(int32_t key) {
+static INLINE float key_value(int32_t key) {
     int32_t bits = key >= 0 ? key : key ^ 0x7fffffff;
     float f;
     memcpy(&f, &bits, sizeof f);
     return f;
 }
 
-static inline float dot(const float *a, const float *b, int64_t n) {
+static INLINE float dot(const float *a, const float *b, int64_t n) {
     float acc[LANES] = {0};
     int64_t full = n - n % LANES;
     for (int64_t i = 0; i < full; i += LANES)
@@ -150,7 +157,7 @@ CLONES static void bf16_row(const Pass *p, int64_t i, float *scratch) {
 
 /* matching.decide_rows for one float32 row `x` (a bf16 row is converted first), with the
  * scratch `upper` of `cols` floats; the entry bound is a * b[j] + c (b = NULL: c). */
-static inline void screen_row(const Pass *p, int64_t i, const float *x, float *upper) {
+static INLINE void screen_row(const Pass *p, int64_t i, const float *x, float *upper) {
     const float *r = p->r + i * p->ldr, *b = p->cell_res;
     const float c = p->slack[i], a = b ? p->row_res[i] : 0.0f;
     const int64_t n = p->cols;
