@@ -28,9 +28,11 @@ Three paths compute it:
     measured rounding residuals of both operands (:func:`bfloat16_operands`), fast only where
     bf16 is native;
 
-- the recomputation (:func:`recompute`): the undecided rows (from well under 1 % to about 10 %
-  of them, by how many cells lie near a row's ratio-test threshold) through the exact path in
-  float32.
+- the undecided rows (from well under 1 % to about 10 % of them with the bf16 screen, by how
+  many cells lie near a row's ratio-test threshold; more with a subspace): the compiled passes
+  resolve them in the screen's own pass, computing in float32 only the band of cells whose
+  bound straddles the row's threshold (:func:`.native.screen_rows`); otherwise
+  :func:`recompute` takes them through the exact path in float32.
 
 Screened, the decisions are those of the plain float32 product (up to float32 rounding, like any
 other summation order); which screen is fastest depends on the hardware (:func:`resolve_screen`,
@@ -239,10 +241,11 @@ def decide_rows(
     fails when the lower count reaches ``k``, and is undecided otherwise (the caller recomputes
     it, :func:`recompute`). The best cell of a passing row is the best, in float32, of the cells
     with ``S' + e >= v - s``: only they can reach the row's maximum (ties go to the first cell).
-    The compiled passes (:mod:`.native`) give the same decisions.
+    The compiled passes (:mod:`.native`) give the same decisions and resolve the undecided rows
+    themselves (``native.screen_rows(resolve=True)``: none is left to recompute).
     """
     if native.usable(sim):
-        return ScreenedRows(*native.screen_rows(points, sim, cells, bound, test))
+        return ScreenedRows(*native.screen_rows(points, sim, cells, bound, test, resolve=True))
     step = len(sim) if sim.is_cuda else _pass_rows(sim.shape[1], DECIDE_BLOCK_BYTES)
     shape = (min(step, len(sim)), sim.shape[1])
     scratch = (*(sim.new_empty(shape, dtype=torch.float32) for _ in range(2)),)
@@ -365,6 +368,8 @@ def _match_rows(
     elif screen in ("subspace", "subspace_bf16"):
         product_dtype = torch.bfloat16 if screen == "subspace_bf16" else torch.float32
         screened = screen_subspace(point_rows, cell_rows, test, max_chunk_bytes, product_dtype)
+        if screened is None and screen == "subspace_bf16":  # no small subspace: all of it in bf16
+            screened = screen_bfloat16(point_rows, cell_rows, test, max_chunk_bytes)
     if screened is None:
         return match_exact(point_rows, cell_rows, test, max_chunk_bytes)
     return recompute(screened, point_rows, cell_rows, test, max_chunk_bytes)

@@ -1,10 +1,10 @@
 """Compiled row passes of matching on the CPU (``rowpass.c``), optional.
 
 After a correlation block, matching reduces every row: its first maximum, the counts of the ratio
-test and, when screening, the float32 rescoring of the cells that can reach the peak
-(:mod:`.matching`). In torch each of these is a pass over the block of its own; the compiled
-passes do them row by row while the row is in the cache, on ``torch.get_num_threads()``
-threads, without the GIL.
+test and, when screening, the float32 rescoring of the cells that can reach the peak and of the
+band of cells that decides a row the bound leaves open (:mod:`.matching`). In torch each of
+these is a pass over the block of its own; the compiled passes do them row by row while the row
+is in the cache, on ``torch.get_num_threads()`` threads, without the GIL.
 
 ``rowpass.c`` is an ordinary extension module, ``dran_lightning.localization._rowpass``, built
 when the package is installed (``setup.py``, optional: an install without a C compiler skips it)
@@ -94,10 +94,20 @@ def bf16_rows(sim: Tensor, k: int, ratio2: float) -> tuple[Tensor, Tensor, Tenso
     return best, cell, passed
 
 
-def screen_rows(points: Tensor, sim: Tensor, cells: Tensor, bound, test) -> tuple[Tensor, ...]:
+def screen_rows(
+    points: Tensor, sim: Tensor, cells: Tensor, bound, test, resolve: bool = False
+) -> tuple[Tensor, ...]:
     """``matching.decide_rows`` of the screened block ``sim (n, hw)`` (bf16 or float32) with the
     float32 ``points (n, C)`` and ``cells (hw, C)``, a ``matching.ScreenBound`` and a
-    ``matching.RatioTest``: best, cell, passed, undecided, each ``(n,)``."""
+    ``matching.RatioTest``: best, cell, passed, undecided, each ``(n,)``.
+
+    ``resolve``: the rows the bound leaves undecided are decided here, in float32 (best and cell
+    then the row's float32 maximum): with the row's maximum ``m`` from the cells that can reach
+    it, the cells with ``S' - e > ratio2 m`` are surely above the threshold, those with ``S' + e
+    <= ratio2 m`` surely not, and only the band between them is computed, each cell's row read
+    once for up to 128 waiting rows (about 2 % of the cells of a row at the factor 0.12, far
+    fewer at 0.003, against all of them in ``matching.recompute``). Rows whose band memory cannot
+    be allocated stay undecided."""
     _check_block(sim)
     n, hw = sim.shape
     channels = points.shape[-1] if points.ndim == 2 else -1
@@ -121,7 +131,7 @@ def screen_rows(points: Tensor, sim: Tensor, cells: Tensor, bound, test) -> tupl
             sim.data_ptr(), sim.dtype == torch.bfloat16, n, hw, sim.stride(0), test.ratio2,
             test.k, points.data_ptr(), points.stride(0), cells.data_ptr(), cells.stride(0),
             channels, bound.slack.data_ptr(), bound.exact_slack.data_ptr(), *residuals,
-            best.data_ptr(), cell.data_ptr(), passed.data_ptr(), undecided.data_ptr(),
+            int(resolve), best.data_ptr(), cell.data_ptr(), passed.data_ptr(), undecided.data_ptr(),
             torch.get_num_threads(),
         )  # fmt: skip
     return best, cell, passed, undecided

@@ -82,7 +82,8 @@ class LocalizerOptions:
         match_screen: how the float32 correlation is screened (the matches are the plain
             float32 product's either way, ``matching``): "auto" (the fastest on this hardware,
             ``matching.resolve_screen``), "subspace" (a product in the rows' leading principal
-            directions, bounded by the residuals; "subspace_bf16": that product in bf16),
+            directions, bounded by the residuals; "subspace_bf16": that product in bf16, or
+            the full bf16 product where the rows have no small subspace),
             "bfloat16" (the full bf16 product with its rounding bound) or "none" (the plain
             product). The bf16 screens are fast only where bf16 is native.
         match_chunk_bytes: bound on the similarity block held at once.

@@ -6,8 +6,10 @@
  *
  * Each row of the block is reduced while it sits in the cache (a 49152-cell row is 96 KB in
  * bf16): one pass for the first maximum, then the counts of the ratio test, then (screening
- * only) the float32 rescoring of the cells that can reach the peak. Torch needs a float32 copy,
- * a max with indices, comparisons, sums and gathers for the same, each a pass of its own.
+ * only) the float32 rescoring of the cells that can reach the peak, and for a row the bound
+ * leaves undecided the float32 similarities of the cells whose bound straddles its threshold
+ * (Group). Torch needs a float32 copy, a max with indices, comparisons, sums and gathers for the
+ * same, each a pass of its own, and recomputes an undecided row over all its cells.
  *
  * Arithmetic: built with -ffp-contract=off, so that `a * b + c` and `x + e` round like the
  * float32 tensor operations they replace; comparisons are exact, so the counts equal torch's.
@@ -135,16 +137,38 @@ typedef struct {
     int64_t ldr, ldq, channels;
     const float *slack, *exact_slack; /* per row */
     const float *row_res, *cell_res;  /* per row and per cell, or NULL */
+    int resolve;                      /* screening: resolve the undecided rows (see Group) */
     float *best;
     int64_t *cell;
     uint8_t *passed, *undecided;
 } Pass;
 
-/* One row's pass, with a scratch of 2 * cols floats. */
-typedef void (*RowFn)(const Pass *, int64_t, float *);
+#define GROUP 128 /* undecided rows resolved together (at most 255: uint8 indices) */
+
+/* Undecided rows of one thread waiting for the float32 similarities of their band: the cells
+ * whose bounds straddle the row's float32 threshold t (S' - e <= t < S' + e). Each row's band
+ * is a list of cells; flush_group() visits the cells in order and computes, for each, the
+ * products with every waiting row whose band holds it, so that a cell row is read from memory
+ * once per group instead of once per row. */
+typedef struct {
+    int count;
+    int64_t row[GROUP], surely[GROUP], start[GROUP + 1];
+    float t[GROUP];
+    int32_t *band;     /* GROUP * cols: the rows' bands, one after the other */
+    int32_t *offset;   /* cols + 1: the bands inverted, per cell ... */
+    uint8_t *waiting;  /* GROUP * cols: ... the waiting rows (indices into row[]) */
+} Group;
+
+typedef struct {
+    float *upper, *row; /* cols floats each */
+    Group *group;       /* NULL: undecided rows stay undecided */
+} Scratch;
+
+/* One row's pass. */
+typedef void (*RowFn)(const Pass *, int64_t, Scratch *);
 
 /* The bf16 correlation's own ratio test: best, first best cell, fewer than k above ratio2 * best. */
-CLONES static void bf16_row(const Pass *p, int64_t i, float *scratch) {
+CLONES static void bf16_row(const Pass *p, int64_t i, Scratch *scratch) {
     (void)scratch;
     const uint16_t *x = (const uint16_t *)p->sim + i * p->ld;
     int64_t c = argmax_bf16(x, p->cols), above = 0;
@@ -155,12 +179,96 @@ CLONES static void bf16_row(const Pass *p, int64_t i, float *scratch) {
     p->passed[i] = above < p->k;
 }
 
+/* The float32 maximum of row i and its first cell: among the cells whose S' + e (`upper`) can
+ * reach `reach`, the float32 value at the screen's peak minus the rounding slack. */
+static INLINE void row_maximum(const Pass *p, int64_t i, const float *upper, int64_t peak,
+                               float at_peak, float reach, float *best, int64_t *cell) {
+    const float *r = p->r + i * p->ldr;
+    const int64_t n = p->cols;
+    float top = at_peak;
+    int64_t first = peak;
+    for (int64_t s = 0; s < n; s += BLOCK) {
+        int64_t end = s + BLOCK < n ? s + BLOCK : n, any = 0;
+        for (int64_t j = s; j < end; ++j) any += upper[j] >= reach;
+        for (int64_t j = s; any && j < end; ++j) {
+            if (!(upper[j] >= reach) || j == peak) continue;
+            float v = dot(r, p->q + j * p->ldq, p->channels);
+            if (v > top || (v == top && j < first)) {
+                top = v;
+                first = j;
+            }
+        }
+    }
+    *best = top;
+    *cell = first;
+}
+
+/* The float32 similarities of the waiting rows' bands, cell by cell, then their decisions. */
+static INLINE void flush_group(const Pass *p, Group *g) {
+    const int64_t n = p->cols;
+    int64_t above[GROUP] = {0};
+    if (g->count == 0) return;
+    memset(g->offset, 0, (size_t)(n + 1) * sizeof *g->offset);
+    for (int w = 0; w < g->count; ++w)
+        for (int64_t e = g->start[w]; e < g->start[w + 1]; ++e) ++g->offset[g->band[e] + 1];
+    for (int64_t j = 0; j < n; ++j) g->offset[j + 1] += g->offset[j];
+    for (int w = 0; w < g->count; ++w) /* offset[j] runs to the end of cell j's list ... */
+        for (int64_t e = g->start[w]; e < g->start[w + 1]; ++e)
+            g->waiting[g->offset[g->band[e]]++] = (uint8_t)w;
+    for (int64_t j = 0, begin = 0; j < n; begin = g->offset[j++]) { /* ... and back to its start */
+        const float *q = p->q + j * p->ldq;
+        for (int64_t e = begin; e < g->offset[j]; ++e) {
+            int w = g->waiting[e];
+            above[w] += dot(p->r + g->row[w] * p->ldr, q, p->channels) > g->t[w];
+        }
+    }
+    for (int w = 0; w < g->count; ++w) {
+        p->passed[g->row[w]] = (uint8_t)(g->surely[w] + above[w] < p->k);
+        p->undecided[g->row[w]] = 0;
+    }
+    g->count = 0;
+}
+
+/* Resolve undecided row i (float32 row `x`, `upper` = S' + e): its float32 maximum m, then with
+ * t = ratio2 * m the count of cells surely above t (S' - e > t) and the band; a row the two
+ * counts decide is done, the others wait in the group for the similarities of their band. */
+static INLINE void resolve_row(const Pass *p, int64_t i, const float *x, const float *upper,
+                               int64_t peak, float at_peak, Group *g) {
+    const float *b = p->cell_res;
+    const float c = p->slack[i], a = b ? p->row_res[i] : 0.0f;
+    const int64_t n = p->cols;
+    float best;
+    int64_t cell, surely = 0, width = 0;
+    row_maximum(p, i, upper, peak, at_peak, at_peak - p->exact_slack[i], &best, &cell);
+    p->best[i] = best;
+    p->cell[i] = cell;
+    float t = p->ratio2 * best;
+    int32_t *band = g->band + g->start[g->count]; /* start[0] stays 0 */
+    for (int64_t j = 0; j < n; ++j) {
+        float lower = b ? x[j] - (a * b[j] + c) : x[j] - c;
+        surely += lower > t;
+        band[width] = (int32_t)j;
+        width += !(lower > t) & (upper[j] > t);
+    }
+    if (surely >= p->k || surely + width < p->k) { /* decided without the band */
+        p->passed[i] = (uint8_t)(surely < p->k);
+        p->undecided[i] = 0;
+        return;
+    }
+    g->row[g->count] = i;
+    g->surely[g->count] = surely;
+    g->t[g->count] = t;
+    g->start[g->count + 1] = g->start[g->count] + width;
+    if (++g->count == GROUP) flush_group(p, g);
+}
+
 /* matching.decide_rows for one float32 row `x` (a bf16 row is converted first), with the
  * scratch `upper` of `cols` floats; the entry bound is a * b[j] + c (b = NULL: c). */
-static INLINE void screen_row(const Pass *p, int64_t i, const float *x, float *upper) {
+static INLINE void screen_row(const Pass *p, int64_t i, const float *x, Scratch *scratch) {
     const float *r = p->r + i * p->ldr, *b = p->cell_res;
     const float c = p->slack[i], a = b ? p->row_res[i] : 0.0f;
     const int64_t n = p->cols;
+    float *upper = scratch->upper;
     int64_t peak = argmax_f32(x, n), maybe_above = 0;
     float at_peak = dot(r, p->q + peak * p->ldq, p->channels);
     float reach = at_peak - p->exact_slack[i], t_pass = p->ratio2 * reach;
@@ -188,37 +296,26 @@ static INLINE void screen_row(const Pass *p, int64_t i, const float *x, float *u
         p->undecided[i] = (uint8_t)(surely_above < p->k);
         p->best[i] = x[peak];
         p->cell[i] = peak;
+        if (p->undecided[i] && scratch->group)
+            resolve_row(p, i, x, upper, peak, at_peak, scratch->group);
         return;
     }
     p->undecided[i] = 0;
-    /* the best in float32 of the cells that can reach the maximum: S' + e >= reach */
-    float top = at_peak;
-    int64_t first = peak;
-    for (int64_t s = 0; s < n; s += BLOCK) {
-        int64_t end = s + BLOCK < n ? s + BLOCK : n, any = 0;
-        for (int64_t j = s; j < end; ++j) any += upper[j] >= reach;
-        for (int64_t j = s; any && j < end; ++j) {
-            if (!(upper[j] >= reach) || j == peak) continue;
-            float v = dot(r, p->q + j * p->ldq, p->channels);
-            if (v > top || (v == top && j < first)) {
-                top = v;
-                first = j;
-            }
-        }
-    }
-    p->best[i] = top;
-    p->cell[i] = first;
+    row_maximum(p, i, upper, peak, at_peak, reach, &p->best[i], &p->cell[i]);
 }
 
-CLONES static void screen_row_f32(const Pass *p, int64_t i, float *scratch) {
+CLONES static void screen_row_f32(const Pass *p, int64_t i, Scratch *scratch) {
     screen_row(p, i, (const float *)p->sim + i * p->ld, scratch);
 }
 
-CLONES static void screen_row_bf16(const Pass *p, int64_t i, float *scratch) {
+CLONES static void screen_row_bf16(const Pass *p, int64_t i, Scratch *scratch) {
     const uint16_t *x = (const uint16_t *)p->sim + i * p->ld;
-    float *row = scratch + p->cols;
-    for (int64_t j = 0; j < p->cols; ++j) row[j] = bf16_value(x[j]);
-    screen_row(p, i, row, scratch);
+    for (int64_t j = 0; j < p->cols; ++j) scratch->row[j] = bf16_value(x[j]);
+    screen_row(p, i, scratch->row, scratch);
+}
+
+CLONES static void flush(const Pass *p, Scratch *scratch) {
+    if (scratch->group) flush_group(p, scratch->group);
 }
 
 typedef struct {
@@ -228,15 +325,45 @@ typedef struct {
     int failed; /* no memory for the scratch */
 } Chunk;
 
+/* The group of a thread, or NULL where its memory cannot be had (its rows then stay undecided,
+ * and matching.recompute takes them). */
+static Group *new_group(int64_t cols) {
+    Group *g = calloc(1, sizeof *g);
+    if (g == NULL) return NULL;
+    g->band = malloc((size_t)GROUP * cols * sizeof *g->band);
+    g->offset = malloc((size_t)(cols + 1) * sizeof *g->offset);
+    g->waiting = malloc((size_t)GROUP * cols);
+    if (g->band && g->offset && g->waiting) return g;
+    free(g->band);
+    free(g->offset);
+    free(g->waiting);
+    free(g);
+    return NULL;
+}
+
+static void free_group(Group *g) {
+    if (g == NULL) return;
+    free(g->band);
+    free(g->offset);
+    free(g->waiting);
+    free(g);
+}
+
 static void *run_chunk(void *arg) {
     Chunk *chunk = (Chunk *)arg;
-    float *scratch = malloc(2 * (size_t)chunk->pass->cols * sizeof *scratch);
-    if (scratch == NULL) {
+    const Pass *p = chunk->pass;
+    Scratch scratch = {malloc(2 * (size_t)p->cols * sizeof(float)), NULL,
+                       p->resolve ? new_group(p->cols) : NULL};
+    if (scratch.upper == NULL) {
         chunk->failed = 1;
+        free_group(scratch.group);
         return NULL;
     }
-    for (int64_t i = chunk->begin; i < chunk->end; ++i) chunk->fn(chunk->pass, i, scratch);
-    free(scratch);
+    scratch.row = scratch.upper + p->cols;
+    for (int64_t i = chunk->begin; i < chunk->end; ++i) chunk->fn(p, i, &scratch);
+    flush(p, &scratch);
+    free(scratch.upper);
+    free_group(scratch.group);
     return NULL;
 }
 
@@ -288,16 +415,16 @@ static PyObject *py_bf16_rows(PyObject *self, PyObject *args) {
 }
 
 /* screen_rows(sim, sim_is_bf16, rows, cols, ld, ratio2, k, r, ldr, q, ldq, channels, slack,
- * exact_slack, row_res, cell_res, best, cell, passed, undecided, threads): addresses as ints,
- * row_res = cell_res = 0 for a bound per row. */
+ * exact_slack, row_res, cell_res, resolve, best, cell, passed, undecided, threads): addresses as
+ * ints, row_res = cell_res = 0 for a bound per row. */
 static PyObject *py_screen_rows(PyObject *self, PyObject *args) {
     unsigned long long sim, r, q, slack, exact, row_res, cell_res, best, cell, passed, undecided;
     long long rows, cols, ld, k, ldr, ldq, channels;
     float ratio2;
-    int bf16, threads;
-    if (!PyArg_ParseTuple(args, "KiLLLfLKLKLLKKKKKKKKi", &sim, &bf16, &rows, &cols, &ld, &ratio2,
+    int bf16, resolve, threads;
+    if (!PyArg_ParseTuple(args, "KiLLLfLKLKLLKKKKiKKKKi", &sim, &bf16, &rows, &cols, &ld, &ratio2,
                           &k, &r, &ldr, &q, &ldq, &channels, &slack, &exact, &row_res, &cell_res,
-                          &best, &cell, &passed, &undecided, &threads))
+                          &resolve, &best, &cell, &passed, &undecided, &threads))
         return NULL;
     Pass p = {.sim = (const void *)(uintptr_t)sim, .ld = ld, .cols = cols, .k = k,
               .ratio2 = ratio2, .r = (const float *)(uintptr_t)r,
@@ -305,7 +432,8 @@ static PyObject *py_screen_rows(PyObject *self, PyObject *args) {
               .slack = (const float *)(uintptr_t)slack,
               .exact_slack = (const float *)(uintptr_t)exact,
               .row_res = (const float *)(uintptr_t)row_res,
-              .cell_res = (const float *)(uintptr_t)cell_res, .best = (float *)(uintptr_t)best,
+              .cell_res = (const float *)(uintptr_t)cell_res, .resolve = resolve,
+              .best = (float *)(uintptr_t)best,
               .cell = (int64_t *)(uintptr_t)cell, .passed = (uint8_t *)(uintptr_t)passed,
               .undecided = (uint8_t *)(uintptr_t)undecided};
     RowFn fn = bf16 ? screen_row_bf16 : screen_row_f32;

@@ -259,21 +259,30 @@ def test_screened_matching_takes_the_float32_decisions(
         ]
         + [flat[:, 3 * w + 4].repeat(20, 1)]
     )
-    recomputed = []
-    match_exact = matching.match_exact
+    recomputed, left = [], []  # rows recomputed by the exact path; rows the bound left
+    match_exact, screen_rows = matching.match_exact, native.screen_rows
     monkeypatch.setattr(
         matching, "match_exact", lambda r, *a: recomputed.append(len(r)) or match_exact(r, *a)
     )
+
+    def counted_screen_rows(*args, resolve=False):
+        left.append(int(screen_rows(*args)[3].sum()))
+        return screen_rows(*args, resolve=resolve)
+
+    monkeypatch.setattr(native, "screen_rows", counted_screen_rows)
     for center in (False, True):
         kwargs = dict(factor=0.004, center=center, max_chunk_bytes=6 * h * w * 97)
         exact = match_sparse_to_dense(ref[None], q, **kwargs)
-        recomputed.clear()
+        recomputed.clear(), left.clear()
         screened = match_sparse_to_dense(ref[None], q, screen=screen, **kwargs)
         assert 0 < exact.valid.float().mean() < 1
         assert torch.equal(screened.valid, exact.valid)
         assert torch.equal(screened.cell[exact.valid], exact.cell[exact.valid])
         torch.testing.assert_close(screened.score[exact.valid], exact.score[exact.valid])
-        assert 0 < sum(recomputed) < 0.5 * len(ref)  # undecided rows exist, not all
+        if row_passes == "compiled":  # the compiled passes resolve what the bound leaves
+            assert recomputed == [] and 0 < sum(left) < 0.5 * len(ref)
+        else:
+            assert left == [] and 0 < sum(recomputed) < 0.5 * len(ref)
     assert screened.cell[0, -20:].eq(3 * w + 4).all()
 
 
@@ -309,6 +318,23 @@ def test_subspace_needs_a_small_subspace():
     cells, points = isotropic[:600], isotropic[600:]
     assert screen_bounds.principal_basis(cells, points) is None
     assert screen_bounds.principal_basis(cells[:, :64], points[:, :64]) is None  # C/4 < 32
+
+
+def test_subspace_bf16_without_a_subspace_takes_the_full_bf16_screen(monkeypatch):
+    g = torch.Generator().manual_seed(7)
+    q = low_rank_map(128, 20, 30, rank=16, generator=g)
+    near = q.reshape(128, -1)[:, torch.randint(0, 600, (100,), generator=g)].T
+    ref = torch.cat([near + s * torch.randn(100, 128, generator=g) for s in (0.02, 0.1, 0.5)])
+    calls, screen_bfloat16 = [], matching.screen_bfloat16
+    monkeypatch.setattr(matching, "principal_basis", lambda *a: None)  # no small subspace
+    monkeypatch.setattr(
+        matching, "screen_bfloat16", lambda *a: calls.append(1) or screen_bfloat16(*a)
+    )
+    screened = match_sparse_to_dense(ref[None], q, factor=0.01, screen="subspace_bf16")
+    exact = match_sparse_to_dense(ref[None], q, factor=0.01)
+    assert calls
+    assert torch.equal(screened.valid, exact.valid) and 0 < exact.valid.float().mean() < 1
+    assert torch.equal(screened.cell[exact.valid], exact.cell[exact.valid])
 
 
 def test_auto_screen_follows_the_hardware(monkeypatch):

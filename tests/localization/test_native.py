@@ -104,6 +104,31 @@ def test_screen_rows_equal_the_torch_screen(compiled, dtype, residuals):
     assert torch.equal(cell[passed], (r @ q.T)[passed].argmax(dim=1))
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("residuals", [False, True])
+def test_screen_rows_resolve_what_the_bound_leaves(compiled, dtype, residuals, monkeypatch):
+    """With ``resolve`` the rows the bound cannot decide get the float32 product's decisions, its
+    maximum and first best cell, on threads of several groups of waiting rows each."""
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 3)
+    r, q, sim, bound = screen_problem(dtype, residuals)
+    r, sim = r.repeat(3, 1), sim.repeat(3, 1)  # enough rows for several groups per thread
+    residual = None if bound.row_residual is None else 4 * bound.row_residual.repeat(3)
+    bound = replace(  # looser: more rows left undecided
+        bound, slack=4 * bound.slack.repeat(3), exact_slack=bound.exact_slack.repeat(3),
+        row_residual=residual,
+    )  # fmt: skip
+    test = matching.RatioTest(6, 0.81)
+    left = native.screen_rows(r, sim, q, bound, test)[3]
+    best, cell, passed, undecided = native.screen_rows(r, sim, q, bound, test, resolve=True)
+    exact = matching.match_exact(r, q, test, 2**20)
+    assert left.sum() > 3 * 128 and not undecided.any()  # a full group and a rest per thread
+    assert torch.equal(passed, exact.passed)
+    assert 0.1 < passed[left].float().mean() < 0.9
+    decided = passed | left  # a failing row the screen decided keeps its screened peak
+    assert torch.equal(cell[decided], exact.cell[decided])
+    torch.testing.assert_close(best[decided], exact.best[decided])
+
+
 def test_shapes_are_checked_before_the_c_code(compiled):
     r, q, sim, bound = screen_problem(torch.float32, residuals=True)
     test = matching.RatioTest(6, 0.81)
