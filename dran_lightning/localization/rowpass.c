@@ -144,6 +144,7 @@ typedef struct {
 } Pass;
 
 #define GROUP 128 /* undecided rows resolved together (at most 255: uint8 indices) */
+#define GROUP_BYTES (64 << 20) /* fewer rows per group where rows are longer */
 
 /* Undecided rows of one thread waiting for the float32 similarities of their band: the cells
  * whose bounds straddle the row's float32 threshold t (S' - e <= t < S' + e). Each row's band
@@ -151,12 +152,12 @@ typedef struct {
  * products with every waiting row whose band holds it, so that a cell row is read from memory
  * once per group instead of once per row. */
 typedef struct {
-    int count;
+    int count, capacity; /* capacity: GROUP, or fewer rows of many cells (GROUP_BYTES) */
     int64_t row[GROUP], surely[GROUP], start[GROUP + 1];
     float t[GROUP];
-    int32_t *band;     /* GROUP * cols: the rows' bands, one after the other */
-    int32_t *offset;   /* cols + 1: the bands inverted, per cell ... */
-    uint8_t *waiting;  /* GROUP * cols: ... the waiting rows (indices into row[]) */
+    int32_t *band;    /* capacity * cols: the rows' bands, one after the other */
+    int64_t *offset;  /* cols + 1: the bands inverted, per cell ... */
+    uint8_t *waiting; /* capacity * cols: ... the waiting rows (indices into row[]) */
 } Group;
 
 typedef struct {
@@ -259,7 +260,7 @@ static INLINE void resolve_row(const Pass *p, int64_t i, const float *x, const f
     g->surely[g->count] = surely;
     g->t[g->count] = t;
     g->start[g->count + 1] = g->start[g->count] + width;
-    if (++g->count == GROUP) flush_group(p, g);
+    if (++g->count == g->capacity) flush_group(p, g);
 }
 
 /* matching.decide_rows for one float32 row `x` (a bf16 row is converted first), with the
@@ -330,9 +331,11 @@ typedef struct {
 static Group *new_group(int64_t cols) {
     Group *g = calloc(1, sizeof *g);
     if (g == NULL) return NULL;
-    g->band = malloc((size_t)GROUP * cols * sizeof *g->band);
+    int64_t rows = GROUP_BYTES / (cols * (int64_t)(sizeof *g->band + 1));
+    g->capacity = rows < 1 ? 1 : rows > GROUP ? GROUP : (int)rows;
+    g->band = malloc((size_t)g->capacity * cols * sizeof *g->band);
     g->offset = malloc((size_t)(cols + 1) * sizeof *g->offset);
-    g->waiting = malloc((size_t)GROUP * cols);
+    g->waiting = malloc((size_t)g->capacity * cols);
     if (g->band && g->offset && g->waiting) return g;
     free(g->band);
     free(g->offset);
