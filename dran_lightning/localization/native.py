@@ -34,11 +34,17 @@ def available() -> bool:
     return _rowpass is not None and os.environ.get(NATIVE_ENV, "1") != "0"
 
 
+def isa() -> str | None:
+    """The ISA the compiled passes of this process run (``avx512``, ``avx2`` or ``baseline``:
+    the best the CPU has, at most what ``ATEN_CPU_CAPABILITY`` allows, as torch), or None."""
+    return _rowpass.isa() if available() else None
+
+
 def status() -> str:
     """A few words for a run summary."""
     if _rowpass is None:
         return "torch row passes (the compiled extension was not built at install)"
-    return "compiled row passes" if available() else f"torch row passes ({NATIVE_ENV}=0)"
+    return f"compiled row passes ({isa()})" if available() else f"torch row passes ({NATIVE_ENV}=0)"
 
 
 def usable(sim: Tensor) -> bool:

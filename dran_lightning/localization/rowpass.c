@@ -13,8 +13,10 @@
  *
  * Arithmetic: built with -ffp-contract=off, so that `a * b + c` and `x + e` round like the
  * float32 tensor operations they replace; comparisons are exact, so the counts equal torch's.
- * One build serves every x86-64 CPU: the row functions are cloned for AVX-512, AVX2 and the
- * baseline ISA, and the dynamic loader picks the clone the CPU runs (target_clones).
+ * One build serves every x86-64 CPU: the row functions are compiled for AVX-512, AVX2 and the
+ * baseline ISA (KERNELS), and the module picks once, at import, the best the CPU runs, or the
+ * one ATEN_CPU_CAPABILITY names (avx2, default), as torch does, so that a machine can compute
+ * as a smaller one does (isa() says which).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -23,13 +25,13 @@
 #include <stdlib.h>
 #include <string.h>
 
-#if defined(__x86_64__) && defined(__linux__) && (defined(__GNUC__) || defined(__clang__))
-#define CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#define X86_KERNELS 1
 #else
-#define CLONES
+#define X86_KERNELS 0
 #endif
-/* The helpers are forced inline, so that every clone compiles them for its own ISA (a plain
- * `static inline` helper is compiled once, for the baseline ISA, and called from each clone). */
+/* The helpers are forced inline, so that every kernel compiles them for its own ISA (a plain
+ * `static inline` helper may be compiled once, for the baseline ISA, and called from each). */
 #if defined(__GNUC__) || defined(__clang__)
 #define INLINE inline __attribute__((always_inline))
 #else
@@ -169,7 +171,7 @@ typedef struct {
 typedef void (*RowFn)(const Pass *, int64_t, Scratch *);
 
 /* The bf16 correlation's own ratio test: best, first best cell, fewer than k above ratio2 * best. */
-CLONES static void bf16_row(const Pass *p, int64_t i, Scratch *scratch) {
+static INLINE void bf16_row(const Pass *p, int64_t i, Scratch *scratch) {
     (void)scratch;
     const uint16_t *x = (const uint16_t *)p->sim + i * p->ld;
     int64_t c = argmax_bf16(x, p->cols), above = 0;
@@ -305,19 +307,65 @@ static INLINE void screen_row(const Pass *p, int64_t i, const float *x, Scratch 
     row_maximum(p, i, upper, peak, at_peak, reach, &p->best[i], &p->cell[i]);
 }
 
-CLONES static void screen_row_f32(const Pass *p, int64_t i, Scratch *scratch) {
+static INLINE void screen_row_f32(const Pass *p, int64_t i, Scratch *scratch) {
     screen_row(p, i, (const float *)p->sim + i * p->ld, scratch);
 }
 
-CLONES static void screen_row_bf16(const Pass *p, int64_t i, Scratch *scratch) {
+static INLINE void screen_row_bf16(const Pass *p, int64_t i, Scratch *scratch) {
     const uint16_t *x = (const uint16_t *)p->sim + i * p->ld;
     for (int64_t j = 0; j < p->cols; ++j) scratch->row[j] = bf16_value(x[j]);
     screen_row(p, i, scratch->row, scratch);
 }
 
-CLONES static void flush(const Pass *p, Scratch *scratch) {
+static INLINE void flush(const Pass *p, Scratch *scratch) {
     if (scratch->group) flush_group(p, scratch->group);
 }
+
+typedef void (*FlushFn)(const Pass *, Scratch *);
+
+typedef struct {
+    const char *name;
+    RowFn bf16_row, screen_row_f32, screen_row_bf16;
+    FlushFn flush;
+} Kernels;
+
+/* The row functions compiled for one ISA (`target`: a function attribute, or nothing). */
+#define KERNELS(isa, target)                                                                    \
+    target static void bf16_row_##isa(const Pass *p, int64_t i, Scratch *s) {                 \
+        bf16_row(p, i, s);                                                                      \
+    }                                                                                           \
+    target static void screen_row_f32_##isa(const Pass *p, int64_t i, Scratch *s) {           \
+        screen_row_f32(p, i, s);                                                                \
+    }                                                                                           \
+    target static void screen_row_bf16_##isa(const Pass *p, int64_t i, Scratch *s) {          \
+        screen_row_bf16(p, i, s);                                                               \
+    }                                                                                           \
+    target static void flush_##isa(const Pass *p, Scratch *s) { flush(p, s); }                 \
+    static const Kernels kernels_##isa = {#isa, bf16_row_##isa, screen_row_f32_##isa,          \
+                                          screen_row_bf16_##isa, flush_##isa};
+
+#if X86_KERNELS
+KERNELS(avx512, __attribute__((target("avx512f,avx512bw"))))
+KERNELS(avx2, __attribute__((target("avx2"))))
+#endif
+KERNELS(baseline, )
+
+/* The kernels of this process: the best the CPU runs, at most what ATEN_CPU_CAPABILITY allows
+ * (torch's variable: "avx2" or "default" cap it, other values leave the choice to the CPU). */
+static const Kernels *choose_kernels(void) {
+    const char *cap = getenv("ATEN_CPU_CAPABILITY");
+    int level = cap == NULL ? 2 : strcmp(cap, "avx2") == 0 ? 1 : strcmp(cap, "default") == 0 ? 0 : 2;
+#if X86_KERNELS
+    __builtin_cpu_init();
+    if (level >= 2 && __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw"))
+        return &kernels_avx512;
+    if (level >= 1 && __builtin_cpu_supports("avx2")) return &kernels_avx2;
+#endif
+    (void)level;
+    return &kernels_baseline;
+}
+
+static const Kernels *kernels;
 
 typedef struct {
     const Pass *pass;
@@ -364,7 +412,7 @@ static void *run_chunk(void *arg) {
     }
     scratch.row = scratch.upper + p->cols;
     for (int64_t i = chunk->begin; i < chunk->end; ++i) chunk->fn(p, i, &scratch);
-    flush(p, &scratch);
+    kernels->flush(p, &scratch);
     free(scratch.upper);
     free_group(scratch.group);
     return NULL;
@@ -412,7 +460,7 @@ static PyObject *py_bf16_rows(PyObject *self, PyObject *args) {
               .ratio2 = ratio2, .best = (float *)(uintptr_t)best,
               .cell = (int64_t *)(uintptr_t)cell, .passed = (uint8_t *)(uintptr_t)passed};
     int status;
-    Py_BEGIN_ALLOW_THREADS status = run_rows(&p, bf16_row, rows, threads);
+    Py_BEGIN_ALLOW_THREADS status = run_rows(&p, kernels->bf16_row, rows, threads);
     Py_END_ALLOW_THREADS if (status) return PyErr_NoMemory();
     Py_RETURN_NONE;
 }
@@ -439,14 +487,21 @@ static PyObject *py_screen_rows(PyObject *self, PyObject *args) {
               .best = (float *)(uintptr_t)best,
               .cell = (int64_t *)(uintptr_t)cell, .passed = (uint8_t *)(uintptr_t)passed,
               .undecided = (uint8_t *)(uintptr_t)undecided};
-    RowFn fn = bf16 ? screen_row_bf16 : screen_row_f32;
+    RowFn fn = bf16 ? kernels->screen_row_bf16 : kernels->screen_row_f32;
     int status;
     Py_BEGIN_ALLOW_THREADS status = run_rows(&p, fn, rows, threads);
     Py_END_ALLOW_THREADS if (status) return PyErr_NoMemory();
     Py_RETURN_NONE;
 }
 
+static PyObject *py_isa(PyObject *self, PyObject *args) {
+    (void)self;
+    (void)args;
+    return PyUnicode_FromString(kernels->name);
+}
+
 static PyMethodDef methods[] = {
+    {"isa", py_isa, METH_NOARGS, "The ISA the row functions of this process were compiled for."},
     {"bf16_rows", py_bf16_rows, METH_VARARGS, "Ratio test of a bf16 block (see native.py)."},
     {"screen_rows", py_screen_rows, METH_VARARGS, "Screened ratio test (see native.py)."},
     {NULL, NULL, 0, NULL},
@@ -456,4 +511,7 @@ static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "_rowpass", "Compiled row passes of matching (see native.py).", -1,
     methods, NULL, NULL, NULL, NULL};
 
-PyMODINIT_FUNC PyInit__rowpass(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__rowpass(void) {
+    kernels = choose_kernels();
+    return PyModule_Create(&module);
+}

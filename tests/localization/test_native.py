@@ -129,6 +129,46 @@ def test_screen_rows_resolve_what_the_bound_leaves(compiled, dtype, residuals, m
     torch.testing.assert_close(best[decided], exact.best[decided])
 
 
+KERNEL_RUN = """
+import sys, torch
+from dran_lightning.localization import matching, native
+r, q, sim, bound = torch.load(sys.argv[1], weights_only=False)
+test = matching.RatioTest(6, 0.81)
+out = native.screen_rows(r, sim, q, bound, test, resolve=True)
+out += native.bf16_rows(sim.bfloat16(), 6, 0.81)
+torch.save((native.isa(), out), sys.argv[2])
+"""
+
+
+def test_every_isa_takes_the_same_decisions(compiled, tmp_path):
+    """The row functions compiled for AVX-512, AVX2 and the baseline give the same bits (the
+    summation order is written out, no contraction): ``ATEN_CPU_CAPABILITY`` picks the kernels
+    of a process as it picks torch's."""
+    problem = screen_problem(torch.bfloat16, residuals=True)
+    r, q, sim, bound = problem
+    bound = replace(bound, slack=4 * bound.slack)  # undecided rows for the resolution
+    torch.save((r, q, sim, bound), tmp_path / "problem.pt")
+    runs = {}
+    for capability in ("default", "avx2", None):
+        env = dict(os.environ)  # None: this process's choice
+        if capability:
+            env["ATEN_CPU_CAPABILITY"] = capability
+        out = tmp_path / f"{capability}.pt"
+        run = subprocess.run(
+            [sys.executable, "-c", KERNEL_RUN, str(tmp_path / "problem.pt"), str(out)],
+            env=env, capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        assert run.returncode == 0, run.stderr
+        runs[capability] = torch.load(out, weights_only=False)
+    assert runs["default"][0] == "baseline"
+    assert runs["avx2"][0] in ("avx2", "baseline")  # what the CPU has, at most AVX2
+    assert runs[None][0] == native.isa()
+    _, reference = runs["default"]
+    assert reference[3].sum() == 0 and 0 < reference[2].float().mean() < 1
+    for isa, out in runs.values():
+        assert all(torch.equal(a, b) for a, b in zip(out, reference)), isa
+
+
 def test_shapes_are_checked_before_the_c_code(compiled):
     r, q, sim, bound = screen_problem(torch.float32, residuals=True)
     test = matching.RatioTest(6, 0.81)
