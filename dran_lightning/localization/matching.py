@@ -377,7 +377,7 @@ def _match_rows(
 
 #: The ``"auto"`` screen of the CPU with the compiled passes, by native bf16 (``bench_localize.py
 #: --screens`` measures each).
-AUTO_SCREEN: dict[bool, Screen] = {True: "bfloat16", False: "subspace"}
+AUTO_SCREEN: dict[bool, Screen] = {True: "subspace_bf16", False: "subspace"}
 #: Without the compiled passes the torch passes over a block cost about as much per entry as a
 #: float32 product of this many channels on a CPU: below it the exact path is faster.
 TORCH_PASSES_CHANNELS = 1024

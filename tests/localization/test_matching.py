@@ -346,7 +346,7 @@ def test_auto_screen_follows_the_hardware(monkeypatch):
 
     for native_bf16, compiled, channels, expected in [
         (False, True, 2048, "subspace"),
-        (True, True, 2048, "bfloat16"),
+        (True, True, 2048, "subspace_bf16"),
         (False, False, 2048, "subspace"),
         (False, False, 512, "none"),  # the torch passes cost more than they save
         (True, True, 64, "bfloat16"),  # too few channels for a subspace
