@@ -25,7 +25,8 @@
 #     3 and 4, so the retrieval descriptors keep their meaning and no retrieval stage follows.
 #   photos          stages 1 and 2 both on the photo-textured world with camera effects
 #                   (datamodules/synthetic/photos.py, appearance.photographic), in
-#                   outputs/photos/outputs/training/, written to outputs/photos/dran_photos.ckpt.
+#                   outputs/photos/outputs/training/, written to outputs/photos/dran_photos.ckpt;
+#                   PHOTO_FRACTION (default 0.75) of the surfaces photo-textured.
 #
 # OUTPUT overrides the checkpoint written. Usage:
 #   bash scripts/train_default_weights.sh
@@ -47,9 +48,11 @@ case "$RECIPE" in
     ;;
   photos)
     RUN_DIR=$ROOT/outputs/photos
-    WORLD=(--data.init_args.textures photos --data.init_args.camera_effects true)
+    PHOTO_FRACTION=${PHOTO_FRACTION:-0.75}
+    WORLD=(--data.init_args.textures photos --data.init_args.camera_effects true
+      --data.init_args.photo_fraction "$PHOTO_FRACTION")
     OUTPUT=${OUTPUT:-$RUN_DIR/dran_photos.ckpt}
-    DESCRIPTION="scripts/train_default_weights.sh RECIPE=photos (configs/synthetic_*.yaml, textures: photos, camera_effects: true)"
+    DESCRIPTION="scripts/train_default_weights.sh RECIPE=photos (configs/synthetic_*.yaml, textures: photos, camera_effects: true, photo_fraction: $PHOTO_FRACTION)"
     ;;
   real)
     RUN_DIR=$ROOT/outputs/real
