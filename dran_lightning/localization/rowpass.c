@@ -374,6 +374,14 @@ typedef struct {
     int failed; /* no memory for the scratch */
 } Chunk;
 
+static void free_group(Group *g) {
+    if (g == NULL) return;
+    free(g->band);
+    free(g->offset);
+    free(g->waiting);
+    free(g);
+}
+
 /* The group of a thread, or NULL where its memory cannot be had (its rows then stay undecided,
  * and matching.recompute takes them). */
 static Group *new_group(int64_t cols) {
@@ -385,19 +393,8 @@ static Group *new_group(int64_t cols) {
     g->offset = malloc((size_t)(cols + 1) * sizeof *g->offset);
     g->waiting = malloc((size_t)g->capacity * cols);
     if (g->band && g->offset && g->waiting) return g;
-    free(g->band);
-    free(g->offset);
-    free(g->waiting);
-    free(g);
+    free_group(g);
     return NULL;
-}
-
-static void free_group(Group *g) {
-    if (g == NULL) return;
-    free(g->band);
-    free(g->offset);
-    free(g->waiting);
-    free(g);
 }
 
 static void *run_chunk(void *arg) {
