@@ -4,8 +4,10 @@ A `PhotoBank` holds square crops ("tiles") of photographs with their mipmaps, bu
 process and source (`photo_bank` is cached). `assign_photos` gives a fraction of a scene's
 surfaces a tile, a scale (metres per texel) and an offset; `render.shade` then samples the tile
 (trilinear over the mipmap levels chosen by the pixel footprint, so distant or grazing surfaces do
-not alias and stay consistent across views) instead of evaluating the procedural material. The
-geometry is untouched: depth, surfaces and poses stay exact.
+not alias and stay consistent across views) instead of evaluating the procedural material; on a
+facade the photograph is the wall between its procedural windows, shop fronts and signs, so that
+what shines at night is there by day. The geometry is untouched: depth, surfaces and poses stay
+exact.
 
 Sources, in this order, each in sorted file order (the same files give the same bank):
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from .appearance import Appearance, appearance
 from .scene import Scene
-from .textures import MATERIALS, fbm
+from .textures import MATERIALS, Material, fbm
 
 NEAR = 0.05
 
@@ -194,18 +194,23 @@ def shade(
     emission = np.zeros((len(idx), 3), np.float32)
     materials = scene.materials[m]
     photo = np.zeros(len(idx), bool) if scene.photos is None else scene.photos.seed[m] >= 0
-    # photo surfaces keep the lights of their material (lit windows, signs) where there are any
-    procedural = ~photo | (look.emission > 0)
+
+    def material(fn, sel, **kwargs):
+        ms, fp = m[sel], footprint[sel]
+        return fn(a[sel], b[sel], scene.seeds[ms], scene.colors[ms], scene.params[ms], fp, **kwargs)
+
     for kind, fn in MATERIALS.items():
-        sel = np.flatnonzero((materials == kind) & procedural)
+        sel = np.flatnonzero((materials == kind) & ~photo)
         if sel.size:
-            ms = m[sel]
-            albedo[sel], emission[sel] = fn(
-                a[sel], b[sel], scene.seeds[ms], scene.colors[ms], scene.params[ms], footprint[sel]
-            )
+            albedo[sel], emission[sel] = material(fn, sel)
     if photo.any():
         p = np.flatnonzero(photo)
         albedo[p] = scene.photos.sample(m[p], a[p], b[p], footprint[p])
+    # a photo facade keeps its windows, shop fronts and signs by day and night (a window that is
+    # lit at night is a window by day too): the photograph is the wall between them
+    sel = np.flatnonzero(photo & (materials == Material.FACADE))
+    if sel.size:
+        albedo[sel], emission[sel] = material(MATERIALS[Material.FACADE], sel, wall=albedo[sel])
     if look.snow > 0:
         up = n_world[:, 2] > 0.7
         patches = fbm(a[up], b[up], scene.seeds[m[up]] + 999, footprint[up], 1.5, 6, gain=0.6)

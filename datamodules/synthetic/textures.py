@@ -125,17 +125,21 @@ def _plaster(a, b, seed, colors, footprint):
     return base * (0.45 + 1.1 * grain)[:, None]
 
 
-def facade(a, b, seed, colors, params, footprint):
+def facade(a, b, seed, colors, params, footprint, wall=None):
     """Building facade: bricks or plaster, windows on a per-building grid, ground-floor shops with
     sign bands of "lettering" and posters. Costly patterns are evaluated only where they appear.
 
     params: [window spacing (m), storey height (m), lit-window fraction, brick flag].
+    wall: (N, 3) albedo of the wall between the windows, shops and signs (a photograph), instead
+        of the bricks or plaster.
     """
     spacing, storey, lit_fraction, brick_flag = params.T
     albedo = np.empty((a.shape[0], 3), np.float32)
     emission = np.zeros_like(albedo)
+    if wall is not None:
+        albedo[:] = wall
     for mask, fn in ((brick_flag > 0.5, _bricks), (brick_flag <= 0.5, _plaster)):
-        if mask.any():
+        if wall is None and mask.any():
             albedo[mask] = fn(a[mask], b[mask], seed[mask], colors[mask], footprint[mask])
     # windows of the upper storeys
     col, row, u, v, h = _grid(a, b, spacing, storey, seed + 101)

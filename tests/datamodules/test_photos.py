@@ -21,7 +21,6 @@ from dran_lightning.datamodules.synthetic.photos import (
     photo_bank,
 )
 from dran_lightning.datamodules.synthetic.render import render, sensor
-from dran_lightning.datamodules.synthetic.textures import MATERIALS, Material
 from dran_lightning.datamodules.synthetic.trajectory import path_frame
 from torch.utils.data import DataLoader
 
@@ -174,20 +173,25 @@ def test_photo_world_keeps_the_geometry_and_is_consistent_across_views():
     assert err < 0.4 * shuffled, (err, shuffled)
 
 
-def test_night_keeps_the_lights_of_photo_surfaces(monkeypatch):
+def test_photo_facades_keep_their_windows_by_day_and_night():
     plain = make_scene("street", 1)
     scene = assign_photos(plain, _bank(), fraction=1.0)
     day, night = (_views(scene, look)[0].image.mean() for look in ("day", "night"))
     plain_day, plain_night = (_views(plain, look)[0].image.mean() for look in ("day", "night"))
     # this view looks at lit windows and a lamp: darker, about as much as the procedural street
     assert night < 0.9 * day and abs(night / day - plain_night / plain_day) < 0.15
-    calls = []
-    facade = MATERIALS[Material.FACADE]
-    monkeypatch.setitem(MATERIALS, Material.FACADE, lambda *a: calls.append(1) or facade(*a))
-    _views(scene, "day")
-    assert not calls  # by day no procedural material is evaluated on photo surfaces
-    _views(scene, "night")
-    assert calls  # at night the facades' lit windows and signs still shine
+    # the pixels that emit light at night (lit windows, signs) ...
+    glow = replace(appearance("night"), ambient=0.0, sun=0.0, lamps=0.0, noise_std=0.0,
+                   shot_noise=0.0, blur_sigma=0.0)  # fmt: skip
+    view = _views(scene, glow)[0]
+    lit = (view.surface >= 0) & (view.image.max(axis=-1) > 0.05)
+    assert lit.sum() > 50
+    # ... show the same procedural window or sign by day on the photo facade as on the plain one
+    clean = replace(appearance("day"), noise_std=0.0)
+    photo_day, plain_day = _views(scene, clean)[0].image, _views(plain, clean)[0].image
+    np.testing.assert_allclose(photo_day[lit], plain_day[lit], atol=1e-5)
+    walls = (view.surface >= 0) & ~lit
+    assert np.abs(photo_day - plain_day)[walls].mean() > 0.05  # the walls between are photos
 
 
 def test_photographic_conditions():
