@@ -57,8 +57,9 @@ def build_hypercolumn(taps: list[torch.Tensor]) -> torch.Tensor:
     start = 0
     for tap in taps:
         end = start + tap.shape[1]
-        value = tap.float().contiguous(memory_format=layout)
+        value = tap  # a tap of the target size is converted by the copy into its slice
         if value.shape[-2:] != (height, width):
+            value = tap.float().contiguous(memory_format=layout)
             value = F.interpolate(value, size=(height, width), mode="bilinear", align_corners=True)
         hypercolumn[:, start:end] = value
         start = end

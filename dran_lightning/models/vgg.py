@@ -56,15 +56,66 @@ class VGGBlock(nn.Sequential):
     def forward(
         self, x: torch.Tensor, taps: tuple[int, ...] = ()
     ) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """x: (B, C_in, H, W) -> ((B, C_out, H', W'), [input of layer t for t in taps])."""
+        """x: (B, C_in, H, W) -> ((B, C_out, H', W'), [input of layer t for t in taps]).
+
+        Without gradients on a channels-last CPU tensor each (conv, ReLU) pair runs as one oneDNN
+        primitive (:func:`conv_relu`), unless the ReLU's input is tapped."""
         tapped: dict[int, torch.Tensor] = {}
-        for index, layer in enumerate(self):
+        layers, fuse = list(self), _fusable(x)
+        index = 0
+        while index < len(layers):
+            layer = layers[index]
             if index in taps:
                 # The next layer may be an in-place ReLU only after a conv, never here: taps are
                 # taken at conv and pool inputs, which are not modified in place.
                 tapped[index] = x
-            x = layer(x)
+            if fuse and isinstance(layer, nn.Conv2d) and index + 1 not in taps:
+                x = conv_relu(layer, x)  # layers[index + 1] is its ReLU
+                index += 2
+            else:
+                x = layer(x)
+                index += 1
         return x, [tapped[t] for t in taps]
+
+
+def _fusable(x: torch.Tensor) -> bool:
+    """Whether :func:`conv_relu` serves ``x``: inference (no autograd graph) on the CPU in the
+    channels-last layout, float32 or bfloat16 (autocast's dtype where autocast is on) with
+    oneDNN's fused convolution present. The default layout keeps the separate layers (it is the
+    reference's execution, which ``benchmarks/bench_localize.py`` times)."""
+    if x.device.type != "cpu" or torch.is_grad_enabled() or x.ndim != 4:
+        return False
+    if not x.is_contiguous(memory_format=torch.channels_last) or x.is_contiguous():
+        return False
+    dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
+    if dtype == torch.bfloat16:
+        return _mkldnn_bf16()
+    return dtype == torch.float32 and _mkldnn_pointwise()
+
+
+def _mkldnn_pointwise() -> bool:
+    return torch.backends.mkldnn.is_available() and hasattr(
+        torch.ops.mkldnn, "_convolution_pointwise"
+    )
+
+
+def _mkldnn_bf16() -> bool:
+    return _mkldnn_pointwise() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+
+
+def conv_relu(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
+    """``relu(conv(x))`` as one oneDNN convolution with a ReLU post-op (the same values as the
+    two layers: ReLU of the rounded output equals the rounded ReLU; no extra pass over the map,
+    which in bfloat16 costs as much as a small convolution). Under autocast the operands take
+    its dtype, as ``conv`` would."""
+    weight, bias = conv.weight, conv.bias
+    if torch.is_autocast_enabled("cpu"):
+        dtype = torch.get_autocast_dtype("cpu")
+        x, weight = x.to(dtype), weight.to(dtype)
+        bias = None if bias is None else bias.to(dtype)
+    return torch.ops.mkldnn._convolution_pointwise(
+        x, weight, bias, conv.padding, conv.stride, conv.dilation, conv.groups, "relu", [None], ""
+    )
 
 
 def build_vgg16_encoder(width: float = 1.0) -> nn.ModuleList:

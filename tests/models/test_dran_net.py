@@ -270,6 +270,32 @@ def test_float32_keeps_a_channels_last_layout(net, monkeypatch):
         torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_inference_fuses_each_conv_with_its_relu(net, monkeypatch, dtype):
+    from dran_lightning.models import vgg
+
+    if dtype == torch.bfloat16 and not vgg._mkldnn_bf16():
+        pytest.skip("no oneDNN bf16 convolution on this CPU")
+    if not vgg._mkldnn_pointwise():
+        pytest.skip("no oneDNN fused convolution in this torch build")
+    x = image(64, 80, seed=6).contiguous(memory_format=torch.channels_last)
+    fused, conv_relu = [], vgg.conv_relu
+    monkeypatch.setattr(vgg, "conv_relu", lambda *a: fused.append(1) or conv_relu(*a))
+    with torch.no_grad():
+        out = net(x, compute_dtype=dtype)
+        assert len(fused) == 16  # the 13 encoder and 3 head convolutions
+        net(x.contiguous(), compute_dtype=torch.float32)  # the default layout: separate layers
+        assert len(fused) == 16
+        monkeypatch.setattr(vgg, "_fusable", lambda x: False)
+        plain = net(x, compute_dtype=dtype)
+    net(x, outputs=("global",))  # with autograd: separate layers
+    assert len(fused) == 16
+    pairs = [(plain.global_descriptor, out.global_descriptor), (plain.hypercolumn, out.hypercolumn)]
+    pairs += list(zip(plain.features + plain.confidences, out.features + out.confidences))
+    for a, b in pairs:
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
+
+
 def test_head_init_conv5_copies_encoder_block_4():
     model = DRANNet(width=WIDTH, head_init="conv5")
     for k in (1, 3, 5):
