@@ -14,7 +14,10 @@ give the same PnP poses, and the same refined poses where ours accepts the refin
   test of every point in a Python loop (topk + item).
 
 Each (design, setting, size, screen) runs in its own process so that the peak memory
-(ru_maxrss) is its own, after one untimed query (``--warmup``: first-call costs). The header
+(ru_maxrss) is its own, after one untimed query (``--warmup``: first-call costs); the reference
+design's with the C library's default allocator (``DRAN_ALLOCATOR=system``, as the reference code
+runs), ours with what the Localizer sets up (``hardware.retain_freed_memory``; run the whole
+benchmark under ``DRAN_ALLOCATOR=system`` to time ours without it). The header
 names the CPU, torch's CPU capability and the dispatch (``dran_lightning.hardware``); every row
 of ours names the matching path it ran. ``--screens`` forces the float32 correlation's screen
 each way (``none`` is the plain float32 product), so that a run shows that no path is slower
@@ -34,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -271,7 +275,8 @@ def run_worker(
         "--ratio-factor",
         str(args.ratio_factor),
     ] + (["--checkpoint", args.checkpoint] if args.checkpoint else [])
-    out = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    env = dict(os.environ, **({hardware.ALLOCATOR_ENV: "system"} if design == "reference" else {}))
+    out = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env)
     if out.returncode:
         raise RuntimeError(f"worker {design}/{setting}/{dtype} failed:\n{out.stderr[-3000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])

@@ -26,10 +26,13 @@ one and the dispatch sees no native bf16 (tested).
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import functools
 import logging
 import os
 import platform
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +42,7 @@ import torch
 logger = logging.getLogger(__name__)
 
 BF16_ENV = "DRAN_BF16"
+ALLOCATOR_ENV = "DRAN_ALLOCATOR"
 
 #: Size of the probe products (square): long enough to time, a few milliseconds in float32.
 PROBE_SIZE = 384
@@ -191,3 +195,35 @@ def compute_dtype(requested: str, device: torch.device | str = "cpu") -> str:
         )
         return "float32"
     return requested
+
+
+# glibc mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
+#: Free memory at the top of the heap that glibc keeps instead of returning it to the kernel.
+TRIM_THRESHOLD = 2**31 - 1
+
+
+@functools.cache
+def retain_freed_memory() -> str:
+    """Let glibc's malloc serve every block from its heap and keep freed memory for the next
+    tensor; once per process, unless ``DRAN_ALLOCATOR=system``. Returns how the allocator runs,
+    for the run summary.
+
+    Torch's CPU tensors come from malloc. glibc maps each block above its mmap threshold (at
+    most 32 MB) fresh from the kernel and unmaps it at free, so every large temporary of a query
+    (a convolution's output at full resolution, a hypercolumn, a similarity block) pays a page
+    fault per 4 KB page and the kernel's zeroing of it, at every query; in bf16, where the
+    convolutions themselves are fast, that is a large share of the forward pass. With
+    ``M_MMAP_MAX = 0`` the blocks come from the heap and, with a trim threshold of 2 GiB, freed
+    blocks stay mapped for reuse: the process keeps its peak footprint (up to 2 GiB more of free
+    memory) instead of returning it between queries. Where the C library is not glibc nothing
+    changes."""
+    if os.environ.get(ALLOCATOR_ENV, "").lower() == "system":
+        return f"allocator: the C library's defaults ({ALLOCATOR_ENV}=system)"
+    if not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
+        return "allocator: the C library's defaults (not glibc)"
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    if not (libc.mallopt(_M_MMAP_MAX, 0) and libc.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD)):
+        return "allocator: the C library's defaults (mallopt refused)"
+    logger.info("allocator: glibc heap only, freed memory kept for reuse")
+    return "allocator: glibc heap, freed memory reused"

@@ -132,6 +132,7 @@ def test_the_run_summary_names_the_hardware_and_the_paths(monkeypatch, fresh):
     hardware.clear_cache()
     loc = Localizer(DRAN(width=0.125), LocalizerOptions(compute_dtype="bfloat16"))
     assert "compute bfloat16; matching the bf16 product's decisions" in compute_summary(loc)
+    assert compute_summary(loc).endswith(hardware.retain_freed_memory())
 
 
 def test_the_machine_summary_names_the_cpu_and_the_limits(monkeypatch, fresh):
@@ -141,3 +142,41 @@ def test_the_machine_summary_names_the_cpu_and_the_limits(monkeypatch, fresh):
     text = hardware.machine_summary()
     assert text.startswith(f"CPU {hardware.cpu_name()}, torch CPU capability ")
     assert text.endswith("set: ONEDNN_MAX_CPU_ISA=AVX2 DRAN_BF16=0")
+
+
+MALLINFO = """
+import ctypes, torch
+from dran_lightning import hardware
+class Info(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in (
+        "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks",
+        "fordblks", "keepcost")]
+libc = ctypes.CDLL("libc.so.6")
+libc.mallinfo2.restype = Info
+print(hardware.retain_freed_memory())
+before = libc.mallinfo2().hblkhd
+x = torch.empty(2**26, dtype=torch.uint8)
+mapped = libc.mallinfo2().hblkhd - before >= 2**26
+del x
+print(mapped, libc.mallinfo2().fordblks >= 2**26, sep="|")
+"""
+
+
+@pytest.mark.skipif(
+    platform.libc_ver() < ("glibc", "2.33"), reason="glibc's mallinfo2 (glibc >= 2.33)"
+)
+@pytest.mark.parametrize("choice", ["default", "system"])
+def test_large_tensors_come_from_the_heap_and_stay_for_reuse(choice):
+    env = {k: v for k, v in os.environ.items() if k != hardware.ALLOCATOR_ENV}
+    if choice == "system":
+        env[hardware.ALLOCATOR_ENV] = "system"
+    out = subprocess.run([sys.executable, "-c", MALLINFO], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    summary, result = out.stdout.strip().splitlines()
+    mapped, kept = result.split("|")
+    if choice == "system":  # glibc's default: a 64 MiB block is mapped and unmapped at free
+        assert "defaults (DRAN_ALLOCATOR=system)" in summary
+        assert (mapped, kept) == ("True", "False")
+    else:
+        assert summary == "allocator: glibc heap, freed memory reused"
+        assert (mapped, kept) == ("False", "True")

@@ -190,7 +190,10 @@ def compute_summary(localizer) -> str:
     opts, device = localizer.options, localizer.device
     channels = hypercolumn_channels(opts.hypercolumn, localizer.model.extractor.width)
     paths = describe_paths(opts.match_screen, device, channels, opts.compute_dtype)
-    return f"{hardware.capability(device).describe()}; compute {opts.compute_dtype}; {paths}"
+    return (
+        f"{hardware.capability(device).describe()}; compute {opts.compute_dtype}; {paths}; "
+        f"{localizer.allocator}"
+    )
 
 
 def _candidates_and_priors(args: argparse.Namespace, localizer) -> tuple[dict | None, dict | None]:

@@ -148,6 +148,7 @@ class Localizer:
         database_options: dict[str, Any] | None = None,
     ):
         self.device = torch.device(device)
+        self.allocator = hardware.retain_freed_memory()
         options = options or LocalizerOptions()  # bfloat16 only where it is native
         dtype = hardware.compute_dtype(options.compute_dtype, self.device)
         self.options = replace(options, compute_dtype=dtype)
