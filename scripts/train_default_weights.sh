@@ -26,7 +26,8 @@
 #   photos          stages 1 and 2 both on the photo-textured world with camera effects
 #                   (datamodules/synthetic/photos.py, appearance.photographic), in
 #                   outputs/photos/outputs/training/, written to outputs/photos/dran_photos.ckpt;
-#                   PHOTO_FRACTION (default 0.75) of the surfaces photo-textured.
+#                   PHOTO_FRACTION (default 0.75) of the surfaces photo-textured;
+#                   RETRIEVAL_WORLD=procedural trains stage 2 on the procedural world instead.
 #
 # OUTPUT overrides the checkpoint written. Usage:
 #   bash scripts/train_default_weights.sh
@@ -43,6 +44,7 @@ case "$RECIPE" in
   procedural)
     RUN_DIR=$ROOT
     WORLD=()
+    RETRIEVAL=()
     OUTPUT=${OUTPUT:-$ROOT/dran_lightning/weights/dran_synthetic.ckpt}
     DESCRIPTION="scripts/train_default_weights.sh (configs/synthetic_*.yaml)"
     ;;
@@ -53,10 +55,22 @@ case "$RECIPE" in
       --data.init_args.photo_fraction "$PHOTO_FRACTION")
     OUTPUT=${OUTPUT:-$RUN_DIR/dran_photos.ckpt}
     DESCRIPTION="scripts/train_default_weights.sh RECIPE=photos (configs/synthetic_*.yaml, textures: photos, camera_effects: true, photo_fraction: $PHOTO_FRACTION)"
+    case "${RETRIEVAL_WORLD:-photos}" in
+      photos) RETRIEVAL=("${WORLD[@]}") ;;
+      procedural)
+        RETRIEVAL=()
+        DESCRIPTION="$DESCRIPTION, retrieval stage on the procedural world"
+        ;;
+      *)
+        echo "RETRIEVAL_WORLD must be photos or procedural, got '$RETRIEVAL_WORLD'" >&2
+        exit 2
+        ;;
+    esac
     ;;
   real)
     RUN_DIR=$ROOT/outputs/real
     WORLD=()
+    RETRIEVAL=()
     OUTPUT=${OUTPUT:-$RUN_DIR/dran_real.ckpt}
     PHOTO_STEPS=${PHOTO_STEPS:-400}
     MAP_STEPS=${MAP_STEPS:-300}
@@ -74,7 +88,7 @@ OUT=outputs/training
 fit() { "$PYTHON" -m dran_lightning.cli fit --config "$ROOT/configs/$1.yaml" "${@:2}"; }
 
 fit synthetic_localization "${WORLD[@]}"
-fit synthetic_retrieval "${WORLD[@]}" \
+fit synthetic_retrieval "${RETRIEVAL[@]}" \
   --model.init_args.init_from "$OUT/synthetic_localization/checkpoints/last.ckpt"
 STAGES=("${PROCEDURAL[@]}")
 if [ "$RECIPE" = real ]; then
