@@ -22,6 +22,8 @@ from unittest import mock
 from pytorch_lightning import LightningDataModule, LightningModule
 from pytorch_lightning.cli import LightningCLI
 
+from dran_lightning import hardware
+
 CLI_KWARGS = {
     "subclass_mode_model": True,
     "subclass_mode_data": True,
@@ -74,12 +76,18 @@ def run_lightning_cli(args: list[str], run: bool = True) -> LightningCLI:
     Returns:
         the LightningCLI (``.model``, ``.datamodule``, ``.trainer``).
 
+    A run first sets up the allocator as the Localizer does (``hardware.retain_freed_memory``):
+    a full-width training step at 384 px took 3.7 s instead of 4.7 s on a 2-core AMD EPYC, its
+    peak memory 50 MB higher.
+
     Raises:
         ValueError: a ``--config`` file that is not YAML text (naming the file, which
             jsonargparse's own message does not).
     """
     args = resolve_config_paths(args)
     check_config_files(args)
+    if run:
+        hardware.retain_freed_memory()
     # LightningCLI warns when given args while sys.argv has arguments (ours are the args), and
     # Lightning itself calls jsonargparse functions that jsonargparse has deprecated (warnings
     # that name Lightning's lines, not ours)

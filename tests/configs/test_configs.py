@@ -8,6 +8,7 @@ import torch
 from pytorch_lightning.callbacks import ModelCheckpoint
 from pytorch_lightning.cli import LightningCLI
 
+from dran_lightning import hardware
 from dran_lightning.cli import main as dran_main
 from dran_lightning.commands.lightning import CLI_KWARGS, run_lightning_cli
 from dran_lightning.io.checkpoint import DEFAULT_CHECKPOINT
@@ -114,7 +115,9 @@ def test_print_config_through_the_dran_command(capsys):
 
 
 @pytest.mark.parametrize("name", sorted(TINY))
-def test_synthetic_config_fast_dev_run_through_the_cli(name, tmp_path):
+def test_synthetic_config_fast_dev_run_through_the_cli(name, tmp_path, monkeypatch):
+    allocator = []  # a run sets up the allocator as the Localizer does
+    monkeypatch.setattr(hardware, "retain_freed_memory", lambda: allocator.append(True))
     torch.manual_seed(0)
     cli = run_lightning_cli(
         ["fit", "--config", str(CONFIGS / name), "--trainer.fast_dev_run=true",
@@ -123,6 +126,7 @@ def test_synthetic_config_fast_dev_run_through_the_cli(name, tmp_path):
     )  # fmt: skip
     assert cli.trainer.state.finished
     assert cli.trainer.global_step == 1
+    assert allocator == [True]
     assert torch.isfinite(cli.trainer.callback_metrics["train/loss"])
 
 
