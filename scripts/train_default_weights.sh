@@ -29,10 +29,11 @@
 #                   PHOTO_FRACTION (default 0.75) of the surfaces photo-textured;
 #                   RETRIEVAL_WORLD=procedural trains stage 2 on the procedural world instead.
 #
-# OUTPUT overrides the checkpoint written. Usage:
+# OUTPUT overrides the checkpoint written (relative: from the current directory). Usage:
 #   bash scripts/train_default_weights.sh
 #   RECIPE=real PHOTO_STEPS=400 MAP_STEPS=300 bash scripts/train_default_weights.sh
 set -euo pipefail
+if [ -n "${OUTPUT:-}" ]; then OUTPUT=$(realpath -m "$OUTPUT"); fi  # relative: from the caller
 cd "$(dirname "$0")/.."
 ROOT=$PWD
 PYTHON=${PYTHON:-$ROOT/.venv/bin/python}
