@@ -29,7 +29,9 @@
 #                   PHOTO_FRACTION (default 0.75) of the surfaces photo-textured;
 #                   RETRIEVAL_WORLD=procedural trains stage 2 on the procedural world instead.
 #
-# OUTPUT overrides the checkpoint written (relative: from the current directory). Usage:
+# OUTPUT overrides the checkpoint written (relative: from the current directory). SEED, when set,
+# replaces seed_everything (the initialisation and the sampling; the scenes keep data.seed) in
+# stages 1 and 2, to tell a recipe's effect from its seed's. Usage:
 #   bash scripts/train_default_weights.sh
 #   RECIPE=real PHOTO_STEPS=400 MAP_STEPS=300 bash scripts/train_default_weights.sh
 set -euo pipefail
@@ -86,10 +88,15 @@ esac
 mkdir -p "$RUN_DIR"
 cd "$RUN_DIR"  # the configs write their runs to outputs/training/ under the working directory
 OUT=outputs/training
+SEEDING=()
+if [ -n "${SEED:-}" ]; then
+  SEEDING=(--seed_everything "$SEED")
+  DESCRIPTION="$DESCRIPTION, seed_everything $SEED"
+fi
 fit() { "$PYTHON" -m dran_lightning.cli fit --config "$ROOT/configs/$1.yaml" "${@:2}"; }
 
-fit synthetic_localization "${WORLD[@]}"
-fit synthetic_retrieval "${RETRIEVAL[@]}" \
+fit synthetic_localization "${WORLD[@]}" "${SEEDING[@]}"
+fit synthetic_retrieval "${RETRIEVAL[@]}" "${SEEDING[@]}" \
   --model.init_args.init_from "$OUT/synthetic_localization/checkpoints/last.ckpt"
 STAGES=("${PROCEDURAL[@]}")
 if [ "$RECIPE" = real ]; then
