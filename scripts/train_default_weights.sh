@@ -29,13 +29,16 @@
 #                   PHOTO_FRACTION (default 0.75) of the surfaces photo-textured;
 #                   RETRIEVAL_WORLD=procedural trains stage 2 on the procedural world instead.
 #
-# OUTPUT overrides the checkpoint written (relative: from the current directory). SEED, when set,
-# replaces seed_everything (the initialisation and the sampling; the scenes keep data.seed) in
-# stages 1 and 2, to tell a recipe's effect from its seed's. Usage:
+# OUTPUT overrides the checkpoint written, RUN_DIR the directory under which the stages write their
+# runs (outputs/training/; two recipes at once need two), both relative to the current directory.
+# SEED, when set, replaces seed_everything (the initialisation and the sampling; the scenes keep
+# data.seed) in stages 1 and 2, to tell a recipe's effect from its seed's. Usage:
 #   bash scripts/train_default_weights.sh
 #   RECIPE=real PHOTO_STEPS=400 MAP_STEPS=300 bash scripts/train_default_weights.sh
 set -euo pipefail
-if [ -n "${OUTPUT:-}" ]; then OUTPUT=$(realpath -m "$OUTPUT"); fi  # relative: from the caller
+# relative paths: from the caller's directory
+if [ -n "${OUTPUT:-}" ]; then OUTPUT=$(realpath -m "$OUTPUT"); fi
+if [ -n "${RUN_DIR:-}" ]; then RUN_DIR=$(realpath -m "$RUN_DIR"); fi
 cd "$(dirname "$0")/.."
 ROOT=$PWD
 PYTHON=${PYTHON:-$ROOT/.venv/bin/python}
@@ -45,14 +48,14 @@ RECIPE=${RECIPE:-procedural}
 PROCEDURAL=(synthetic_localization synthetic_retrieval)
 case "$RECIPE" in
   procedural)
-    RUN_DIR=$ROOT
+    RUN_DIR=${RUN_DIR:-$ROOT}
     WORLD=()
     RETRIEVAL=()
     OUTPUT=${OUTPUT:-$ROOT/dran_lightning/weights/dran_synthetic.ckpt}
     DESCRIPTION="scripts/train_default_weights.sh (configs/synthetic_*.yaml)"
     ;;
   photos)
-    RUN_DIR=$ROOT/outputs/photos
+    RUN_DIR=${RUN_DIR:-$ROOT/outputs/photos}
     PHOTO_FRACTION=${PHOTO_FRACTION:-0.75}
     WORLD=(--data.init_args.textures photos --data.init_args.camera_effects true
       --data.init_args.photo_fraction "$PHOTO_FRACTION")
@@ -71,7 +74,7 @@ case "$RECIPE" in
     esac
     ;;
   real)
-    RUN_DIR=$ROOT/outputs/real
+    RUN_DIR=${RUN_DIR:-$ROOT/outputs/real}
     WORLD=()
     RETRIEVAL=()
     OUTPUT=${OUTPUT:-$RUN_DIR/dran_real.ckpt}
