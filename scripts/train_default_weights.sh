@@ -32,7 +32,8 @@
 # OUTPUT overrides the checkpoint written, RUN_DIR the directory under which the stages write their
 # runs (outputs/training/; two recipes at once need two), both relative to the current directory.
 # SEED, when set, replaces seed_everything (the initialisation and the sampling; the scenes keep
-# data.seed) in stages 1 and 2, to tell a recipe's effect from its seed's. Usage:
+# data.seed) in stages 1 and 2, to tell a recipe's effect from its seed's; LOCALIZATION_STEPS
+# replaces stage 1's max_steps (the config's 1000). Usage:
 #   bash scripts/train_default_weights.sh
 #   RECIPE=real PHOTO_STEPS=400 MAP_STEPS=300 bash scripts/train_default_weights.sh
 set -euo pipefail
@@ -98,7 +99,12 @@ if [ -n "${SEED:-}" ]; then
 fi
 fit() { "$PYTHON" -m dran_lightning.cli fit --config "$ROOT/configs/$1.yaml" "${@:2}"; }
 
-fit synthetic_localization "${WORLD[@]}" "${SEEDING[@]}"
+STEPS=()
+if [ -n "${LOCALIZATION_STEPS:-}" ]; then
+  STEPS=(--trainer.max_steps "$LOCALIZATION_STEPS")
+  DESCRIPTION="$DESCRIPTION, stage 1 $LOCALIZATION_STEPS steps"
+fi
+fit synthetic_localization "${WORLD[@]}" "${SEEDING[@]}" "${STEPS[@]}"
 fit synthetic_retrieval "${RETRIEVAL[@]}" "${SEEDING[@]}" \
   --model.init_args.init_from "$OUT/synthetic_localization/checkpoints/last.ckpt"
 STAGES=("${PROCEDURAL[@]}")
