@@ -223,7 +223,11 @@ def localize_queries(staged: StagedSet, checkpoint: str, lm_iters: int, lm_dampi
         f"{s} {sum(r.status == s for r in results)}"
         for s in ("refined", "pnp_only", "retrieval_only", "failed")
     )
-    title = f"-- DRAN ({checkpoint}) {statuses}: database {t_db:.1f} s, {t_query:.2f} s/query"
+    reliable = sum(r.reliable for r in results)
+    title = (
+        f"-- DRAN ({checkpoint}) {statuses}, reliable {reliable}: database {t_db:.1f} s, "
+        f"{t_query:.2f} s/query"
+    )
     return (
         evaluate_poses(staged.gt, ours, staged.thresholds),
         evaluate_poses(staged.gt, initial, staged.thresholds),
