@@ -66,7 +66,8 @@ def resolve_config_paths(args: list[str]) -> list[str]:
 
 
 def run_lightning_cli(args: list[str], run: bool = True) -> LightningCLI:
-    """Build (and with ``run`` execute) the LightningCLI.
+    """Build (and with ``run`` execute) the LightningCLI. A run first sets up the allocator as
+    the Localizer does (``hardware.retain_freed_memory``).
 
     Args:
         args: command-line arguments, e.g. ``["fit", "--config", "configs/x.yaml"]``; with
@@ -75,10 +76,6 @@ def run_lightning_cli(args: list[str], run: bool = True) -> LightningCLI:
             ``--config`` naming a shipped config that is not a file here uses the shipped one.
     Returns:
         the LightningCLI (``.model``, ``.datamodule``, ``.trainer``).
-
-    A run first sets up the allocator as the Localizer does (``hardware.retain_freed_memory``):
-    a full-width training step at 384 px took 3.7 s instead of 4.7 s on a 2-core AMD EPYC, its
-    peak memory 50 MB higher.
 
     Raises:
         ValueError: a ``--config`` file that is not YAML text (naming the file, which
