@@ -97,13 +97,13 @@ if [ -n "${SEED:-}" ]; then
   SEEDING=(--seed_everything "$SEED")
   DESCRIPTION="$DESCRIPTION, seed_everything $SEED"
 fi
-fit() { "$PYTHON" -m dran_lightning.cli fit --config "$ROOT/configs/$1.yaml" "${@:2}"; }
-
 STEPS=()
 if [ -n "${LOCALIZATION_STEPS:-}" ]; then
   STEPS=(--trainer.max_steps "$LOCALIZATION_STEPS")
   DESCRIPTION="$DESCRIPTION, stage 1 $LOCALIZATION_STEPS steps"
 fi
+fit() { "$PYTHON" -m dran_lightning.cli fit --config "$ROOT/configs/$1.yaml" "${@:2}"; }
+
 fit synthetic_localization "${WORLD[@]}" "${SEEDING[@]}" "${STEPS[@]}"
 fit synthetic_retrieval "${RETRIEVAL[@]}" "${SEEDING[@]}" \
   --model.init_args.init_from "$OUT/synthetic_localization/checkpoints/last.ckpt"
