@@ -11,7 +11,10 @@ only when it also passes, in this order:
 
    - from a PnP pose: that PnP's inliers still agree with the refined pose, their median
      reprojection error within the RANSAC threshold (a refinement that drifts away from the
-     matches that produced its start is not trusted);
+     matches that produced its start is not trusted), and the refinement moved the PnP pose by
+     at most the reliability rule's shift bounds (``ReliabilityRule.max_shift_position`` of the
+     inliers' median depth, ``max_shift_rotation`` degrees): a few clustered inliers of a junk
+     image can agree with a pose metres away;
    - from the fallback start (the top-1 keyframe's pose, or a prior pose, when every candidate
      failed PnP; in mode R+A, which matches the refined keyframes' points for this check): the
      matches of one candidate support it as a PnP's inliers would, at least ``pnp_min_inliers``
@@ -56,6 +59,16 @@ def count_agreeing(
     ]
 
 
+def pose_shift(a: Pose, b: Pose) -> tuple[float, float]:
+    """The distance between the camera centres of the world-to-camera poses ``a`` and ``b``
+    (map units) and the angle between their orientations (degrees)."""
+    a, b = (p.to("cpu", torch.float64) for p in (a, b))
+    return (
+        float(torch.linalg.vector_norm(a.inv().t - b.inv().t)),
+        float((a @ b.inv()).magnitude()[0]),
+    )
+
+
 def map_extent(keyframe_centres: torch.Tensor, scene_depth: float) -> float:
     """How far from the nearest keyframe a camera may be: the diagonal of the keyframes'
     bounding box, or the median scene depth when that is larger (a map of few keyframes)."""
@@ -73,6 +86,8 @@ def refinement_problem(
     min_share: float = 0.0,
     inliers: tuple[torch.Tensor, torch.Tensor] | None = None,
     support: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None,
+    start: Pose | None = None,
+    max_shift: tuple[float, float] | None = None,
 ) -> str:
     """Why the ``refined`` pose is not trusted, "" when it is.
 
@@ -83,6 +98,9 @@ def refinement_problem(
             min_share: the least share of a keyframe's matches they must be.
         inliers: ``(p2d, p3d)`` of the PnP that gave ``start`` (check 3, PnP start).
         support: per keyframe ``(p2d, p3d)`` matches (check 3, fallback start).
+        start: the PnP pose that gave ``inliers``; max_shift: how far the refinement may move
+            it, as a share of the inliers' median depth in ``start``, and turn it, degrees
+            (check 3, PnP start; unchecked without them).
     """
     centre = refined.to("cpu", torch.float64).inv().t
     distance = float(torch.linalg.vector_norm(keyframe_centres - centre, dim=-1).min())
@@ -98,6 +116,16 @@ def refinement_problem(
                 f"the PnP inliers reproject {error:.3g} px from their matches after refinement "
                 f"(threshold {max_error:.3g} px)"
             )
+        if start is not None and max_shift is not None:
+            p3d = torch.as_tensor(inliers[1], dtype=torch.float64)
+            depth = float(start.to("cpu", torch.float64).transform(p3d)[:, 2].median())
+            position, rotation = pose_shift(refined, start)
+            if not (position <= max_shift[0] * depth and rotation <= max_shift[1]):
+                return (
+                    f"the refinement moved the PnP pose {position:.3g} and turned it "
+                    f"{rotation:.3g} deg (bounds {max_shift[0]:g} x depth {depth:.3g}, "
+                    f"{max_shift[1]:g} deg)"
+                )
     if support is not None:
         counts = count_agreeing(camera, refined, support, max_error)
         if not any(a >= min_support and a >= min_share * n for a, n in counts):

@@ -48,7 +48,7 @@ import torch
 
 from dran_lightning.geometry import Camera, Pose
 
-from .checks import reprojection_errors
+from .checks import pose_shift, reprojection_errors
 
 #: The longer image side at which ``Confidence.reprojection`` is measured.
 REPROJECTION_SIZE = 1024
@@ -135,9 +135,7 @@ def measure(
         reprojection = float(errors.median()) * REPROJECTION_SIZE / float(camera.size.max())
     shift_position = shift_rotation = math.inf
     if pnp_pose is not None:
-        a, b = (p.to("cpu", torch.float64) for p in (q_from_world, pnp_pose))
-        shift_rotation = float((a @ b.inv()).magnitude()[0])
-        shift_position = float(torch.linalg.vector_norm(a.inv().t - b.inv().t))
+        shift_position, shift_rotation = pose_shift(q_from_world, pnp_pose)
     sigma_position, sigma_rotation = covariance_sizes(covariance)
     pnp_sigma_position, pnp_sigma_rotation = covariance_sizes(pnp_covariance)
     return Confidence(

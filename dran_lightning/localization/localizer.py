@@ -544,6 +544,7 @@ class Localizer:
             observers = [c.keyframe for c in ranked[: opts.refine_candidates]]
             mask = torch.from_numpy(winner.pnp.inlier_mask)
             evidence["inliers"] = (winner.p2d[mask], winner.p3d[mask])
+            evidence["start"] = T_init
         else:
             T_init = start
             if query.prior is not None or opts.mode == "R+A":
@@ -602,6 +603,7 @@ class Localizer:
                 refinement.pose, query.camera, self._keyframe_centres, self._map_extent,
                 pnp_threshold(self.options, query.camera), self.options.pnp_min_inliers,
                 self.options.pnp_min_inlier_ratio, **evidence,
+                max_shift=(DEFAULT_RULE.max_shift_position, DEFAULT_RULE.max_shift_rotation),
             )  # fmt: skip
             if problem:
                 message = "; ".join(m for m in (message, f"refinement rejected: {problem}") if m)

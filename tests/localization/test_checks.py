@@ -8,6 +8,7 @@ from dran_lightning.geometry import Camera, Pose
 from dran_lightning.localization.checks import (
     count_agreeing,
     map_extent,
+    pose_shift,
     refinement_problem,
     reprojection_errors,
 )
@@ -68,6 +69,34 @@ def test_each_check_rejects_what_it_should():
     assert "agree with the refined" in refinement_problem(turned, support=[(p2d, p3d)], **common)
     few = [(p2d[:11], p3d[:11])]
     assert "only 11 of 11 matches" in refinement_problem(small, support=few, **common)
+
+
+def test_pose_shift_is_the_centre_distance_and_the_angle():
+    pose = Pose.identity(dtype=torch.float64)
+    position, rotation = pose_shift(moved(pose, dx=0.3, angle=7.0), pose)
+    assert math.isclose(rotation, 7.0, rel_tol=1e-9)
+    # the camera centre of R(x - c) is c: a left translation dx moves it by |dx| after R^T
+    assert math.isclose(position, 0.3, rel_tol=1e-9)
+    assert pose_shift(pose, pose) == (0.0, 0.0)
+
+
+def test_a_refinement_from_pnp_may_not_move_beyond_the_shift_bounds():
+    """Inliers that agree with a pose far from their PnP pose (a junk image's few clustered
+    matches) do not make that pose refined: the move is bounded by a share of their depth."""
+    pose, _, p3d = scene()
+    common = {"camera": CAMERA, "keyframe_centres": CENTRES, "extent": 40.0, "max_error": 3.0,
+              "min_support": 12, "start": pose, "max_shift": (0.1, 5.0)}  # fmt: skip
+    depth = float(p3d[:, 2].median())
+    for far, within in ((moved(pose, dx=1.2 * depth / 10), moved(pose, dx=0.8 * depth / 10)),
+                        (moved(pose, angle=6.0), moved(pose, angle=4.0))):  # fmt: skip
+        for refined, ok in ((far, False), (within, True)):
+            inliers = (CAMERA.project(refined.transform(p3d))[0], p3d)  # agree with ``refined``
+            problem = refinement_problem(refined, inliers=inliers, **common)
+            assert (problem == "") == ok, problem
+            if not ok:
+                assert "moved the PnP pose" in problem and f"depth {depth:.3g}" in problem
+            unbounded = {**common, "max_shift": None}
+            assert refinement_problem(refined, inliers=inliers, **unbounded) == ""
 
 
 def test_support_needs_a_share_of_one_candidates_matches():
