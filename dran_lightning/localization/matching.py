@@ -20,7 +20,7 @@ Three paths compute it:
   float32 among the cells the bound cannot rule out. Two screens:
 
   * ``"subspace"`` (:func:`screen_subspace`): the product in the ``d`` leading principal
-    directions of the (centred) rows, ``d`` between 32 and ``C/4`` (16x fewer operations at
+    directions of the (centred) rows, ``d`` between 32 and ``C/2`` (16x fewer operations at
     ``C = 2048, d = 128``), bounded by Cauchy-Schwarz on the residuals: ``|r.q - r_p.q_p| <=
     |r_perp| |q_perp|`` plus float32 rounding. Where bf16 is native (``product_dtype``) the
     reduced product itself runs in bf16, its rounding added to the bound;
@@ -392,7 +392,7 @@ def resolve_screen(screen: str, device: torch.device | str, channels: int) -> Sc
         return screen
     device = torch.device(device)
     native_bf16 = hardware.capability(device).native_bf16
-    if channels < 4 * screen_bounds.SUBSPACE_STEP:  # no subspace of at most C / 4 dimensions
+    if channels < 4 * screen_bounds.SUBSPACE_STEP:  # too few channels for a subspace to pay
         return "bfloat16" if native_bf16 else "none"
     if device.type != "cpu":
         return "subspace"

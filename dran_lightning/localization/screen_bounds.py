@@ -126,7 +126,7 @@ def norms(x: Tensor) -> Tensor:
 #: first ``COST_POINTS`` of those points estimate the cost of each subspace dimension.
 BASIS_SAMPLES = 1024
 COST_POINTS = 128
-#: Subspace dimensions tried: multiples of ``SUBSPACE_STEP`` up to ``C / 4`` and ``SUBSPACE_MAX``.
+#: Subspace dimensions tried: multiples of ``SUBSPACE_STEP`` up to ``C / 2`` and ``SUBSPACE_MAX``.
 SUBSPACE_STEP = 32
 SUBSPACE_MAX = 256
 POWER_ITERATIONS = 2
@@ -179,10 +179,10 @@ def principal_basis(
     margins in the ratio test scale with its norm, as its residual), ``POWER_ITERATIONS`` of
     subspace iteration from a fixed random start, then Rayleigh-Ritz. ``d`` is the dimension of
     least estimated cost (:func:`screen_costs`, for the ratio test ``ratio2`` with ``k = rank *
-    hw``); None where no ``d <= C / 4`` costs less than ``MAX_COST_FRACTION`` of the exact
+    hw``); None where no ``d <= C / 2`` costs less than ``MAX_COST_FRACTION`` of the exact
     product."""
     channels = cells.shape[1]
-    max_dim = min(SUBSPACE_MAX, channels // 4) // SUBSPACE_STEP * SUBSPACE_STEP
+    max_dim = min(SUBSPACE_MAX, channels // 2) // SUBSPACE_STEP * SUBSPACE_STEP
     if max_dim < SUBSPACE_STEP:
         return None
     sample_cells, sample_points = _evenly(cells, BASIS_SAMPLES), _evenly(points, BASIS_SAMPLES)

@@ -317,7 +317,7 @@ def test_subspace_needs_a_small_subspace():
     isotropic = torch.nn.functional.normalize(torch.randn(700, 256, generator=g), dim=1)
     cells, points = isotropic[:600], isotropic[600:]
     assert screen_bounds.principal_basis(cells, points) is None
-    assert screen_bounds.principal_basis(cells[:, :64], points[:, :64]) is None  # C/4 < 32
+    assert screen_bounds.principal_basis(cells[:, :48], points[:, :48]) is None  # C/2 < 32
 
 
 def test_subspace_bf16_without_a_subspace_takes_the_full_bf16_screen(monkeypatch):
