@@ -42,10 +42,11 @@ def figure_to_rgb(figure) -> np.ndarray:
 
 
 def save_figure(figure, path: str | Path) -> Path:
-    """Write a figure as PNG (creating the folder)."""
+    """Write a figure as PNG (creating the folder), at zlib level 1: a third of the default
+    level's encoding time for files about a tenth larger."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=DPI, facecolor="white")
+    figure.savefig(path, dpi=DPI, facecolor="white", pil_kwargs={"compress_level": 1})
     return path
 
 
