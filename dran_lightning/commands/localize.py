@@ -321,10 +321,12 @@ def run_demo(args: argparse.Namespace) -> int:
     print(f"map database: {len(localizer.database)} keyframes in {time.perf_counter() - tic:.1f} s")
     print(compute_summary(localizer))
     entries, gt = read_query_list(bench.queries), read_poses(bench.gt_poses)
+    runs = localizer.localize_modes(  # one network pass per query, one re-ranking for two modes
+        entries, bench.images, ("full", "R+A", "R+P"), args.batch_size, progress=True,
+        details=("full",),
+    )  # fmt: skip
     for mode, title in (("full", "R+P+A"), ("R+A", "R+A"), ("R+P", "R+P")):
-        results = localizer.with_options(mode=mode).localize_list(
-            entries, bench.images, args.batch_size, return_details=mode == "full"
-        )
+        results = runs[mode]
         estimates = {r.name: r.colmap_pose() for r in results if r.q_from_world is not None}
         write_poses(out / f"poses_{title}.txt", estimates)
         print()

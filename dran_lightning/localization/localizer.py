@@ -34,7 +34,7 @@ import logging
 import math
 import re
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -377,6 +377,62 @@ class Localizer:
             priors: per query name, a world-to-query prior pose (see :meth:`localize`); a
                 query missing from it is failed.
         """
+
+        def localize(query: PreparedQuery, maps: QueryMaps, seconds: float) -> QueryResult:
+            return self._localize_safely(query, maps, seconds, return_details)
+
+        yield from self._iter_queries(
+            entries, image_root, batch_size, progress, candidates, priors, localize
+        )
+
+    def localize_list(self, entries: Sequence[QueryEntry], *args, **kwargs) -> list[QueryResult]:
+        """:meth:`iter_localize` (same arguments) as a list."""
+        return list(self.iter_localize(entries, *args, **kwargs))
+
+    def localize_modes(
+        self,
+        entries: Sequence[QueryEntry],
+        image_root: str | Path,
+        modes: Sequence[str],
+        batch_size: int = 1,
+        progress: bool = False,
+        details: Collection[str] = (),
+    ) -> dict[str, list[QueryResult]]:
+        """Per mode of ``modes``, the results of ``with_options(mode=mode).localize_list(entries,
+        image_root, batch_size, return_details=mode in details)``, with one forward pass per
+        query for all modes and one matching + PnP for the modes that re-rank alike (full and
+        R+P): the same poses and statuses for less work (each result's ``timings`` are the
+        seconds of its stages, a shared stage counted in each mode)."""
+        localizers = {mode: self.with_options(mode=mode) for mode in modes}
+
+        def localize(query: PreparedQuery, maps: QueryMaps, seconds: float) -> dict:
+            shared: dict = {}  # the re-ranking of the modes that re-rank alike
+            return {
+                mode: loc._localize_safely(query, maps, seconds, mode in details, shared)
+                for mode, loc in localizers.items()
+            }
+
+        results: dict[str, list[QueryResult]] = {mode: [] for mode in modes}
+        for item in self._iter_queries(
+            entries, image_root, batch_size, progress, None, None, localize
+        ):
+            for mode in modes:
+                results[mode].append(item if isinstance(item, QueryResult) else item[mode])
+        return results
+
+    def _iter_queries(
+        self,
+        entries: Sequence[QueryEntry],
+        image_root: str | Path,
+        batch_size: int,
+        progress: bool,
+        candidates: Mapping[str, Sequence[str]] | None,
+        priors: Mapping[str, Pose] | None,
+        run: Callable[[PreparedQuery, QueryMaps, float], Any],
+    ) -> Iterator[Any]:
+        """Per entry, in list order: its failure result when it cannot be prepared, else
+        ``run(query, maps, network_seconds)`` (queries of one batch and size share a forward
+        pass)."""
         from tqdm import tqdm
 
         self._require_map()
@@ -390,14 +446,13 @@ class Localizer:
                     for e in entries[start : start + batch_size]
                 ]
                 prepared = [item for item in batch if isinstance(item, PreparedQuery)]
-                done = iter(self._localize_prepared(prepared, return_details))
+                done = [None] * len(prepared)
+                for i, maps, seconds in self._network_passes(prepared):
+                    done[i] = run(prepared[i], maps, seconds)
+                outcomes = iter(done)
                 for item in batch:
                     bar.update()
-                    yield next(done) if isinstance(item, PreparedQuery) else item
-
-    def localize_list(self, entries: Sequence[QueryEntry], *args, **kwargs) -> list[QueryResult]:
-        """:meth:`iter_localize` (same arguments) as a list."""
-        return list(self.iter_localize(entries, *args, **kwargs))
+                    yield next(outcomes) if isinstance(item, PreparedQuery) else item
 
     def localize(
         self,
@@ -447,28 +502,47 @@ class Localizer:
             for b in range(len(images))
         ]
 
-    @torch.no_grad()
-    def _localize_prepared(
-        self, prepared: list[PreparedQuery], return_details: bool
-    ) -> list[QueryResult]:
-        """Queries of the same size share a forward pass; results in the order given."""
-        self._require_map()
+    def _network_passes(
+        self, prepared: list[PreparedQuery]
+    ) -> Iterator[tuple[int, QueryMaps, float]]:
+        """Per prepared query: its index, its network outputs and the network's seconds per
+        query; queries of the same size share a forward pass."""
         groups: dict[tuple[int, ...], list[int]] = {}
         for i, query in enumerate(prepared):
             groups.setdefault(tuple(query.image.shape), []).append(i)
-        results: list[QueryResult | None] = [None] * len(prepared)
         for indices in groups.values():
             tic = time.perf_counter()
             maps = self._network(torch.stack([prepared[i].image for i in indices]))
             seconds = (time.perf_counter() - tic) / len(indices)
-            for i, query_maps in zip(indices, maps):
-                query = prepared[i]
-                try:
-                    results[i] = self._localize_one(query, query_maps, seconds, return_details)
-                except (RuntimeError, ValueError) as err:  # per-query failure is data
-                    logger.exception("query %s failed", query.name)
-                    results[i] = QueryResult.failure(query.name, f"{type(err).__name__}: {err}")
+            yield from ((i, query_maps, seconds) for i, query_maps in zip(indices, maps))
+
+    @torch.no_grad()
+    def _localize_prepared(
+        self, prepared: list[PreparedQuery], return_details: bool
+    ) -> list[QueryResult]:
+        """The results of prepared queries, in the order given."""
+        self._require_map()
+        results: list[QueryResult | None] = [None] * len(prepared)
+        for i, maps, seconds in self._network_passes(prepared):
+            results[i] = self._localize_safely(prepared[i], maps, seconds, return_details)
         return results
+
+    @torch.no_grad()
+    def _localize_safely(
+        self,
+        query: PreparedQuery,
+        maps: QueryMaps,
+        seconds: float,
+        return_details: bool,
+        shared: dict | None = None,
+    ) -> QueryResult:
+        """:meth:`_localize_one`, a failure result when a stage raises (per-query failure is
+        data)."""
+        try:
+            return self._localize_one(query, maps, seconds, return_details, shared)
+        except (RuntimeError, ValueError) as err:
+            logger.exception("query %s failed", query.name)
+            return QueryResult.failure(query.name, f"{type(err).__name__}: {err}")
 
     def _retrieve(self, maps: QueryMaps, given: tuple[int, ...] | None = None) -> Retrieval:
         """The top keyframes by global-descriptor similarity (among those the retrieval filter
@@ -518,11 +592,17 @@ class Localizer:
         return observers, ""
 
     def _localize_one(
-        self, query: PreparedQuery, maps: QueryMaps, network_seconds: float, return_details: bool
+        self,
+        query: PreparedQuery,
+        maps: QueryMaps,
+        network_seconds: float,
+        return_details: bool,
+        shared: dict | None = None,
     ) -> QueryResult:
         """The candidates (retrieved, given, or the keyframes near a prior), their matches and
         PnP, then the LM from the best PnP pose, or from the fallback start (the prior, else the
-        top-1 keyframe's pose) without one."""
+        top-1 keyframe's pose) without one. ``shared`` keeps the re-ranking of this query for
+        the localizers of other modes (the same candidates and point subset re-rank alike)."""
         opts, db = self.options, self.database
         subset = self.light_subset if opts.mode == "light" else None
         if query.prior is not None:
@@ -535,7 +615,14 @@ class Localizer:
             start, status = db.poses[candidates[0]], QueryStatus.RETRIEVAL_ONLY
         rerank = None
         if opts.mode != "R+A" and candidates:
-            rerank = rerank_candidates(db, candidates, maps.hypercolumn, query.camera, opts, subset)
+            key = (tuple(candidates), opts.mode == "light")
+            rerank = None if shared is None else shared.get(key)
+            if rerank is None:
+                rerank = rerank_candidates(
+                    db, candidates, maps.hypercolumn, query.camera, opts, subset
+                )
+            if shared is not None:
+                shared[key] = rerank
         ranked = rerank.ranked() if rerank else []
         winner = ranked[0] if ranked else None
         evidence: dict = {}

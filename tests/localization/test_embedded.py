@@ -109,3 +109,36 @@ def test_our_ratio_test_filters_where_the_reference_factor_accepts_everything(em
             accepted[factor] = sum(len(p2d) for p2d, _ in matches) / points
         assert loc.options.ratio_factor == 0.003
         assert accepted[0.12] > 0.99 and 0.1 < accepted[0.003] < 0.6, (entry.name, accepted)
+
+
+def test_localize_modes_equals_separate_runs_with_one_network_pass(embedded, monkeypatch):
+    """``localize_modes`` gives each mode the results of its own run, from one forward pass per
+    query and one re-ranking for full and R+P; a missing image fails in every mode."""
+    import dran_lightning.localization.localizer as localizer_module
+
+    bench, loc = embedded
+    entries = read_query_list(bench.queries)
+    missing = replace(entries[0], name="query/missing.png")
+    modes = ("full", "R+A", "R+P")
+    separate = {m: loc.with_options(mode=m).localize_list(entries, bench.images) for m in modes}
+    passes, reranks = [], []
+    network, rerank = Localizer._network, localizer_module.rerank_candidates
+    monkeypatch.setattr(
+        Localizer, "_network", lambda self, x: passes.append(len(x)) or network(self, x)
+    )
+    monkeypatch.setattr(localizer_module, "rerank_candidates",
+                        lambda *a, **k: reranks.append(1) or rerank(*a, **k))  # fmt: skip
+    together = loc.localize_modes([*entries, missing], bench.images, modes, details=("full",))
+    assert sum(passes) == len(entries) and len(reranks) == len(entries)
+    for mode in modes:
+        assert [r.name for r in together[mode]] == [e.name for e in entries] + [missing.name]
+        assert together[mode][-1].status == "failed"
+        assert all((r.details is not None) == (mode == "full") for r in together[mode][:-1])
+        for one, other in zip(separate[mode], together[mode]):
+            assert (one.status, one.reliable, one.num_inliers) == (
+                other.status,
+                other.reliable,
+                other.num_inliers,
+            ), mode
+            torch.testing.assert_close(one.q_from_world.t, other.q_from_world.t, atol=1e-6, rtol=0)
+            torch.testing.assert_close(one.q_from_world.R, other.q_from_world.R, atol=1e-6, rtol=0)
