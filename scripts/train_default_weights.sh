@@ -2,16 +2,24 @@
 # Train the embedded default model from scratch, on the CPU, one intra-op thread. RECIPE selects
 # what it learns from:
 #
-#   procedural (default)  the recipe of the shipped dran_lightning/weights/dran_synthetic.ckpt
-#                   (reproduced bit for bit), runs in outputs/training/, about 25 CPU minutes:
+#   photos (default)  the recipe of the shipped dran_lightning/weights/dran_synthetic.ckpt, runs
+#                   in outputs/photos/outputs/training/, about 45 CPU minutes:
 #     1. localization training: encoder blocks 0-3 + head + decoder + damping, through the
-#        unrolled LM plus a dense hypercolumn matching loss (configs/synthetic_localization.yaml);
-#     2. retrieval training of conv5 + GeM on the frozen blocks (configs/synthetic_retrieval.yaml);
+#        unrolled LM plus a dense hypercolumn matching loss (configs/synthetic_localization.yaml,
+#        LOCALIZATION_STEPS, default 2000), on the photo-textured world with camera effects
+#        (datamodules/synthetic/photos.py, appearance.photographic), PHOTO_FRACTION (default
+#        0.5) of the surfaces photo-textured;
+#     2. retrieval training of conv5 + GeM on the frozen blocks (configs/synthetic_retrieval.yaml),
+#        on the same world (RETRIEVAL_WORLD=procedural: on the procedural world);
 #     then the float16 export (python -m dran_lightning.commands.export), its description naming
 #     the recipe and every stage's run recorded (--stage). The configs explain why the order
-#     differs from the paper (no ImageNet/SfM-120k encoder here).
-#   real            stages 1-2 as above (exported to outputs/real/dran_procedural.ckpt), then
-#                   the localization branch (head, decoder, damping) continues on real
+#     differs from the paper (no ImageNet/SfM-120k encoder here). Only the defaults write the
+#     weights file; a recipe with other values writes outputs/photos/dran_photos.ckpt.
+#   procedural      stages 1-2 on the procedural world (1000 stage-1 steps): the embedded model
+#                   before the photo-trained one, runs in outputs/procedural/, about 25 CPU minutes,
+#                   written to outputs/procedural/dran_procedural.ckpt.
+#   real            the procedural stages 1-2 (exported to outputs/real/dran_procedural.ckpt),
+#                   then the localization branch (head, decoder, damping) continues on real
 #                   appearance, in outputs/real/, written to outputs/real/dran_real.ckpt:
 #     3. the photo-textured world with real-camera effects (configs/photos_localization.yaml,
 #        PHOTO_STEPS, default 400);
@@ -23,18 +31,15 @@
 #     5. the float16 export with all four stages recorded.
 #     The encoder (blocks 0-3 from stage 1, conv5 + GeM from stage 2) stays frozen in stages
 #     3 and 4, so the retrieval descriptors keep their meaning and no retrieval stage follows.
-#   photos          stages 1 and 2 both on the photo-textured world with camera effects
-#                   (datamodules/synthetic/photos.py, appearance.photographic), in
-#                   outputs/photos/outputs/training/, written to outputs/photos/dran_photos.ckpt;
-#                   PHOTO_FRACTION (default 0.75) of the surfaces photo-textured;
-#                   RETRIEVAL_WORLD=procedural trains stage 2 on the procedural world instead.
 #
 # OUTPUT overrides the checkpoint written, RUN_DIR the directory under which the stages write their
-# runs (outputs/training/; two recipes at once need two), both relative to the current directory.
-# SEED, when set, replaces seed_everything (the initialisation and the sampling; the scenes keep
-# data.seed) in stages 1 and 2, to tell a recipe's effect from its seed's; LOCALIZATION_STEPS
-# replaces stage 1's max_steps (the config's 1000). Usage:
+# runs (two recipes at once need two), both relative to the current directory. SEED, when set,
+# replaces seed_everything (the initialisation and the sampling; the scenes keep data.seed) in
+# stages 1 and 2, to tell a recipe's effect from its seed's; LOCALIZATION_STEPS replaces stage 1's
+# max_steps (the config's 1000; the photos recipe's 2000). DESCRIBE=1 prints the description the
+# export would record and the checkpoint it would write, and trains nothing. Usage:
 #   bash scripts/train_default_weights.sh
+#   RECIPE=photos PHOTO_FRACTION=0.75 SEED=1 bash scripts/train_default_weights.sh
 #   RECIPE=real PHOTO_STEPS=400 MAP_STEPS=300 bash scripts/train_default_weights.sh
 set -euo pipefail
 # relative paths: from the caller's directory
@@ -45,22 +50,24 @@ ROOT=$PWD
 PYTHON=${PYTHON:-$ROOT/.venv/bin/python}
 # One intra-op thread: on a small shared CPU more threads are slower (spin contention).
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
-RECIPE=${RECIPE:-procedural}
+RECIPE=${RECIPE:-photos}
 PROCEDURAL=(synthetic_localization synthetic_retrieval)
+# the description of the shipped dran_lightning/weights/dran_synthetic.ckpt: the photos recipe's
+# defaults write that file
+SHIPPED="scripts/train_default_weights.sh RECIPE=photos (configs/synthetic_*.yaml, textures: photos, camera_effects: true, photo_fraction: 0.5), stage 1 2000 steps"
 case "$RECIPE" in
   procedural)
-    RUN_DIR=${RUN_DIR:-$ROOT}
+    RUN_DIR=${RUN_DIR:-$ROOT/outputs/procedural}
     WORLD=()
     RETRIEVAL=()
-    OUTPUT=${OUTPUT:-$ROOT/dran_lightning/weights/dran_synthetic.ckpt}
-    DESCRIPTION="scripts/train_default_weights.sh (configs/synthetic_*.yaml)"
+    DESCRIPTION="scripts/train_default_weights.sh RECIPE=procedural (configs/synthetic_*.yaml)"
     ;;
   photos)
     RUN_DIR=${RUN_DIR:-$ROOT/outputs/photos}
-    PHOTO_FRACTION=${PHOTO_FRACTION:-0.75}
+    PHOTO_FRACTION=${PHOTO_FRACTION:-0.5}
+    LOCALIZATION_STEPS=${LOCALIZATION_STEPS:-2000}
     WORLD=(--data.init_args.textures photos --data.init_args.camera_effects true
       --data.init_args.photo_fraction "$PHOTO_FRACTION")
-    OUTPUT=${OUTPUT:-$RUN_DIR/dran_photos.ckpt}
     DESCRIPTION="scripts/train_default_weights.sh RECIPE=photos (configs/synthetic_*.yaml, textures: photos, camera_effects: true, photo_fraction: $PHOTO_FRACTION)"
     case "${RETRIEVAL_WORLD:-photos}" in
       photos) RETRIEVAL=("${WORLD[@]}") ;;
@@ -78,7 +85,6 @@ case "$RECIPE" in
     RUN_DIR=${RUN_DIR:-$ROOT/outputs/real}
     WORLD=()
     RETRIEVAL=()
-    OUTPUT=${OUTPUT:-$RUN_DIR/dran_real.ckpt}
     PHOTO_STEPS=${PHOTO_STEPS:-400}
     MAP_STEPS=${MAP_STEPS:-300}
     MAP=${MAP:-$RUN_DIR/maps/sacre_coeur}
@@ -89,9 +95,6 @@ case "$RECIPE" in
     exit 2
     ;;
 esac
-mkdir -p "$RUN_DIR"
-cd "$RUN_DIR"  # the configs write their runs to outputs/training/ under the working directory
-OUT=outputs/training
 SEEDING=()
 if [ -n "${SEED:-}" ]; then
   SEEDING=(--seed_everything "$SEED")
@@ -102,6 +105,17 @@ if [ -n "${LOCALIZATION_STEPS:-}" ]; then
   STEPS=(--trainer.max_steps "$LOCALIZATION_STEPS")
   DESCRIPTION="$DESCRIPTION, stage 1 $LOCALIZATION_STEPS steps"
 fi
+if [ "$DESCRIPTION" = "$SHIPPED" ]; then
+  OUTPUT=${OUTPUT:-$ROOT/dran_lightning/weights/dran_synthetic.ckpt}
+fi
+OUTPUT=${OUTPUT:-$RUN_DIR/dran_$RECIPE.ckpt}
+if [ -n "${DESCRIBE:-}" ]; then
+  printf '%s\n%s\n' "$DESCRIPTION" "$OUTPUT"
+  exit 0
+fi
+mkdir -p "$RUN_DIR"
+cd "$RUN_DIR"  # the configs write their runs to outputs/training/ under the working directory
+OUT=outputs/training
 fit() { "$PYTHON" -m dran_lightning.cli fit --config "$ROOT/configs/$1.yaml" "${@:2}"; }
 
 fit synthetic_localization "${WORLD[@]}" "${SEEDING[@]}" "${STEPS[@]}"

@@ -1,6 +1,7 @@
 """Every config in configs/ parses; ours instantiate; the synthetic ones fit through the CLI."""
 
-import re
+import os
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -154,16 +155,33 @@ def test_a_short_synthetic_fit_is_reproducible(name, tmp_path):
     assert any(not torch.equal(first[k], initial[k]) for k in first if "decoder" in k)
 
 
+def _described(script: Path, **variables: str) -> list[str]:
+    """The description and the checkpoint path the training script gives a recipe
+    (``DESCRIBE=1``: nothing is trained)."""
+    env = {**os.environ, **variables, "DESCRIBE": "1"}
+    for name in ("RECIPE", "PHOTO_FRACTION", "LOCALIZATION_STEPS", "SEED", "OUTPUT", "RUN_DIR"):
+        if name not in variables:
+            env.pop(name, None)
+    done = subprocess.run(["bash", str(script)], env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    return done.stdout.splitlines()
+
+
 def test_the_shipped_checkpoint_records_its_recipe():
-    """The embedded weights name the recipe that made them (the description the training script
-    gives that recipe's export) and stay a few MB: a width-0.25 network stored as float16. The
-    stages a recipe's export records name the configs the script runs, in order."""
+    """The embedded weights name the recipe that made them (the description the training script's
+    default recipe gives its export, which writes the weights file) and stay a few MB: a
+    width-0.25 network stored as float16. The stages a recipe's export records name the configs
+    the script runs, in order. Another recipe, or the default one with other values, writes
+    elsewhere."""
     raw = torch.load(DEFAULT_CHECKPOINT, map_location="cpu", weights_only=True)
     source = raw["dran_lightning"]["source"]
     assert raw["hyper_parameters"]["source"] == source
-    script = (CONFIGS.parent / "scripts" / "train_default_weights.sh").read_text()
-    recipes = re.findall(r'DESCRIPTION="([^"$]*)"', script)
-    assert source in recipes, (source, recipes)
+    path = CONFIGS.parent / "scripts" / "train_default_weights.sh"
+    assert _described(path) == [source, str(DEFAULT_CHECKPOINT)]
+    for other in ({"RECIPE": "procedural"}, {"PHOTO_FRACTION": "0.75"}, {"SEED": "1"}):
+        description, output = _described(path, **other)
+        assert description != source and Path(output) != DEFAULT_CHECKPOINT, other
+    script = path.read_text()
     assert raw["hyper_parameters"]["network"]["width"] == 0.25
     tensors = [t for t in raw["state_dict"].values() if t.is_floating_point()]
     assert {t.dtype for t in tensors} == {torch.float16}

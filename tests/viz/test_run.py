@@ -18,8 +18,8 @@ pytest.importorskip("matplotlib")
 def bench(tmp_path_factory):
     from dran_lightning.datamodules.synthetic import export_benchmark
 
-    root = tmp_path_factory.mktemp("bench")
-    return export_benchmark(root / "b", seed=2, num_db=6, queries_per_condition=1,
+    root = tmp_path_factory.mktemp("bench")  # a street whose day query the embedded model refines
+    return export_benchmark(root / "b", seed=3, num_db=6, queries_per_condition=1,
                             image_size=(240, 180))  # fmt: skip
 
 
