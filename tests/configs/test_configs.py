@@ -159,7 +159,9 @@ def _described(script: Path, **variables: str) -> list[str]:
     """The description and the checkpoint path the training script gives a recipe
     (``DESCRIBE=1``: nothing is trained)."""
     env = {**os.environ, **variables, "DESCRIBE": "1"}
-    for name in ("RECIPE", "PHOTO_FRACTION", "LOCALIZATION_STEPS", "SEED", "OUTPUT", "RUN_DIR"):
+    recipe_variables = ("RECIPE", "PHOTO_FRACTION", "LOCALIZATION_STEPS", "SEED", "OUTPUT",
+                        "RUN_DIR", "RETRIEVAL_WORLD")  # fmt: skip
+    for name in recipe_variables:
         if name not in variables:
             env.pop(name, None)
     done = subprocess.run(["bash", str(script)], env=env, capture_output=True, text=True)
