@@ -9,8 +9,11 @@ the queries are not in the COLMAP model). Then
 2. the checkpoint is fine-tuned on the map with ``configs/finetune_colmap.yaml`` (``dran fit``
    in a subprocess: pairs of the model's images only; its CPU time is measured);
 3. the queries are localized again with the fine-tuned checkpoint;
-4. the procedural street of ``dran demo`` (same seed and sizes, R+P+A, the demo's LM settings)
-   is localized with both checkpoints: fine-tuning on a place should not unlearn the others.
+4. the procedural street of ``dran demo`` (same seed and sizes, R+P+A) is localized with both
+   checkpoints: fine-tuning on a place should not unlearn the others.
+
+The LM options are each checkpoint's (a fine-tuned one keeps those of its start) unless
+``--lm-iters`` / ``--lm-damping`` are given.
 
     python benchmarks/bench_finetune.py [--set temple] [--steps 300] [--checkpoint CKPT]
         [--fit-arg=--data.init_args.resize=480 ...] [--output outputs/bench_finetune]
@@ -60,11 +63,11 @@ def fine_tune(staged, start: str, steps: int, output: Path, extra: list[str]) ->
     return output / "outputs/training/finetune_colmap/checkpoints/last.ckpt", cpu
 
 
-def demo_recall(checkpoints: dict[str, str], work: Path) -> None:
-    """R+P+A on the street of ``dran demo`` with each checkpoint, recall per condition."""
+def demo_recall(checkpoints: dict[str, str], work: Path, lm: dict) -> None:
+    """R+P+A on the street of ``dran demo`` with each checkpoint and the LM options ``lm``
+    (over the checkpoint's), recall per condition."""
     from dran_lightning.datamodules.synthetic import export_benchmark
 
-    from dran_lightning.commands.localize import DEMO_DEFAULTS
     from dran_lightning.io.lists import read_poses, read_query_list
     from dran_lightning.localization import Localizer, evaluate_poses
 
@@ -72,7 +75,7 @@ def demo_recall(checkpoints: dict[str, str], work: Path) -> None:
                              conditions=("day", "night"), image_size=(640, 480))  # fmt: skip
     entries, gt = read_query_list(bench.queries), read_poses(bench.gt_poses)
     for name, checkpoint in checkpoints.items():
-        loc = Localizer.from_checkpoint(checkpoint, mode="full", **DEMO_DEFAULTS)
+        loc = Localizer.from_checkpoint(checkpoint, mode="full", **lm)
         loc.load_map(bench.sfm, bench.images, work / f"demo_{name}.h5", progress=False)
         results = loc.localize_list(entries, bench.images)
         estimates = {r.name: r.colmap_pose() for r in results if r.q_from_world is not None}
@@ -89,8 +92,7 @@ def main() -> None:
     p.add_argument("--fit-arg", action="append", default=[], help="more `dran fit` arguments")
     p.add_argument("--every", type=int, default=4, help="hold out every k-th image as a query")
     p.add_argument("--max-size", type=int, default=1024, help="longer image side")
-    p.add_argument("--lm-iters", type=int, default=30)
-    p.add_argument("--lm-damping", type=float, default=None, help="fixed LM damping")
+    bench_real.add_lm_arguments(p)
     p.add_argument("--no-demo", action="store_true", help="skip the procedural street")
     p.add_argument("--output", type=Path, default=Path("outputs/bench_finetune"))
     args = p.parse_args()
@@ -103,9 +105,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         staged = bench_real.stage_set(args.set, Path(tmp), args.every, args.max_size)
         print(f"== {staged.describe()}")
-        lm = (args.lm_iters, args.lm_damping)
+        lm = bench_real.lm_options(args)
         evaluations = {}
-        evaluation, _, title = bench_real.localize_queries(staged, args.checkpoint, *lm, "before")
+        evaluation, _, title = bench_real.localize_queries(staged, args.checkpoint, "before", **lm)
         evaluations["before: " + args.checkpoint] = evaluation
         print(evaluation.format(title))
 
@@ -115,7 +117,7 @@ def main() -> None:
         print(f"-- fine-tuned {args.steps} steps on the {len(staged.db_rows)} map images: "
               f"{cpu / 60:.1f} CPU minutes, {wall / 60:.1f} minutes wall -> {tuned}")  # fmt: skip
 
-        evaluation, _, title = bench_real.localize_queries(staged, str(tuned), *lm, "after")
+        evaluation, _, title = bench_real.localize_queries(staged, str(tuned), "after", **lm)
         evaluations["after: fine-tuned"] = evaluation
         print(evaluation.format(title))
         evaluations[bench_real.SIFT], title = bench_real.localize_sift(staged)
@@ -124,7 +126,7 @@ def main() -> None:
         print(bench_real.summary(bench_real.set_results(args.set, evaluations)))
         if not args.no_demo:
             start = None if args.checkpoint == bench_real.EMBEDDED else args.checkpoint
-            demo_recall({"before": start, "after": str(tuned)}, Path(tmp))
+            demo_recall({"before": start, "after": str(tuned)}, Path(tmp), lm)
 
 
 if __name__ == "__main__":

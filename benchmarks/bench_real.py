@@ -197,15 +197,37 @@ def stage_set(key: str, work: Path, every: int, max_size: int) -> StagedSet:
     )  # fmt: skip
 
 
-def localize_queries(staged: StagedSet, checkpoint: str, lm_iters: int, lm_damping, tag: str):
-    """The queries localized with ``checkpoint`` (``EMBEDDED``: the embedded weights) on the
-    staged map (its map database ``work/db_<tag>.h5``): the evaluations of the refined poses and
-    of the poses the refinement started from (PnP), and a title line."""
+def add_lm_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--lm-iters`` and ``--lm-damping``; left out, each checkpoint's recorded options (or
+    the localizer's defaults) decide."""
+    parser.add_argument("--lm-iters", type=int, default=None, help="LM iterations per level")
+    parser.add_argument(
+        "--lm-damping", type=lambda text: None if text in ("none", "learned") else float(text),
+        default="checkpoint", help="a fixed LM damping, or 'learned' (the checkpoint's network)",
+    )  # fmt: skip
+
+
+def lm_options(args: argparse.Namespace) -> dict:
+    """The ``LocalizerOptions`` fields of the LM arguments that were given."""
+    options = {} if args.lm_iters is None else {"lm_iters": args.lm_iters}
+    return (
+        options if args.lm_damping == "checkpoint" else {**options, "lm_damping": args.lm_damping}
+    )
+
+
+def describe_lm(args: argparse.Namespace) -> str:
+    options = lm_options(args)
+    return ", ".join(f"{k} {v}" for k, v in options.items()) or "the checkpoints' options"
+
+
+def localize_queries(staged: StagedSet, checkpoint: str, tag: str, **options):
+    """The queries localized with ``checkpoint`` (``EMBEDDED``: the embedded weights) and
+    ``options`` (``LocalizerOptions`` fields over the checkpoint's) on the staged map (its map
+    database ``work/db_<tag>.h5``): the evaluations of the refined poses and of the poses the
+    refinement started from (PnP), and a title line."""
     from dran_lightning.localization import Localizer, evaluate_poses
 
-    loc = Localizer.from_checkpoint(
-        None if checkpoint == EMBEDDED else checkpoint, lm_iters=lm_iters, lm_damping=lm_damping
-    )
+    loc = Localizer.from_checkpoint(None if checkpoint == EMBEDDED else checkpoint, **options)
     work = staged.work
     tic = time.perf_counter()
     loc.load_map(work / "sfm", work / "images", work / f"db_{tag}.h5", progress=False)
@@ -278,7 +300,7 @@ def evaluate_set(key, args, checkpoints: list[str]) -> list[SetResult]:
         initial = {}
         for i, checkpoint in enumerate(checkpoints):
             evaluations[checkpoint], initial[checkpoint], title = localize_queries(
-                staged, checkpoint, args.lm_iters, args.lm_damping, str(i)
+                staged, checkpoint, str(i), **lm_options(args)
             )
             print(evaluations[checkpoint].format(title))
             print(initial[checkpoint].format("   its initial (PnP) poses:"))
@@ -347,8 +369,7 @@ def main() -> None:
     p.add_argument("--every", type=int, default=4, help="hold out every k-th image as a query")
     p.add_argument("--max-size", type=int, default=1024, help="longer image side")
     p.add_argument("--quick", action="store_true", help="temple ring at 640 px only")
-    p.add_argument("--lm-iters", type=int, default=100)
-    p.add_argument("--lm-damping", type=float, default=None, help="fixed LM damping")
+    add_lm_arguments(p)
     args = p.parse_args()
     if not DATA.is_dir():
         print(f"no data at {DATA}: nothing to do")
@@ -359,7 +380,7 @@ def main() -> None:
 
     pycolmap.logging.minloglevel = pycolmap.logging.WARNING  # COLMAP's progress lines
     print(
-        f"bench_real: checkpoints {', '.join(args.checkpoint)}; LM {args.lm_iters} iterations; "
+        f"bench_real: checkpoints {', '.join(args.checkpoint)}; LM {describe_lm(args)}; "
         "recall thresholds = "
         f"{', '.join(f'{f:g} x scale, {d:g} deg' for f, d in FRACTIONS)}"
     )

@@ -12,7 +12,8 @@
 #     2. retrieval training of conv5 + GeM on the frozen blocks (configs/synthetic_retrieval.yaml),
 #        on the same world (RETRIEVAL_WORLD=procedural: on the procedural world);
 #     then the float16 export (python -m dran_lightning.commands.export), its description naming
-#     the recipe and every stage's run recorded (--stage). The configs explain why the order
+#     the recipe and every stage's run recorded (--stage), with the localizer options of
+#     LOCALIZER_OPTIONS (every recipe's export records them). The configs explain why the order
 #     differs from the paper (no ImageNet/SfM-120k encoder here). Only the defaults write the
 #     weights file; a recipe with other values writes outputs/photos/dran_photos.ckpt.
 #   procedural      stages 1-2 on the procedural world (1000 stage-1 steps): the embedded model
@@ -37,7 +38,8 @@
 # replaces seed_everything (the initialisation and the sampling; the scenes keep data.seed) in
 # stages 1 and 2, to tell a recipe's effect from its seed's; LOCALIZATION_STEPS replaces stage 1's
 # max_steps (the config's 1000; the photos recipe's 2000). DESCRIBE=1 prints the description the
-# export would record and the checkpoint it would write, and trains nothing. Usage:
+# export would record, the checkpoint it would write and its localizer options, and trains
+# nothing. Usage:
 #   bash scripts/train_default_weights.sh
 #   RECIPE=photos PHOTO_FRACTION=0.75 SEED=1 bash scripts/train_default_weights.sh
 #   RECIPE=real PHOTO_STEPS=400 MAP_STEPS=300 bash scripts/train_default_weights.sh
@@ -51,6 +53,9 @@ PYTHON=${PYTHON:-$ROOT/.venv/bin/python}
 # One intra-op thread: on a small shared CPU more threads are slower (spin contention).
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 RECIPE=${RECIPE:-photos}
+# Recorded with the weights, used in place of the localizer's defaults: the damping learned
+# through 5 LM iterations stalls localization's many (README: Procedural benchmark, Real images).
+LOCALIZER_OPTIONS="{lm_damping: 0.0, lm_iters: 50}"
 PROCEDURAL=(synthetic_localization synthetic_retrieval)
 # the description of the shipped dran_lightning/weights/dran_synthetic.ckpt: the photos recipe's
 # defaults write that file
@@ -110,7 +115,7 @@ if [ "$DESCRIPTION" = "$SHIPPED" ]; then
 fi
 OUTPUT=${OUTPUT:-$RUN_DIR/dran_$RECIPE.ckpt}
 if [ -n "${DESCRIBE:-}" ]; then
-  printf '%s\n%s\n' "$DESCRIPTION" "$OUTPUT"
+  printf '%s\n%s\n%s\n' "$DESCRIPTION" "$OUTPUT" "$LOCALIZER_OPTIONS"
   exit 0
 fi
 mkdir -p "$RUN_DIR"
@@ -140,5 +145,5 @@ fi
 RECORDS=()
 for stage in "${STAGES[@]}"; do RECORDS+=(--stage "$OUT/$stage/checkpoints/last.ckpt"); done
 "$PYTHON" -m dran_lightning.commands.export --half --description "$DESCRIPTION" "${RECORDS[@]}" \
-  "$OUT/${STAGES[-1]}/checkpoints/last.ckpt" "$OUTPUT"
+  --localizer-options "$LOCALIZER_OPTIONS" "$OUT/${STAGES[-1]}/checkpoints/last.ckpt" "$OUTPUT"
 echo "wrote $OUTPUT ($RECIPE recipe)"

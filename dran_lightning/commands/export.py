@@ -1,12 +1,14 @@
 """Write a training checkpoint as a compact DRAN checkpoint (e.g. the embedded default weights).
 
 python -m dran_lightning.commands.export SOURCE.ckpt OUTPUT.ckpt [--half] [--description TEXT]
-    [--stage STAGE1.ckpt --stage STAGE2.ckpt ...]
+    [--stage STAGE1.ckpt --stage STAGE2.ckpt ...] [--localizer-options '{lm_damping: 0.0}']
 
 ``--stage`` names the Lightning training checkpoints of the runs that made SOURCE, in order; what
 each says about its run (module and datamodule with their arguments, the steps trained, and for
 a COLMAP-map datamodule the map's size) is recorded as the ``training`` metadata: the recipe
-travels with the weights.
+travels with the weights. ``--localizer-options`` (a YAML mapping of ``LocalizerOptions`` fields)
+records the options the weights localize best with (``io.checkpoint``'s ``localizer_options``;
+without it, those SOURCE records): the localizer takes them in place of its defaults.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from ..io.checkpoint import load_dran, save_dran
+from ..io.checkpoint import load_dran, read_localizer_options, save_dran
 
 _NOT_RECORDED = ("_instantiator",)
 
@@ -67,6 +69,7 @@ def export_checkpoint(
     half: bool = False,
     description: str = "",
     stages: list[str | Path] = (),
+    localizer_options: dict | None = None,
 ) -> Path:
     """Read any DRAN checkpoint ``source`` (``load_dran``) and write it with ``save_dran``.
 
@@ -78,14 +81,30 @@ def export_checkpoint(
         description: recorded as the checkpoint's ``source``.
         stages: the training checkpoints of the runs that made ``source``, in order, recorded
             as the ``training`` metadata (`stage_record`).
+        localizer_options: ``LocalizerOptions`` fields recorded with the weights (checked);
+            None: those ``source`` records.
+    Raises:
+        ValueError: ``localizer_options`` that ``LocalizerOptions`` refuses.
     """
+    from ..localization.options import LocalizerOptions
+
+    if localizer_options is None:
+        localizer_options = read_localizer_options(source)
+    try:
+        LocalizerOptions(**localizer_options)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"localizer options {localizer_options}: {error}") from None
     records = [stage_record(stage) for stage in stages]
     model = load_dran(source)
     if half:
         model = copy.deepcopy(model).half()
     meta = {"training": records} if records else {}
     return save_dran(
-        model, output, source=description or f"exported from {Path(source).name}", **meta
+        model,
+        output,
+        localizer_options=localizer_options,
+        source=description or f"exported from {Path(source).name}",
+        **meta,
     )
 
 
@@ -99,8 +118,28 @@ def main(argv: list[str] | None = None) -> None:
         "--stage", action="append", default=[],
         help="a training checkpoint of the recipe (repeat, in order): recorded with the weights",
     )  # fmt: skip
+    parser.add_argument(
+        "--localizer-options", type=_yaml_mapping, default=None,
+        help="a YAML mapping of LocalizerOptions fields recorded with the weights",
+    )  # fmt: skip
     args = parser.parse_args(argv)
-    export_checkpoint(args.source, args.output, args.half, args.description, args.stage)
+    export_checkpoint(
+        args.source, args.output, args.half, args.description, args.stage, args.localizer_options
+    )
+
+
+def _yaml_mapping(text: str) -> dict:
+    import yaml
+
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        raise argparse.ArgumentTypeError(f"not YAML: {error}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(
+            f"expected a mapping such as '{{lm_iters: 50}}', got {text!r}"
+        )
+    return value
 
 
 if __name__ == "__main__":

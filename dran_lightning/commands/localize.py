@@ -25,9 +25,6 @@ import numpy as np
 from .arguments import positive_int, torch_device
 
 TIMING_STAGES = ("image", "network", "retrieval", "matching", "pnp", "refinement", "total")
-#: The embedded model's learned damping (trained with 5 LM iterations) stalls localization's 100:
-#: the demo uses a fixed one (and fewer iterations) unless told otherwise.
-DEMO_DEFAULTS = {"lm_damping": 1e-2, "lm_iters": 30}
 
 
 def default_device() -> str:
@@ -35,6 +32,14 @@ def default_device() -> str:
     import torch
 
     return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def _checkpoint_options(values) -> dict:
+    """The localizer options the ``checkpoint`` of resolved ``values`` records (they replace
+    the defaults: ``OptionsParser``'s ``recommended``)."""
+    from dran_lightning.localization.options import checkpoint_options
+
+    return checkpoint_options(values.get("checkpoint"))
 
 
 def _localizer_parser(
@@ -47,7 +52,7 @@ def _localizer_parser(
 
     from .options import OptionsParser
 
-    options = OptionsParser(parser, PRESETS)
+    options = OptionsParser(parser, PRESETS, _checkpoint_options)
     options.add_argument(
         "--checkpoint", type=Path, default=None, help="weights (default: the embedded model)"
     )
@@ -122,7 +127,7 @@ def _register_evaluate_and_demo(subparsers) -> None:
     ev.set_defaults(func=run_evaluate)
 
     demo = subparsers.add_parser("demo", help="procedural street: map, localize, recall, pictures")
-    options = _localizer_parser(demo, exclude=("mode",), defaults=DEMO_DEFAULTS)
+    options = _localizer_parser(demo, exclude=("mode",))
     options.add_argument("--output", type=Path, default=Path("outputs/demo"))
     options.add_argument("--quick", action="store_true", help="fewer, smaller images")
     options.add_argument("--seed", type=int, default=0)
@@ -181,8 +186,9 @@ def timing_table(results) -> str:
     return "median s/query: " + "  ".join(f"{s} {med[s]:.3f}" for s in TIMING_STAGES)
 
 
-def compute_summary(localizer) -> str:
-    """The hardware and the compute paths it selected, for the run summary."""
+def compute_summary(localizer, recommended=None) -> str:
+    """The hardware and the compute paths it selected, for the run summary; with
+    ``recommended``, the checkpoint's options that were used."""
     from dran_lightning import hardware
     from dran_lightning.localization.matching import describe_paths
     from dran_lightning.models.hypercolumn import hypercolumn_channels
@@ -190,9 +196,10 @@ def compute_summary(localizer) -> str:
     opts, device = localizer.options, localizer.device
     channels = hypercolumn_channels(opts.hypercolumn, localizer.model.extractor.width)
     paths = describe_paths(opts.match_screen, device, channels, opts.compute_dtype)
+    recorded = ", ".join(f"{k} {v}" for k, v in (recommended or {}).items())
     return (
         f"{hardware.capability(device).describe()}; compute {opts.compute_dtype}; {paths}; "
-        f"{localizer.allocator}"
+        f"{localizer.allocator}" + (f"; the checkpoint's options: {recorded}" if recorded else "")
     )
 
 
@@ -246,7 +253,7 @@ def run_localize(args: argparse.Namespace) -> int:
         )  # fmt: skip
     report(run, len(entries), skipped, args.output)
     print(timing_table(run.results))
-    print(compute_summary(localizer))
+    print(compute_summary(localizer, args.recommended))
     written = sum(r.q_from_world is not None for r in run.results)
     print(
         f"wrote {written} poses to {args.output}" + (f", the log to {args.log}" if args.log else "")
@@ -319,7 +326,7 @@ def run_demo(args: argparse.Namespace) -> int:
     tic = time.perf_counter()
     localizer.load_map(bench.sfm, bench.images, out / "database.h5", **_database_options(args))
     print(f"map database: {len(localizer.database)} keyframes in {time.perf_counter() - tic:.1f} s")
-    print(compute_summary(localizer))
+    print(compute_summary(localizer, args.recommended))
     entries, gt = read_query_list(bench.queries), read_poses(bench.gt_poses)
     runs = localizer.localize_modes(  # one network pass per query, one re-ranking for two modes
         entries, bench.images, ("full", "R+A", "R+P"), args.batch_size, progress=True,

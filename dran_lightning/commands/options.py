@@ -10,8 +10,9 @@ docstring's ``Attributes:`` section. A command built with :class:`OptionsParser`
 - ``--preset NAME``: a named set of option values (``localization.options.PRESETS``);
 - ``--print_config``: print the resolved configuration as YAML (a valid ``--config`` file), exit.
 
-Precedence: the dataclass defaults (or the command's), then the preset, then the config file,
-then the command line.
+Precedence: the dataclass defaults (or the command's), then the values the command's
+``recommended`` callable gives for the other values (e.g. the options a checkpoint records), then
+the preset, then the config file, then the command line.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import re
 import sys
 import types
 import typing
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -101,11 +102,20 @@ class OptionsParser:
     Args:
         parser: the parser to fill (e.g. from ``subparsers.add_parser``).
         presets: name -> field values, for ``--preset``.
+        recommended: values -> field values that replace the defaults (see the module doc),
+            called with the otherwise resolved values; those of its values that nothing else
+            set are the resolved namespace's ``recommended``.
     """
 
-    def __init__(self, parser: argparse.ArgumentParser, presets: Mapping[str, Mapping] = ()):
+    def __init__(
+        self,
+        parser: argparse.ArgumentParser,
+        presets: Mapping[str, Mapping] = (),
+        recommended: Callable[[Mapping[str, Any]], Mapping[str, Any]] | None = None,
+    ):
         self.parser = parser
         self.presets = dict(presets)
+        self.recommended = recommended
         self.groups: dict[type, tuple[str, ...]] = {}
         self.defaults: dict[str, Any] = {}
         self.required: list[str] = []
@@ -211,6 +221,10 @@ class OptionsParser:
         config.pop("preset", None)  # the command line's wins
         preset = dict(self.presets.get(preset_name, {})) if preset_name else {}
         values = {**self.defaults, **preset, **config, **given}
+        recommended = dict(self.recommended(values)) if self.recommended else {}
+        set_elsewhere = {**preset, **config, **given}
+        recommended = {k: v for k, v in recommended.items() if k not in set_elsewhere}
+        values = {**self.defaults, **recommended, **set_elsewhere}
         print_config = values.pop("print_config", False)
         if print_config:
             self._print({**values, **({"preset": preset_name} if preset_name else {})})
@@ -219,7 +233,7 @@ class OptionsParser:
         if missing:
             flags = ", ".join("--" + name.replace("_", "-") for name in missing)
             self.parser.error(f"the following arguments are required: {flags}")
-        return argparse.Namespace(**values, preset=preset_name)
+        return argparse.Namespace(**values, preset=preset_name, recommended=recommended)
 
     def _print(self, values: Mapping[str, Any]) -> None:
         import yaml

@@ -5,7 +5,8 @@ Layout written by :func:`save_dran`::
     {"state_dict": {"model.<reference key>": tensor},     # e.g. model.extractor.encoder.0.0.weight
      "hyper_parameters": {"network": DRANConfig fields, + metadata},  # DRAN(network) rebuilds it
      "dran_lightning": {"format": 1, "kind": "dran", "head_init": ..., "source": ...,
-                        "localization": {...}},             # only when known, see below
+                        "localization": {...},              # only when known, see below
+                        "localizer_options": {...}},        # only when recorded, see below
      "pytorch-lightning_version": ..., "epoch": 0, "global_step": 0}
 
 so a LightningModule whose ``__init__`` takes ``network`` (a ``DRANConfig`` or its mapping) and sets
@@ -21,6 +22,12 @@ CMU (and RobotCar) with pad 2 and 100 iterations. The network's ``DRAN.pad`` / `
 the training values; the localization values of the benchmark a checkpoint was trained for are
 recorded in the ``localization`` block when known (:func:`official_localization` at the import
 of an official checkpoint) and read back with :func:`read_localization_settings`.
+
+Localizer options: a checkpoint may also record the ``LocalizerOptions`` values it localizes best
+with (``localizer_options``, written by ``save_dran(localizer_options=...)``, read back with
+:func:`read_localizer_options`): the embedded model's learned damping, trained with 5 LM
+iterations, stalls the many iterations of localization, so it records a fixed damping. The
+localizer takes them in place of its defaults; a preset's and the user's values replace them.
 """
 
 from __future__ import annotations
@@ -142,7 +149,7 @@ def read_localization_settings(
 ) -> LocalizationSettings | None:
     """The :class:`LocalizationSettings` recorded in a dran_lightning checkpoint, or None.
 
-    ``path`` None reads the embedded default weights (trained on the procedural world: None).
+    ``path`` None reads the embedded default weights (which record none: None).
     """
     checkpoint = load_checkpoint_file(DEFAULT_CHECKPOINT if path is None else path)
     info = checkpoint.get("dran_lightning") if isinstance(checkpoint, Mapping) else None
@@ -155,10 +162,27 @@ def read_localization_settings(
         raise ValueError(f"{path}: invalid localization settings {values!r}: {error}") from error
 
 
+def read_localizer_options(path: str | os.PathLike | None = None) -> dict:
+    """The localizer options recorded in a dran_lightning checkpoint (``{}`` when none).
+
+    ``path`` None reads the embedded default weights. The names and values are checked by the
+    localizer (``localization.options.checkpoint_options``).
+    """
+    checkpoint = load_checkpoint_file(DEFAULT_CHECKPOINT if path is None else path)
+    info = checkpoint.get("dran_lightning") if isinstance(checkpoint, Mapping) else None
+    values = info.get("localizer_options") if isinstance(info, Mapping) else None
+    if values is None:
+        return {}
+    if not isinstance(values, Mapping):
+        raise ValueError(f"{path}: localizer_options must be a mapping, got {values!r}")
+    return dict(values)
+
+
 def save_dran(
     model: DRAN,
     path: str | os.PathLike,
     localization: LocalizationSettings | None = None,
+    localizer_options: Mapping | None = None,
     **meta,
 ) -> Path:
     """Write ``model`` as a dran_lightning checkpoint; returns the path.
@@ -168,11 +192,15 @@ def save_dran(
         path: output file (parent folders are created).
         localization: the localization settings of the benchmark the weights were trained for,
             recorded in the ``dran_lightning`` block (see the module docstring).
+        localizer_options: ``LocalizerOptions`` values the weights localize best with, recorded
+            in the same block (the module docstring).
         meta: primitive metadata added to ``hyper_parameters``; ``source`` (where the weights came
             from) is also recorded in the ``dran_lightning`` block.
     """
     for key, value in meta.items():
         _check_primitive(key, value)
+    if localizer_options:
+        _check_primitive("localizer_options", dict(localizer_options))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     config = model.config
@@ -185,6 +213,7 @@ def save_dran(
             "head_init": config["head_init"],
             "source": meta.get("source", "dran_lightning"),
             **({"localization": asdict(localization)} if localization else {}),
+            **({"localizer_options": dict(localizer_options)} if localizer_options else {}),
         },
         "pytorch-lightning_version": importlib.metadata.version("pytorch-lightning"),
         "epoch": 0,

@@ -24,7 +24,7 @@ from ..models import DRANConfig, NetOutput
 from .losses import ReprojectionLoss, relative_pose_error, reprojection_loss
 from .metrics import PoseErrorSummary
 from .two_view import LEVELS, matching_loss, refine_two_view
-from .weights import build_dran, load_model_weights
+from .weights import CarriesLocalizerOptions, build_dran
 
 logger = logging.getLogger(__name__)
 
@@ -32,7 +32,7 @@ TRAINABLE = r"(head|decoder|adaptation|optimizer|uncertainty)"
 MEDIAN_KEYS = ("reproj_px", "reproj_px/init", "R_error", "t_error", "reproj_loss")
 
 
-class DRANLocalizationModule(pl.LightningModule):
+class DRANLocalizationModule(CarriesLocalizerOptions, pl.LightningModule):
     """Train DRAN's localization branch through the unrolled feature-metric LM.
 
     Args:
@@ -81,7 +81,7 @@ class DRANLocalizationModule(pl.LightningModule):
 
     def setup(self, stage: str) -> None:
         if stage == "fit" and self.hparams.init_from:
-            load_model_weights(self.model, self.hparams.init_from)
+            self.init_weights(self.model, self.hparams.init_from)
             logger.info("initialised the network from %s", self.hparams.init_from)
 
     def forward(self, batch: dict) -> tuple[list, ReprojectionLoss, dict]:

@@ -10,13 +10,14 @@ distributed strategies spread the queries over devices and nodes.
 
 from __future__ import annotations
 
-from dataclasses import fields
+from dataclasses import fields, replace
 
 import pytorch_lightning as pl
 
 from dran_lightning.io.checkpoint import load_dran, read_localization_settings
 from dran_lightning.io.lists import QueryEntry
 from dran_lightning.localization import DatabaseOptions, Localizer, LocalizerOptions, QueryResult
+from dran_lightning.localization.options import checkpoint_options as recorded_options
 
 
 class LocalizationPredictModule(pl.LightningModule):
@@ -32,6 +33,9 @@ class LocalizationPredictModule(pl.LightningModule):
         database_options: :class:`~dran_lightning.localization.DatabaseOptions` but its
             ``DERIVED`` fields (the hypercolumn kind follows ``options.mode``, the pad the
             checkpoint), e.g. ``database_options: {resize_max: 1024}``.
+        checkpoint_options: the localizer options the checkpoint records
+            (``localization.options.checkpoint_options``, e.g. the embedded model's fixed LM
+            damping) replace the ``options`` fields left at their defaults; False: ignore them.
     """
 
     def __init__(
@@ -43,6 +47,7 @@ class LocalizationPredictModule(pl.LightningModule):
         rebuild_database: bool = False,
         options: LocalizerOptions = LocalizerOptions(),  # noqa: B008 (frozen: immutable)
         database_options: DatabaseOptions = DatabaseOptions(),  # noqa: B008
+        checkpoint_options: bool = True,
     ):
         super().__init__()
         derived = {
@@ -58,6 +63,14 @@ class LocalizationPredictModule(pl.LightningModule):
         self.save_hyperparameters(ignore=["options", "database_options"])
         self.model = load_dran(checkpoint)
         self.localization = read_localization_settings(checkpoint)
+        if checkpoint_options:
+            defaults = LocalizerOptions()
+            recorded = {
+                k: v
+                for k, v in recorded_options(checkpoint).items()
+                if getattr(options, k) == getattr(defaults, k)
+            }
+            options = replace(options, **recorded)
         self.options = options
         self.database_options = {
             f.name: getattr(database_options, f.name)

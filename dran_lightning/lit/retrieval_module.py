@@ -18,12 +18,12 @@ import torch
 from ..models import DRANConfig
 from .losses import contrastive_loss, hardest_negatives
 from .metrics import PlaceRecall
-from .weights import build_dran, load_model_weights
+from .weights import CarriesLocalizerOptions, build_dran
 
 TRAINABLE = r"^extractor\.(encoder|embedding)\."
 
 
-class DRANRetrievalModule(pl.LightningModule):
+class DRANRetrievalModule(CarriesLocalizerOptions, pl.LightningModule):
     """Train the VGG16 encoder and GeM ``p`` with the contrastive loss and hard negatives.
 
     Args:
@@ -66,7 +66,7 @@ class DRANRetrievalModule(pl.LightningModule):
 
     def setup(self, stage: str) -> None:
         if stage == "fit" and self.hparams.init_from:
-            load_model_weights(self.model, self.hparams.init_from)
+            self.init_weights(self.model, self.hparams.init_from)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """Global descriptors of (..., 3, H, W) images, (..., D) L2-normalised."""

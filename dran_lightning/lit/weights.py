@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 from pathlib import Path
+from types import MappingProxyType
 
 from ..models import DRAN, DRANConfig
 
@@ -18,14 +20,15 @@ def build_dran(trainable: str, network: DRANConfig) -> DRAN:
     return model
 
 
-def load_model_weights(model: DRAN, path: str | Path) -> None:
-    """Copy the weights of the DRAN checkpoint at ``path`` into ``model``.
+def load_model_weights(model: DRAN, path: str | Path) -> dict:
+    """Copy the weights of the DRAN checkpoint at ``path`` into ``model``; returns the localizer
+    options the checkpoint records (``io.checkpoint.read_localizer_options``, ``{}`` if none).
 
     Any file ``io.checkpoint.load_dran`` reads works (our checkpoints, the retrieval stage's,
     ``dran import-weights`` output). The network architecture must match; the LM settings
     (``num_iters``, ``pad``) may differ.
     """
-    from ..io.checkpoint import load_dran
+    from ..io.checkpoint import load_dran, read_localizer_options
 
     source = load_dran(path, map_location="cpu")
     if source.extractor.config != model.extractor.config:
@@ -34,3 +37,30 @@ def load_model_weights(model: DRAN, path: str | Path) -> None:
             f"the module expects {model.extractor.config}"
         )
     model.load_state_dict(source.state_dict())
+    return read_localizer_options(path)
+
+
+class CarriesLocalizerOptions:
+    """For a LightningModule with ``init_from``: the localizer options the start checkpoint
+    records (``self.localizer_options``, set by :meth:`init_weights`) go into every checkpoint
+    it saves, in the ``dran_lightning`` block where ``io.checkpoint`` reads them, so a model
+    fine-tuned from the embedded one localizes with the same options."""
+
+    localizer_options: Mapping = MappingProxyType({})
+
+    def init_weights(self, model: DRAN, path: str | Path) -> None:
+        self.localizer_options = load_model_weights(model, path)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        from ..io.checkpoint import FORMAT_VERSION, KIND
+
+        if self.localizer_options:
+            checkpoint["dran_lightning"] = {
+                "format": FORMAT_VERSION,
+                "kind": KIND,
+                "localizer_options": dict(self.localizer_options),
+            }
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        info = checkpoint.get("dran_lightning") or {}
+        self.localizer_options = dict(info.get("localizer_options") or {})

@@ -59,7 +59,12 @@ from .checks import map_extent, refinement_problem
 from .confidence import DEFAULT_RULE, measure
 from .database import DatabaseOptions, MapDatabase, descriptor_scales
 from .features import prepare_image
-from .options import LocalizerOptions, preset_database_options, preset_options
+from .options import (
+    LocalizerOptions,
+    checkpoint_options,
+    preset_database_options,
+    preset_options,
+)
 from .refine import Refinement, refine_pose
 from .rerank import Candidate, candidate_matches, pnp_threshold
 from .rerank import rerank as rerank_candidates
@@ -182,9 +187,12 @@ class Localizer:
         """Load a checkpoint of ours (``dran import-weights`` / training); None = embedded default.
 
         Args:
-            path: the checkpoint; its recorded localization settings are used (see the class).
+            path: the checkpoint; its recorded localization settings are used (see the class),
+                and the localizer options it records (``options.checkpoint_options``) replace
+                the defaults.
             device: where everything runs.
-            preset: a name of ``options.PRESETS`` (e.g. "reference-cmu"): its option values.
+            preset: a name of ``options.PRESETS`` (e.g. "reference-cmu"): its option values
+                (over the checkpoint's).
             options: :class:`LocalizerOptions` and :class:`DatabaseOptions` fields (over the
                 preset's), e.g. ``lm_iters=30`` or ``whitening_file=...``.
         """
@@ -196,7 +204,11 @@ class Localizer:
         database = {k: v for k, v in options.items() if k in database_fields}
         return cls(
             load_dran(path),
-            preset_options(preset, **{k: v for k, v in options.items() if k in localizer_fields}),
+            preset_options(
+                preset,
+                checkpoint_options(path),
+                **{k: v for k, v in options.items() if k in localizer_fields},
+            ),
             device,
             read_localization_settings(path),
             {**preset_database_options(preset), **database},

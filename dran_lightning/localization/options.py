@@ -8,6 +8,7 @@ from typing import Any, Literal, get_args
 
 import torch
 
+from ..io.checkpoint import read_localizer_options
 from .features import MATCH_PIXELS, MatchPixel
 from .matching import SCREENS, Screen
 from .pnp import PNP_BACKENDS, PnPBackend
@@ -226,12 +227,31 @@ def _preset(name: str) -> dict[str, Any]:
     return PRESETS[name]
 
 
-def preset_options(name: str, **changes) -> LocalizerOptions:
-    """The :class:`LocalizerOptions` of preset ``name`` (its localizer fields), with ``changes``
-    (e.g. ``whitening_file=`` for ``reference-aachen``)."""
+def preset_options(name: str, base: dict[str, Any] | None = None, **changes) -> LocalizerOptions:
+    """The :class:`LocalizerOptions` of preset ``name`` (its localizer fields) over ``base``
+    (e.g. a checkpoint's :func:`checkpoint_options`), with ``changes`` (e.g. ``whitening_file=``
+    for ``reference-aachen``)."""
     fields = LocalizerOptions.__dataclass_fields__
     values = {k: v for k, v in _preset(name).items() if k in fields}
-    return LocalizerOptions(**{**values, **changes})
+    return LocalizerOptions(**{**(base or {}), **values, **changes})
+
+
+def checkpoint_options(path=None) -> dict[str, Any]:
+    """The :class:`LocalizerOptions` values a checkpoint records (``io.checkpoint``'s
+    ``read_localizer_options``; ``path`` None: the embedded weights), checked; ``{}`` when none.
+
+    They replace the defaults only: a preset's and the user's values replace them.
+    """
+    values = read_localizer_options(path)
+    where = f"checkpoint {path or 'embedded'}"
+    unknown = sorted(set(values) - set(LocalizerOptions.__dataclass_fields__))
+    if unknown:
+        raise ValueError(f"{where} records unknown localizer options {unknown}")
+    try:
+        LocalizerOptions(**values)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{where} records invalid localizer options {values}: {error}") from None
+    return values
 
 
 def preset_database_options(name: str) -> dict[str, Any]:

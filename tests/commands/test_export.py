@@ -64,3 +64,21 @@ def test_a_stage_that_is_not_a_training_checkpoint_is_named(tmp_path):
         stage_record(tmp_path / "dran.ckpt")
     with pytest.raises(FileNotFoundError, match=r"training checkpoint not found: .*none\.ckpt"):
         stage_record(tmp_path / "none.ckpt")
+
+
+def test_export_records_the_localizer_options_or_keeps_the_sources(tmp_path):
+    from dran_lightning.io.checkpoint import read_localizer_options
+
+    source = save_dran(DRAN(width=0.125), tmp_path / "s.ckpt", localizer_options={"lm_iters": 9})
+    export_main([str(source), str(tmp_path / "kept.ckpt")])
+    assert read_localizer_options(tmp_path / "kept.ckpt") == {"lm_iters": 9}
+    export_main([str(source), str(tmp_path / "new.ckpt"), "--localizer-options",
+                 "{lm_damping: 0.0, lm_iters: 50}"])  # fmt: skip
+    assert read_localizer_options(tmp_path / "new.ckpt") == {"lm_damping": 0.0, "lm_iters": 50}
+    assert read_localizer_options(save_dran(DRAN(width=0.125), tmp_path / "none.ckpt")) == {}
+    with pytest.raises(ValueError, match=r"localizer options \{'lm_iters': 0\}: lm_iters must be"):
+        export_main([str(source), str(tmp_path / "bad.ckpt"), "--localizer-options",
+                     "{lm_iters: 0}"])  # fmt: skip
+    with pytest.raises(SystemExit):  # argparse: not a mapping
+        export_main([str(source), str(tmp_path / "bad.ckpt"), "--localizer-options", "50"])
+    assert not (tmp_path / "bad.ckpt").exists()

@@ -2,6 +2,7 @@
 ``dran localize`` flags, a ``--config`` file and the predict module, with the same defaults."""
 
 import dataclasses
+import re
 import typing
 from pathlib import Path
 
@@ -79,8 +80,8 @@ def predict_model(tmp_path, checkpoint, init_args):
 
 
 def test_defaults_agree_everywhere(tmp_path, checkpoint):
-    args = resolved([])
-    assert build(args, LocalizerOptions) == LocalizerOptions()
+    args = resolved(["--checkpoint", checkpoint])  # a checkpoint that records no options
+    assert build(args, LocalizerOptions) == LocalizerOptions() and args.recommended == {}
     model = predict_model(tmp_path, checkpoint, {"options": {}})
     assert model.options == LocalizerOptions()
     database = {f.name: getattr(DatabaseOptions(), f.name) for f in USER_DATABASE_FIELDS}
@@ -110,6 +111,61 @@ def test_every_option_from_flags_config_and_predict(tmp_path, checkpoint):
     assert model.options == expected and model.database_options == database
 
 
+def test_the_options_a_checkpoint_records_replace_the_defaults_only(tmp_path):
+    recorded = {"lm_damping": 0.0, "lm_iters": 50, "ratio": 0.8}
+    path = str(save_dran(DRAN(width=0.125), tmp_path / "r.ckpt", localizer_options=recorded))
+    given = ["--checkpoint", path]
+
+    def options(*argv):
+        return build(resolved([*given, *argv]), LocalizerOptions)
+
+    assert options() == dataclasses.replace(LocalizerOptions(), **recorded)
+    assert resolved(given).recommended == recorded
+    # flags, a config file and a preset replace them; `none` asks for the learned damping
+    assert (options("--lm-iters", "9").lm_iters, options("--lm-iters", "9").ratio) == (9, 0.8)
+    assert options("--lm-damping", "none").lm_damping is None
+    assert resolved([*given, "--lm-damping", "none"]).recommended == {"lm_iters": 50, "ratio": 0.8}
+    config = tmp_path / "c.yaml"
+    config.write_text("lm_damping: 0.5\n")
+    assert options("--config", str(config)).lm_damping == 0.5
+    reference = options("--preset", "reference")
+    assert (reference.lm_damping, reference.lm_iters, reference.ratio) == (None, 100, 0.9)
+    # a checkpoint named in the config file is the one whose options are read
+    config.write_text(f"checkpoint: {path}\n")
+    args = build_parser().parse_args(["localize", *REQUIRED, "--config", str(config)])
+    assert args._options.build(LocalizerOptions, args._options.resolve(args)).lm_iters == 50
+
+    # the Python API: the same precedence
+    from dran_lightning.localization import Localizer
+
+    loc = Localizer.from_checkpoint(path)
+    assert (loc.options.lm_damping, loc.options.lm_iters, loc.options.ratio) == (0.0, 50, 0.8)
+    loc = Localizer.from_checkpoint(path, preset="reference-robotcar", lm_damping=0.01)
+    assert (loc.options.lm_damping, loc.options.lm_iters, loc.options.ratio) == (0.01, 100, 0.9)
+    assert Localizer.from_checkpoint(path, lm_damping=None).options.lm_damping is None
+
+    # the predict module: the fields left at their defaults take them, unless told not to
+    model = predict_model(tmp_path, path, {"options": {"lm_iters": 7}})
+    assert (model.options.lm_damping, model.options.lm_iters, model.options.ratio) == (0.0, 7, 0.8)
+    model = predict_model(tmp_path, path, {"options": {}, "checkpoint_options": False})
+    assert model.options == LocalizerOptions()
+
+
+@pytest.mark.parametrize(
+    "recorded, message",
+    [
+        ({"lm_dampening": 0.0}, "unknown localizer options ['lm_dampening']"),
+        ({"lm_iters": 0}, "lm_iters must be >= 1"),
+        ({"mode": "fast"}, "mode must be one of"),
+    ],
+)
+def test_bad_recorded_options_name_the_checkpoint(tmp_path, recorded, message):
+    path = str(save_dran(DRAN(width=0.125), tmp_path / "bad.ckpt", localizer_options=recorded))
+    with pytest.raises(ValueError, match=re.escape(message)) as error:
+        resolved(["--checkpoint", path])
+    assert path in str(error.value)
+
+
 def resolved_config_only(config):
     """A config file alone may supply the required arguments too."""
     args = build_parser().parse_args(
@@ -134,8 +190,9 @@ def test_print_config_is_a_valid_config(tmp_path, capsys):
     printed.write_text(capsys.readouterr().out)
     values = yaml.safe_load(printed.read_text())
     assert values["lm_iters"] == 11 and values["unique_cells"] is False and values["sfm"] == "s"
-    again = resolved(["--config", str(printed)])
-    assert build(again, LocalizerOptions) == LocalizerOptions(lm_iters=11, unique_cells=False)
+    again = build(resolved(["--config", str(printed)]), LocalizerOptions)
+    assert again == build(resolved(["--lm-iters", "11", "--no-unique-cells"]), LocalizerOptions)
+    assert (again.lm_iters, again.unique_cells) == (11, False)
 
 
 @pytest.mark.parametrize(

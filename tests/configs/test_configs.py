@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 from pytorch_lightning.callbacks import ModelCheckpoint
 from pytorch_lightning.cli import LightningCLI
 
@@ -14,6 +15,7 @@ from dran_lightning.cli import main as dran_main
 from dran_lightning.commands.lightning import CLI_KWARGS, run_lightning_cli
 from dran_lightning.io.checkpoint import DEFAULT_CHECKPOINT
 from dran_lightning.lit import DRANLocalizationModule, DRANRetrievalModule
+from dran_lightning.localization.options import checkpoint_options
 from dran_lightning.models import DRANConfig
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
@@ -179,9 +181,12 @@ def test_the_shipped_checkpoint_records_its_recipe():
     source = raw["dran_lightning"]["source"]
     assert raw["hyper_parameters"]["source"] == source
     path = CONFIGS.parent / "scripts" / "train_default_weights.sh"
-    assert _described(path) == [source, str(DEFAULT_CHECKPOINT)]
+    description, output, options = _described(path)
+    assert [description, output] == [source, str(DEFAULT_CHECKPOINT)]
+    # the localizer options the script records, read back as the localizer reads them
+    assert yaml.safe_load(options) == checkpoint_options() == {"lm_damping": 0.0, "lm_iters": 50}
     for other in ({"RECIPE": "procedural"}, {"PHOTO_FRACTION": "0.75"}, {"SEED": "1"}):
-        description, output = _described(path, **other)
+        description, output, _ = _described(path, **other)
         assert description != source and Path(output) != DEFAULT_CHECKPOINT, other
     script = path.read_text()
     assert raw["hyper_parameters"]["network"]["width"] == 0.25

@@ -141,7 +141,7 @@ def test_localization_settings_are_recorded_and_read_back(tmp_path):
     assert read_localization_settings(path) == LocalizationSettings("cmu", 2, 100, 3)
     assert load_dran(path).config["pad"] == 3  # the network keeps its training pad
     assert read_localization_settings(save_dran(model, tmp_path / "none.ckpt")) is None
-    assert read_localization_settings(None) is None  # the embedded procedural model
+    assert read_localization_settings(None) is None  # the embedded model records none
     raw = torch.load(path, weights_only=True)
     raw["dran_lightning"]["localization"]["benchmark"] = "kitti"
     torch.save(raw, path)

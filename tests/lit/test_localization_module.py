@@ -4,7 +4,7 @@ from pytorch_lightning.callbacks import Callback, ModelCheckpoint
 
 from dran_lightning.io.checkpoint import save_dran
 from dran_lightning.lit import DRANLocalizationModule
-from dran_lightning.models import DRANConfig
+from dran_lightning.models import DRAN, DRANConfig
 
 from .stub_data import StubPairsDataModule, quiet_trainer
 
@@ -190,3 +190,27 @@ def test_matching_loss_trains_the_encoder_when_unfrozen():
     assert losses[-1] < 0.8 * losses[0], losses
     with pytest.raises(ValueError, match="match_weight >= 0"):
         DRANLocalizationModule(match_weight=-1.0)
+
+
+def test_a_fit_from_a_checkpoint_keeps_the_localizer_options_it_records(tmp_path):
+    from dran_lightning.io.checkpoint import load_dran
+    from dran_lightning.localization.options import checkpoint_options
+
+    recorded = {"lm_damping": 0.0, "lm_iters": 50}
+    start = save_dran(DRAN(width=0.125), tmp_path / "start.ckpt", localizer_options=recorded)
+    module = DRANLocalizationModule(**{**SMALL, "init_from": str(start)})
+    checkpoint = ModelCheckpoint(dirpath=tmp_path, save_last=True)
+    trainer = quiet_trainer(tmp_path, max_steps=1, callbacks=[checkpoint],
+                            enable_checkpointing=True, limit_val_batches=0)  # fmt: skip
+    trainer.fit(module, StubPairsDataModule(train_length=2, val_length=1))
+    last = tmp_path / "last.ckpt"
+    assert (
+        checkpoint_options(last) == recorded and load_dran(last).extractor.config["width"] == 0.125
+    )
+    resumed = DRANLocalizationModule.load_from_checkpoint(last, map_location="cpu")
+    assert resumed.localizer_options == recorded
+    plain = DRANLocalizationModule(**SMALL)
+    trainer = quiet_trainer(tmp_path / "plain", max_steps=1, limit_val_batches=0)
+    trainer.fit(plain, StubPairsDataModule(train_length=2, val_length=1))
+    trainer.save_checkpoint(tmp_path / "plain.ckpt")
+    assert checkpoint_options(tmp_path / "plain.ckpt") == {}

@@ -24,7 +24,7 @@ def embedded(tmp_path_factory):
     root = tmp_path_factory.mktemp("embedded")
     bench = export_benchmark(root / "b", seed=0, num_db=6, queries_per_condition=1,
                              image_size=(320, 240))  # fmt: skip
-    loc = Localizer.from_checkpoint(None, num_candidates=3, lm_iters=30, lm_damping=1e-2)
+    loc = Localizer.from_checkpoint(None, num_candidates=3)  # the options the weights record
     loc.load_map(bench.sfm, bench.images, root / "db.h5", progress=False)
     return bench, loc
 
