@@ -197,22 +197,26 @@ def stage_set(key: str, work: Path, every: int, max_size: int) -> StagedSet:
     )  # fmt: skip
 
 
+def _damping(text: str) -> float | None:
+    return None if text in ("none", "learned") else float(text)
+
+
 def add_lm_arguments(parser: argparse.ArgumentParser) -> None:
     """``--lm-iters`` and ``--lm-damping``; left out, each checkpoint's recorded options (or
     the localizer's defaults) decide."""
     parser.add_argument("--lm-iters", type=int, default=None, help="LM iterations per level")
     parser.add_argument(
-        "--lm-damping", type=lambda text: None if text in ("none", "learned") else float(text),
-        default="checkpoint", help="a fixed LM damping, or 'learned' (the checkpoint's network)",
+        "--lm-damping", type=_damping, default=argparse.SUPPRESS,
+        help="a fixed LM damping, or 'learned' (the checkpoint's network)",
     )  # fmt: skip
 
 
 def lm_options(args: argparse.Namespace) -> dict:
     """The ``LocalizerOptions`` fields of the LM arguments that were given."""
     options = {} if args.lm_iters is None else {"lm_iters": args.lm_iters}
-    return (
-        options if args.lm_damping == "checkpoint" else {**options, "lm_damping": args.lm_damping}
-    )
+    if hasattr(args, "lm_damping"):
+        options["lm_damping"] = args.lm_damping
+    return options
 
 
 def describe_lm(args: argparse.Namespace) -> str:
