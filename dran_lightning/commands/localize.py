@@ -42,9 +42,7 @@ def _checkpoint_options(values) -> dict:
     return checkpoint_options(values.get("checkpoint"))
 
 
-def _localizer_parser(
-    parser: argparse.ArgumentParser, exclude: tuple[str, ...] = (), defaults=None
-):
+def _localizer_parser(parser: argparse.ArgumentParser, exclude: tuple[str, ...] = ()):
     """The network, device and every Localizer/Database option of ``parser`` (a
     :class:`~dran_lightning.commands.options.OptionsParser`)."""
     from dran_lightning.localization.database import DatabaseOptions
@@ -62,7 +60,7 @@ def _localizer_parser(
     options.add_argument(
         "--batch-size", type=positive_int, default=1, help="queries per forward pass"
     )
-    options.add_options(LocalizerOptions, exclude, defaults, "localizer options")
+    options.add_options(LocalizerOptions, exclude, title="localizer options")
     options.add_options(DatabaseOptions, DatabaseOptions.DERIVED, None, "map database options")
     parser.set_defaults(_options=options)
     return options

@@ -64,7 +64,9 @@ class LocalizerOptions:
         lm_iters: LM iterations per level (reference: 100 CMU, 150 Aachen).
         lm_damping: None = the checkpoint's learned per-level damping (the reference); a number
             = that fixed damping for every level and DoF (for a model whose damping, learned
-            with few training iterations, stalls the many iterations of localization).
+            with few training iterations, stalls the many iterations of localization). A
+            checkpoint may record its own value (:func:`checkpoint_options`): the embedded
+            weights record 0 with lm_iters 50.
         pad: border in pixels inside which the LM and the map database's samples are invalid;
             None = the pad of the checkpoint's localization settings when it records them
             (``io.checkpoint.read_localization_settings``: Aachen 1, CMU 2), else its training
