@@ -11,6 +11,10 @@
 #        0.5) of the surfaces photo-textured;
 #     2. retrieval training of conv5 + GeM on the frozen blocks (configs/synthetic_retrieval.yaml),
 #        on the same world (RETRIEVAL_WORLD=procedural: on the procedural world);
+#     3. with MAP_STEPS set: the localization branch continues on real photographs with SfM
+#        supervision, MAP_STEPS steps of configs/finetune_colmap.yaml on the Sacre-Coeur map (as
+#        stage 4 of RECIPE=real below, from the float16 export of stages 1-2,
+#        outputs/photos/dran_photos_stages12.ckpt);
 #     then the float16 export (python -m dran_lightning.commands.export), its description naming
 #     the recipe and every stage's run recorded (--stage), with the localizer options of
 #     LOCALIZER_OPTIONS (every recipe's export records them). The configs explain why the order
@@ -25,7 +29,7 @@
 #     3. the photo-textured world with real-camera effects (configs/photos_localization.yaml,
 #        PHOTO_STEPS, default 400);
 #     4. real photographs with SfM supervision: a map of the 10 Sacre-Coeur photos of
-#        ../shared/data (`dran map`, built once into MAP, default outputs/real/maps/sacre_coeur,
+#        ../shared/data (`dran map`, built once into MAP, default RUN_DIR/maps/sacre_coeur,
 #        and kept: pycolmap's multi-threaded SfM gives a slightly different map each build, so a
 #        rebuild changes the result; the checkpoint records the map's size) through
 #        configs/finetune_colmap.yaml (datamodules/colmap.py, MAP_STEPS, default 300);
@@ -42,6 +46,7 @@
 # nothing. Usage:
 #   bash scripts/train_default_weights.sh
 #   RECIPE=photos PHOTO_FRACTION=0.75 SEED=1 bash scripts/train_default_weights.sh
+#   MAP_STEPS=300 bash scripts/train_default_weights.sh
 #   RECIPE=real PHOTO_STEPS=400 MAP_STEPS=300 bash scripts/train_default_weights.sh
 set -euo pipefail
 # relative paths: from the caller's directory
@@ -92,7 +97,6 @@ case "$RECIPE" in
     RETRIEVAL=()
     PHOTO_STEPS=${PHOTO_STEPS:-400}
     MAP_STEPS=${MAP_STEPS:-300}
-    MAP=${MAP:-$RUN_DIR/maps/sacre_coeur}
     DESCRIPTION="scripts/train_default_weights.sh RECIPE=real (configs/synthetic_*.yaml; configs/photos_localization.yaml $PHOTO_STEPS steps; configs/finetune_colmap.yaml on a map of ../shared/data/sacre_coeur, $MAP_STEPS steps)"
     ;;
   *)
@@ -110,6 +114,10 @@ if [ -n "${LOCALIZATION_STEPS:-}" ]; then
   STEPS=(--trainer.max_steps "$LOCALIZATION_STEPS")
   DESCRIPTION="$DESCRIPTION, stage 1 $LOCALIZATION_STEPS steps"
 fi
+MAP=${MAP:-$RUN_DIR/maps/sacre_coeur}
+if [ "$RECIPE" = photos ] && [ -n "${MAP_STEPS:-}" ]; then
+  DESCRIPTION="$DESCRIPTION, stage 3 configs/finetune_colmap.yaml on a map of ../shared/data/sacre_coeur, $MAP_STEPS steps"
+fi
 if [ "$DESCRIPTION" = "$SHIPPED" ]; then
   OUTPUT=${OUTPUT:-$ROOT/dran_lightning/weights/dran_synthetic.ckpt}
 fi
@@ -122,6 +130,15 @@ mkdir -p "$RUN_DIR"
 cd "$RUN_DIR"  # the configs write their runs to outputs/training/ under the working directory
 OUT=outputs/training
 fit() { "$PYTHON" -m dran_lightning.cli fit --config "$ROOT/configs/$1.yaml" "${@:2}"; }
+IMAGES=$ROOT/../shared/data/sacre_coeur/images
+map_stage() {  # the finetune_colmap stage on the Sacre-Coeur map, from checkpoint $1
+  if [ ! -f "$MAP/images.bin" ]; then
+    "$PYTHON" -m dran_lightning.cli map --images "$IMAGES" --output "$MAP"
+  fi
+  fit finetune_colmap --trainer.max_steps "$MAP_STEPS" --trainer.enable_progress_bar false \
+    --data.init_args.sfm "$MAP" --data.init_args.images "$IMAGES" --model.init_args.init_from "$1"
+  STAGES+=(finetune_colmap)
+}
 
 fit synthetic_localization "${WORLD[@]}" "${SEEDING[@]}" "${STEPS[@]}"
 fit synthetic_retrieval "${RETRIEVAL[@]}" "${SEEDING[@]}" \
@@ -133,14 +150,13 @@ if [ "$RECIPE" = real ]; then
     "$OUT/synthetic_retrieval/checkpoints/last.ckpt" dran_procedural.ckpt
   fit photos_localization --trainer.max_steps "$PHOTO_STEPS" \
     --model.init_args.init_from dran_procedural.ckpt
-  if [ ! -f "$MAP/images.bin" ]; then
-    "$PYTHON" -m dran_lightning.cli map --images "$ROOT/../shared/data/sacre_coeur/images" \
-      --output "$MAP"
-  fi
-  fit finetune_colmap --trainer.max_steps "$MAP_STEPS" --trainer.enable_progress_bar false \
-    --data.init_args.sfm "$MAP" --data.init_args.images "$ROOT/../shared/data/sacre_coeur/images" \
-    --model.init_args.init_from "$OUT/photos_localization/checkpoints/last.ckpt"
-  STAGES+=(photos_localization finetune_colmap)
+  STAGES+=(photos_localization)
+  map_stage "$OUT/photos_localization/checkpoints/last.ckpt"
+elif [ "$RECIPE" = photos ] && [ -n "${MAP_STEPS:-}" ]; then
+  "$PYTHON" -m dran_lightning.commands.export --half \
+    --description "scripts/train_default_weights.sh RECIPE=photos, stages 1-2" \
+    "$OUT/synthetic_retrieval/checkpoints/last.ckpt" dran_photos_stages12.ckpt
+  map_stage dran_photos_stages12.ckpt
 fi
 RECORDS=()
 for stage in "${STAGES[@]}"; do RECORDS+=(--stage "$OUT/$stage/checkpoints/last.ckpt"); done

@@ -158,11 +158,11 @@ def test_a_short_synthetic_fit_is_reproducible(name, tmp_path):
 
 
 def _described(script: Path, **variables: str) -> list[str]:
-    """The description and the checkpoint path the training script gives a recipe
-    (``DESCRIBE=1``: nothing is trained)."""
+    """The description, the checkpoint path and the localizer options the training script gives
+    a recipe (``DESCRIBE=1``: nothing is trained)."""
     env = {**os.environ, **variables, "DESCRIBE": "1"}
     recipe_variables = ("RECIPE", "PHOTO_FRACTION", "LOCALIZATION_STEPS", "SEED", "OUTPUT",
-                        "RUN_DIR", "RETRIEVAL_WORLD")  # fmt: skip
+                        "RUN_DIR", "RETRIEVAL_WORLD", "MAP_STEPS", "MAP")  # fmt: skip
     for name in recipe_variables:
         if name not in variables:
             env.pop(name, None)
@@ -185,7 +185,13 @@ def test_the_shipped_checkpoint_records_its_recipe():
     assert [description, output] == [source, str(DEFAULT_CHECKPOINT)]
     # the localizer options the script records, read back as the localizer reads them
     assert yaml.safe_load(options) == checkpoint_options() == {"lm_damping": 0.0, "lm_iters": 50}
-    for other in ({"RECIPE": "procedural"}, {"PHOTO_FRACTION": "0.75"}, {"SEED": "1"}):
+    others = (
+        {"RECIPE": "procedural"},
+        {"PHOTO_FRACTION": "0.75"},
+        {"SEED": "1"},
+        {"MAP_STEPS": "9"},
+    )
+    for other in others:
         description, output, _ = _described(path, **other)
         assert description != source and Path(output) != DEFAULT_CHECKPOINT, other
     script = path.read_text()
