@@ -1,7 +1,7 @@
 """The ``reliable`` rule on the embedded benchmark: kept share and recall over the reliable queries.
 
 Localizes the ``dran demo`` street (``export_benchmark(seed, num_db=40, queries_per_condition=10,
-image_size=(640, 480))``, the embedded weights, ``lm_iters`` 30, ``lm_damping`` 1e-2, mode full)
+image_size=(640, 480))``, the embedded weights with the LM options they record, mode full)
 for each seed, plus junk queries (noise, left-right and top-bottom mirrored versions of some
 queries), and writes one record per query (``QueryResult.to_record`` with its errors) to
 ``--records``. The
@@ -63,7 +63,7 @@ def localize_seed(seed: int, out, folder: Path) -> None:
 
     bench = export_benchmark(folder / f"street{seed}", seed=seed, num_db=40,
                              queries_per_condition=10, image_size=(640, 480))  # fmt: skip
-    localizer = Localizer.from_checkpoint(None, mode="full", lm_iters=30, lm_damping=1e-2)
+    localizer = Localizer.from_checkpoint(None, mode="full")
     localizer.load_map(bench.sfm, bench.images, folder / f"database{seed}.h5")
     entries, gt = read_query_list(bench.queries), read_poses(bench.gt_poses)
     rng = np.random.default_rng(seed)
