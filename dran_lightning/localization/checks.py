@@ -28,6 +28,7 @@ A pose that fails is returned with the status of its start (``pnp_only``, ``retr
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -110,7 +111,14 @@ def refinement_problem(
             f"{extent:.3g})"
         )
     if inliers is not None:
-        error = float(reprojection_errors(camera, refined, *inliers).median())
+        errors = reprojection_errors(camera, refined, *inliers)
+        error = float(errors.median())
+        if math.isinf(error):
+            lost = int(torch.isinf(errors).sum())
+            return (
+                f"after refinement {lost} of the {len(errors)} PnP inliers fall behind the "
+                "camera or outside the image"
+            )
         if not error <= max_error:
             return (
                 f"the PnP inliers reproject {error:.3g} px from their matches after refinement "

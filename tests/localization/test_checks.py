@@ -64,6 +64,11 @@ def test_each_check_rejects_what_it_should():
     assert "from the nearest keyframe" in refinement_problem(far, **common)
     drifted = moved(pose, dx=0.4)
     assert "PnP inliers reproject" in refinement_problem(drifted, inliers=(p2d, p3d), **common)
+    turn = torch.diag(torch.tensor([-1.0, 1.0, -1.0], dtype=torch.float64))  # 180 deg about y
+    backwards = Pose(turn @ pose.R, turn @ pose.t)  # the scene behind the camera
+    assert f"{len(p2d)} of the {len(p2d)} PnP inliers fall behind" in refinement_problem(
+        backwards, inliers=(p2d, p3d), **common
+    )
     assert "agree with the refined" in refinement_problem(drifted, support=[(p2d, p3d)], **common)
     turned = moved(pose, angle=3.0)
     assert "agree with the refined" in refinement_problem(turned, support=[(p2d, p3d)], **common)
