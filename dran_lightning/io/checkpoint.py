@@ -144,6 +144,19 @@ def official_localization(
     return None if benchmark is None else reference_localization(benchmark, training_pad)
 
 
+def dran_block(**fields) -> dict:
+    """The ``dran_lightning`` block of a checkpoint (format and kind) with ``fields``."""
+    return {"format": FORMAT_VERSION, "kind": KIND, **fields}
+
+
+def _recorded(path: str | os.PathLike | None, key: str):
+    """``key`` of the ``dran_lightning`` block of the checkpoint at ``path`` (None: the embedded
+    weights), None when absent."""
+    checkpoint = load_checkpoint_file(DEFAULT_CHECKPOINT if path is None else path)
+    info = checkpoint.get("dran_lightning") if isinstance(checkpoint, Mapping) else None
+    return info.get(key) if isinstance(info, Mapping) else None
+
+
 def read_localization_settings(
     path: str | os.PathLike | None = None,
 ) -> LocalizationSettings | None:
@@ -151,9 +164,7 @@ def read_localization_settings(
 
     ``path`` None reads the embedded default weights (which record none: None).
     """
-    checkpoint = load_checkpoint_file(DEFAULT_CHECKPOINT if path is None else path)
-    info = checkpoint.get("dran_lightning") if isinstance(checkpoint, Mapping) else None
-    values = info.get("localization") if isinstance(info, Mapping) else None
+    values = _recorded(path, "localization")
     if values is None:
         return None
     try:
@@ -168,9 +179,7 @@ def read_localizer_options(path: str | os.PathLike | None = None) -> dict:
     ``path`` None reads the embedded default weights. The names and values are checked by the
     localizer (``localization.options.checkpoint_options``).
     """
-    checkpoint = load_checkpoint_file(DEFAULT_CHECKPOINT if path is None else path)
-    info = checkpoint.get("dran_lightning") if isinstance(checkpoint, Mapping) else None
-    values = info.get("localizer_options") if isinstance(info, Mapping) else None
+    values = _recorded(path, "localizer_options")
     if values is None:
         return {}
     if not isinstance(values, Mapping):
@@ -207,14 +216,12 @@ def save_dran(
     checkpoint = {
         "state_dict": {STATE_PREFIX + k: v.detach().cpu() for k, v in model.state_dict().items()},
         "hyper_parameters": {"network": config, **meta},
-        "dran_lightning": {
-            "format": FORMAT_VERSION,
-            "kind": KIND,
-            "head_init": config["head_init"],
-            "source": meta.get("source", "dran_lightning"),
+        "dran_lightning": dran_block(
+            head_init=config["head_init"],
+            source=meta.get("source", "dran_lightning"),
             **({"localization": asdict(localization)} if localization else {}),
             **({"localizer_options": dict(localizer_options)} if localizer_options else {}),
-        },
+        ),
         "pytorch-lightning_version": importlib.metadata.version("pytorch-lightning"),
         "epoch": 0,
         "global_step": 0,

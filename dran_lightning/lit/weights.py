@@ -52,14 +52,12 @@ class CarriesLocalizerOptions:
         self.localizer_options = load_model_weights(model, path)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
-        from ..io.checkpoint import FORMAT_VERSION, KIND
+        from ..io.checkpoint import dran_block
 
         if self.localizer_options:
-            checkpoint["dran_lightning"] = {
-                "format": FORMAT_VERSION,
-                "kind": KIND,
-                "localizer_options": dict(self.localizer_options),
-            }
+            checkpoint["dran_lightning"] = dran_block(
+                localizer_options=dict(self.localizer_options)
+            )
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         info = checkpoint.get("dran_lightning") or {}
