@@ -86,14 +86,11 @@ def export_checkpoint(
     Raises:
         ValueError: ``localizer_options`` that ``LocalizerOptions`` refuses.
     """
-    from ..localization.options import LocalizerOptions
+    from ..localization.options import checked_options
 
     if localizer_options is None:
         localizer_options = read_localizer_options(source)
-    try:
-        LocalizerOptions(**localizer_options)
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"localizer options {localizer_options}: {error}") from None
+    checked_options(localizer_options, f"export to {output}")
     records = [stage_record(stage) for stage in stages]
     model = load_dran(source)
     if half:

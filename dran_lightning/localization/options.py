@@ -238,22 +238,26 @@ def preset_options(name: str, base: dict[str, Any] | None = None, **changes) -> 
     return LocalizerOptions(**{**(base or {}), **values, **changes})
 
 
+def checked_options(values: dict[str, Any], where: str) -> dict[str, Any]:
+    """``values`` if they are valid :class:`LocalizerOptions` fields, else a ValueError that
+    starts with ``where`` and names the unknown fields or the invalid value."""
+    unknown = sorted(set(values) - set(LocalizerOptions.__dataclass_fields__))
+    if unknown:
+        raise ValueError(f"{where}: unknown localizer options {unknown}")
+    try:
+        LocalizerOptions(**values)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{where}: invalid localizer options {values}: {error}") from None
+    return values
+
+
 def checkpoint_options(path=None) -> dict[str, Any]:
     """The :class:`LocalizerOptions` values a checkpoint records (``io.checkpoint``'s
     ``read_localizer_options``; ``path`` None: the embedded weights), checked; ``{}`` when none.
 
     They replace the defaults only: a preset's and the user's values replace them.
     """
-    values = read_localizer_options(path)
-    where = f"checkpoint {path or 'embedded'}"
-    unknown = sorted(set(values) - set(LocalizerOptions.__dataclass_fields__))
-    if unknown:
-        raise ValueError(f"{where} records unknown localizer options {unknown}")
-    try:
-        LocalizerOptions(**values)
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"{where} records invalid localizer options {values}: {error}") from None
-    return values
+    return checked_options(read_localizer_options(path), f"checkpoint {path or 'embedded'}")
 
 
 def preset_database_options(name: str) -> dict[str, Any]:

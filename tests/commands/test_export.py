@@ -76,7 +76,9 @@ def test_export_records_the_localizer_options_or_keeps_the_sources(tmp_path):
                  "{lm_damping: 0.0, lm_iters: 50}"])  # fmt: skip
     assert read_localizer_options(tmp_path / "new.ckpt") == {"lm_damping": 0.0, "lm_iters": 50}
     assert read_localizer_options(save_dran(DRAN(width=0.125), tmp_path / "none.ckpt")) == {}
-    with pytest.raises(ValueError, match=r"localizer options \{'lm_iters': 0\}: lm_iters must be"):
+    with pytest.raises(
+        ValueError, match=r"invalid localizer options \{'lm_iters': 0\}: lm_iters must"
+    ):
         export_main([str(source), str(tmp_path / "bad.ckpt"), "--localizer-options",
                      "{lm_iters: 0}"])  # fmt: skip
     with pytest.raises(SystemExit):  # argparse: not a mapping
