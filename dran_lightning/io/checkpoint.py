@@ -149,12 +149,14 @@ def dran_block(**fields) -> dict:
     return {"format": FORMAT_VERSION, "kind": KIND, **fields}
 
 
-def _recorded(path: str | os.PathLike | None, key: str):
-    """``key`` of the ``dran_lightning`` block of the checkpoint at ``path`` (None: the embedded
-    weights), None when absent."""
-    checkpoint = load_checkpoint_file(DEFAULT_CHECKPOINT if path is None else path)
+def _recorded(checkpoint, key: str):
+    """``key`` of the ``dran_lightning`` block of a loaded checkpoint, None when absent."""
     info = checkpoint.get("dran_lightning") if isinstance(checkpoint, Mapping) else None
     return info.get(key) if isinstance(info, Mapping) else None
+
+
+def _load(path: str | os.PathLike | None):
+    return load_checkpoint_file(DEFAULT_CHECKPOINT if path is None else path)
 
 
 def read_localization_settings(
@@ -164,7 +166,7 @@ def read_localization_settings(
 
     ``path`` None reads the embedded default weights (which record none: None).
     """
-    values = _recorded(path, "localization")
+    values = _recorded(_load(path), "localization")
     if values is None:
         return None
     try:
@@ -179,11 +181,16 @@ def read_localizer_options(path: str | os.PathLike | None = None) -> dict:
     ``path`` None reads the embedded default weights. The names and values are checked by the
     localizer (``localization.options.checkpoint_options``).
     """
-    values = _recorded(path, "localizer_options")
+    return localizer_options_of(_load(path), path)
+
+
+def localizer_options_of(checkpoint, where="checkpoint") -> dict:
+    """The localizer options recorded in a loaded checkpoint (``{}`` when none)."""
+    values = _recorded(checkpoint, "localizer_options")
     if values is None:
         return {}
     if not isinstance(values, Mapping):
-        raise ValueError(f"{path}: localizer_options must be a mapping, got {values!r}")
+        raise ValueError(f"{where}: localizer_options must be a mapping, got {values!r}")
     return dict(values)
 
 

@@ -60,5 +60,6 @@ class CarriesLocalizerOptions:
             )
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
-        info = checkpoint.get("dran_lightning") or {}
-        self.localizer_options = dict(info.get("localizer_options") or {})
+        from ..io.checkpoint import localizer_options_of
+
+        self.localizer_options = localizer_options_of(checkpoint)
