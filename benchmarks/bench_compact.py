@@ -49,13 +49,12 @@ def bytes_per_observation(path: Path) -> float:
 
 def full_width_bytes(work: Path, keyframes: int) -> str:
     """The compact database of a random full-width network on a procedural street."""
-    from dran_lightning.datamodules.synthetic import export_benchmark
-    from dran_lightning.datamodules.synthetic.sfm import MapOptions
-
     from dran_lightning.localization import DatabaseOptions, MapDatabase
     from dran_lightning.models import DRANNet
+    from dran_lightning.world import export_scene
+    from dran_lightning.world.sfm import MapOptions
 
-    bench = export_benchmark(
+    bench = export_scene(
         work / "full_width", num_db=keyframes, queries_per_condition=0, conditions=("day",),
         image_size=(320, 240), map_options=MapOptions(max_corners=1500),
     )  # fmt: skip
@@ -162,11 +161,10 @@ def compare(title: str, gt: dict, thresholds, runs: dict) -> tuple[str, bool]:
 
 
 def demo_street(work: Path) -> tuple[str, bool]:
-    from dran_lightning.datamodules.synthetic import export_benchmark
-
     from dran_lightning.io.lists import read_poses, read_query_list
+    from dran_lightning.world import export_scene
 
-    bench = export_benchmark(
+    bench = export_scene(
         work / "demo", seed=0, num_db=40, queries_per_condition=10, conditions=("day", "night"),
         image_size=(640, 480),
     )  # fmt: skip

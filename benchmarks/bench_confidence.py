@@ -1,6 +1,6 @@
 """The ``reliable`` rule on the embedded benchmark: kept share and recall over the reliable queries.
 
-Localizes the ``dran demo`` street (``export_benchmark(seed, num_db=40, queries_per_condition=10,
+Localizes the ``dran demo`` street (``export_scene(seed, num_db=40, queries_per_condition=10,
 image_size=(640, 480))``, the embedded weights with the LM options they record, mode full)
 for each seed, plus junk queries (noise, left-right and top-bottom mirrored versions of some
 queries), and writes one record per query (``QueryResult.to_record`` with its errors) to
@@ -55,14 +55,13 @@ def junk_images(image: np.ndarray, rng: np.random.Generator) -> dict[str, np.nda
 
 def localize_seed(seed: int, out, folder: Path) -> None:
     """Localize one street's queries and junk queries, one JSON line each to ``out``."""
-    from dran_lightning.datamodules.synthetic import export_benchmark
-
     from dran_lightning import hardware
     from dran_lightning.io.images import read_image
     from dran_lightning.io.lists import read_poses, read_query_list
     from dran_lightning.localization import Localizer, evaluate_poses
+    from dran_lightning.world import export_scene
 
-    bench = export_benchmark(folder / f"street{seed}", seed=seed, num_db=40,
+    bench = export_scene(folder / f"street{seed}", seed=seed, num_db=40,
                              queries_per_condition=10, image_size=(640, 480))  # fmt: skip
     hardware.retain_freed_memory()  # the allocator the dran command sets up
     localizer = Localizer.from_checkpoint(None, mode="full")

@@ -66,13 +66,12 @@ def fine_tune(staged, start: str, steps: int, output: Path, extra: list[str]) ->
 def demo_recall(checkpoints: dict[str, str], work: Path, lm: dict) -> None:
     """R+P+A on the street of ``dran demo`` with each checkpoint and the LM options ``lm``
     (over the checkpoint's), recall per condition."""
-    from dran_lightning.datamodules.synthetic import export_benchmark
-
     from dran_lightning import hardware
     from dran_lightning.io.lists import read_poses, read_query_list
     from dran_lightning.localization import Localizer, evaluate_poses
+    from dran_lightning.world import export_scene
 
-    bench = export_benchmark(work / "demo", seed=0, num_db=40, queries_per_condition=10,
+    bench = export_scene(work / "demo", seed=0, num_db=40, queries_per_condition=10,
                              conditions=("day", "night"), image_size=(640, 480))  # fmt: skip
     entries, gt = read_query_list(bench.queries), read_poses(bench.gt_poses)
     for name, checkpoint in checkpoints.items():

@@ -366,7 +366,7 @@ def main() -> None:
     if args.worker:
         print(json.dumps(worker(args)))
         return
-    from dran_lightning.datamodules.synthetic import export_benchmark
+    from dran_lightning.world import export_scene
 
     if args.quick:
         args.num_queries = 1
@@ -389,7 +389,7 @@ def main() -> None:
         print("no bfloat16 row: bf16 is not native here (DRAN_BF16=1 forces it)")
     with tempfile.TemporaryDirectory() as tmp:
         for size in sizes:
-            bench = export_benchmark(
+            bench = export_scene(
                 Path(tmp) / f"b{size[0]}",
                 seed=0,
                 num_db=8,

@@ -90,8 +90,8 @@ def prior_part(loc, bench, args) -> None:
 
 def trajectory(world, num: int, step: float, start: float):
     """World-to-camera poses (4, 4) along the path: a gentle lateral sway and yaw."""
-    from dran_lightning.datamodules.synthetic.render import camera_pose
-    from dran_lightning.datamodules.synthetic.trajectory import path_frame
+    from dran_lightning.world.render import camera_pose
+    from dran_lightning.world.trajectory import path_frame
 
     poses = []
     for k in range(num):
@@ -104,9 +104,8 @@ def trajectory(world, num: int, step: float, start: float):
 
 
 def tracking_part(loc, bench, args, folder: Path) -> None:
-    from dran_lightning.datamodules.synthetic import make_scene, pinhole_K, render
-
     from dran_lightning.geometry import Camera, Pose
+    from dran_lightning.world import make_scene, pinhole_K, render
 
     world = make_scene("street", args.seed)
     width, height = args.size
@@ -154,18 +153,17 @@ def main(argv: list[str] | None = None) -> None:
     args.size = (320, 240) if args.quick else (640, 480)
     if args.threads:
         torch.set_num_threads(args.threads)
-    from dran_lightning.datamodules.synthetic import export_benchmark
-
     from dran_lightning import hardware
     from dran_lightning.commands.localize import compute_summary
     from dran_lightning.localization import Localizer
+    from dran_lightning.world import export_scene
 
     print(f"bench_tracking: {torch.get_num_threads()} threads; {hardware.machine_summary()}")
 
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         tic = time.perf_counter()
-        bench = export_benchmark(
+        bench = export_scene(
             folder / "b", seed=args.seed, num_db=16 if args.quick else 40,
             queries_per_condition=4 if args.quick else 10, image_size=args.size,
         )  # fmt: skip

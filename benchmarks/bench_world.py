@@ -1,9 +1,9 @@
 """Speed of the procedural world: frames per second of `render` at 640x480 per condition and scene
 (and with 2x2 supersampling), the ray-casting stage against a brute-force baseline (every quad
 against every pixel, measured in the same run, checked to give the same depth), the photo textures
-(`synthetic.photos`, every surface photo-textured, with the real-camera effects) against the
+(`world.photos`, every surface photo-textured, with the real-camera effects) against the
 procedural textures of the same views in the same run, the one-off build of the photo bank, and
-the time of a small `export_benchmark`.
+the time of a small `export_scene`.
 
     .venv/bin/python benchmarks/bench_world.py [--quick] [--size 640 480] [--repeats 3]
 """
@@ -15,16 +15,17 @@ import tempfile
 import time
 
 import numpy as np
-from dran_lightning.datamodules.synthetic import (
-    export_benchmark,
+
+from dran_lightning.world import (
+    export_scene,
     make_scene,
     pinhole_K,
     raycast,
     render,
 )
-from dran_lightning.datamodules.synthetic.appearance import appearance, photographic
-from dran_lightning.datamodules.synthetic.photos import assign_photos, photo_bank
-from dran_lightning.datamodules.synthetic.trajectory import db_arc_positions, db_pose
+from dran_lightning.world.appearance import appearance, photographic
+from dran_lightning.world.photos import assign_photos, photo_bank
+from dran_lightning.world.trajectory import db_arc_positions, db_pose
 
 
 def raycast_brute_force(scene, cam_from_world, K, size):
@@ -129,9 +130,9 @@ def main() -> None:
         print(f"  street day supersample={s}: {1 / dt:5.2f} frames/s ({1e3 * dt:6.1f} ms/frame)")
     with tempfile.TemporaryDirectory() as root:
         start = time.perf_counter()
-        paths = export_benchmark(root, num_db=12, queries_per_condition=3, image_size=(320, 240))
+        paths = export_scene(root, num_db=12, queries_per_condition=3, image_size=(320, 240))
         elapsed = time.perf_counter() - start
-    print(f"export_benchmark 12 db + {len(paths.query_names)} queries at 320x240: {elapsed:.2f} s")
+    print(f"export_scene 12 db + {len(paths.query_names)} queries at 320x240: {elapsed:.2f} s")
 
 
 if __name__ == "__main__":

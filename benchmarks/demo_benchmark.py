@@ -36,10 +36,10 @@ def printed_table(args: argparse.Namespace, table: Callable[[dict], str]) -> boo
 
 def render(args: argparse.Namespace):
     """The demo's street under ``<output>/benchmark`` (40 day keyframes, 10 day + 10 night
-    queries at 640x480; ``--quick``: 16, 4 + 4 at 320x240): ``BenchmarkPaths``."""
-    from dran_lightning.datamodules.synthetic import export_benchmark
+    queries at 640x480; ``--quick``: 16, 4 + 4 at 320x240): ``ExportPaths``."""
+    from dran_lightning.world import export_scene
 
-    return export_benchmark(
+    return export_scene(
         args.output / "benchmark", seed=args.seed, num_db=16 if args.quick else 40,
         queries_per_condition=4 if args.quick else 10, conditions=("day", "night"),
         image_size=(320, 240) if args.quick else (640, 480),

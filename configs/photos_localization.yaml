@@ -1,6 +1,6 @@
 # Stage 3 of the real recipe of scripts/train_default_weights.sh (RECIPE=real): the
 # procedural model's localization branch continues on the photo-textured world with real-camera
-# effects (datamodules/synthetic/photos.py; appearance.photographic), before the real
+# effects (dran_lightning/world/photos.py; appearance.photographic), before the real
 # photographs of stage 4 (configs/finetune_colmap.yaml on a map of ../shared/data/sacre_coeur).
 #   dran fit --config configs/photos_localization.yaml \
 #     --model.init_args.init_from outputs/real/dran_procedural.ckpt

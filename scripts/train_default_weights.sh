@@ -7,7 +7,7 @@
 #     1. localization training: encoder blocks 0-3 + head + decoder + damping, through the
 #        unrolled LM plus a dense hypercolumn matching loss (configs/synthetic_localization.yaml,
 #        LOCALIZATION_STEPS, default 2000), on the photo-textured world with camera effects
-#        (datamodules/synthetic/photos.py, appearance.photographic), PHOTO_FRACTION (default
+#        (dran_lightning/world/photos.py, appearance.photographic), PHOTO_FRACTION (default
 #        0.5) of the surfaces photo-textured;
 #     2. retrieval training of conv5 + GeM on the frozen blocks (configs/synthetic_retrieval.yaml),
 #        on the same world (RETRIEVAL_WORLD=procedural: on the procedural world);

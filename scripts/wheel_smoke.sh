@@ -87,9 +87,9 @@ step "dran fit photos_localization.yaml (fast_dev_run, from random weights)"
 
 step "a procedural street (COLMAP map, images, queries) for finetune_colmap and the Localizer"
 "$BIN/python" - <<'EOF'
-from dran_lightning.datamodules.synthetic import export_benchmark
+from dran_lightning.world import export_scene
 
-export_benchmark("street", seed=0, num_db=16, queries_per_condition=2, image_size=(320, 240))
+export_scene("street", seed=0, num_db=16, queries_per_condition=2, image_size=(320, 240))
 EOF
 weights="$("$BIN/python" -c \
     'import dran_lightning.io.checkpoint as c; print(c.DEFAULT_CHECKPOINT)')"

@@ -90,7 +90,7 @@ def test_the_finder_finds_a_cycle():
 def test_no_import_cycle_between_modules():
     modules = _modules()
     assert "dran_lightning.localization.database" in modules
-    assert "dran_lightning.datamodules.synthetic.scene" in modules
+    assert "dran_lightning.world.scene" in modules
     graph = {name: _imports(name, path, modules) for name, path in modules.items()}
     assert "dran_lightning.io.images" in graph["dran_lightning.io.lists"]
     # a package's __init__ re-exports its submodules: not a cycle of the modules themselves

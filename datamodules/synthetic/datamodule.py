@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from dran_lightning.world.trajectory import QueryPerturbation
+
 from ..base import EpochDataModule
 from .datasets import SyntheticPairs, SyntheticTuples, TextureSource, WorldConfig
-from .trajectory import QueryPerturbation
 
 
 def _world(h) -> WorldConfig:
@@ -46,9 +47,9 @@ class SyntheticPairsDataModule(EpochDataModule):
         min_overlap, max_overlap: accepted overlap range (fraction of reference pixels seen).
         init_pose: initial-pose interval of docs/reference.md §6.6, or None for the identity.
         textures: "procedural" or "photos": about ``photo_fraction`` of the surfaces textured
-            with real photographs (`synthetic.photos`), from ``photo_root`` (a folder of image
-            sets such as the staged ``../shared/data``; None: scikit-image's bundled photos
-            only, with a warning).
+            with real photographs (`dran_lightning.world.photos`), from ``photo_root`` (a
+            folder of image sets such as the staged ``../shared/data``; None: scikit-image's
+            bundled photos only, with a warning).
         camera_effects: real-camera variation of every view (exposure, white balance, ISO noise,
             defocus, vignetting, JPEG; `appearance.photographic`).
     """

@@ -17,14 +17,14 @@ import torch
 from torch.utils.data import Dataset
 
 from dran_lightning.geometry import Camera
+from dran_lightning.world.appearance import appearance, photographic
+from dran_lightning.world.photos import assign_photos, photo_bank
+from dran_lightning.world.pinhole import lift, project
+from dran_lightning.world.render import RenderedView, camera_pose, pinhole_K, raycast, render
+from dran_lightning.world.scene import Scene, make_scene
+from dran_lightning.world.trajectory import QueryPerturbation, path_frame, path_length, query_pose
 
 from ..sampling import PreparedView, initial_pose, pair_sample
-from .appearance import appearance, photographic
-from .photos import assign_photos, photo_bank
-from .pinhole import lift, project
-from .render import RenderedView, camera_pose, pinhole_K, raycast, render
-from .scene import Scene, make_scene
-from .trajectory import QueryPerturbation, path_frame, path_length, query_pose
 
 _SPLIT_SEEDS = {"train": 0, "val": 1_000_003, "test": 2_000_003}
 TextureSource = Literal["procedural", "photos"]

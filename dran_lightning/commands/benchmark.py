@@ -1,6 +1,6 @@
 """``dran benchmark aachen|cmu|robotcar``: the paper's benchmarks in their published layouts.
 
-The dataset is read as published (``io.benchmarks``); every part (Aachen: one; CMU: a slice;
+The dataset is read as published (``io.dataset_layouts``); every part (Aachen: one; CMU: a slice;
 RobotCar: a condition, retrieval per camera) runs through ``localize_into`` with the settings of
 ``configs/benchmarks/<benchmark>.yaml`` (``--config`` another file; the flags after a config file
 override it, ``commands.options``). The output folder holds::
@@ -79,7 +79,7 @@ def register(subparsers) -> None:
 
 def command_parser(name: str = "benchmark"):
     """The parser of ``dran benchmark`` (``commands.options.OptionsParser``)."""
-    from dran_lightning.io.benchmarks import BENCHMARKS, ROBOTCAR_CONDITIONS
+    from dran_lightning.io.dataset_layouts import BENCHMARKS, ROBOTCAR_CONDITIONS
 
     options = _localizer_parser(
         name, run_benchmark, HELP, EXIT_HELP,
@@ -168,7 +168,7 @@ def write_submission(out: Path, benchmark: str) -> tuple[Path, int]:
     Raises:
         ValueError: two queries with the same submission name.
     """
-    from dran_lightning.io.benchmarks import submission_name
+    from dran_lightning.io.dataset_layouts import submission_name
     from dran_lightning.io.lists import read_poses, write_poses
 
     poses, source = {}, {}
@@ -185,7 +185,7 @@ def write_submission(out: Path, benchmark: str) -> tuple[Path, int]:
 
 
 def run_benchmark(args: argparse.Namespace) -> int:
-    from dran_lightning.io.benchmarks import benchmark_parts
+    from dran_lightning.io.dataset_layouts import benchmark_parts
     from dran_lightning.io.lists import read_poses, write_query_list
 
     config = args.settings
@@ -271,7 +271,7 @@ def _run_part(args: argparse.Namespace, localizer, part, out: Path, results: lis
 def _print_recall(parts, out: Path, user_gt) -> None:
     """The recall table of the parts' poses against the ground truth of the layout (CMU's
     training slices) and ``user_gt`` (names as queries or as in the submission), where any."""
-    from dran_lightning.io.benchmarks import submission_name
+    from dran_lightning.io.dataset_layouts import submission_name
     from dran_lightning.io.lists import read_poses
     from dran_lightning.localization import evaluate_poses
 

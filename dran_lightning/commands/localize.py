@@ -363,9 +363,9 @@ def _reliable_names(path: Path) -> set[str]:
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    from dran_lightning.datamodules.synthetic import export_benchmark
     from dran_lightning.io.lists import read_poses, read_query_list, write_poses
     from dran_lightning.localization import evaluate_poses, summarize
+    from dran_lightning.world import export_scene
 
     args = _resolve(args)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -374,7 +374,7 @@ def run_demo(args: argparse.Namespace) -> int:
     num_db = args.num_db or (16 if args.quick else 40)
     per_condition = args.queries_per_condition or (4 if args.quick else 10)
     tic = time.perf_counter()
-    bench = export_benchmark(
+    bench = export_scene(
         out / "benchmark", seed=args.seed, num_db=num_db, queries_per_condition=per_condition,
         conditions=("day", "night"), image_size=size,
     )  # fmt: skip

@@ -1,8 +1,8 @@
 """Tiny procedural datasets in the published layouts of Aachen Day-Night, Extended CMU Seasons
 and RobotCar Seasons (file and folder names as published, real COLMAP models), for the tests of
-``dran benchmark`` and ``io.benchmarks``.
+``dran benchmark`` and ``io.dataset_layouts``.
 
-Each is one or more ``export_benchmark`` scenes re-arranged: the db images become the map's
+Each is one or more ``export_scene`` scenes re-arranged: the db images become the map's
 images under the benchmark's names (JPEG), the COLMAP model's image names are renamed to them,
 the queries go where the benchmark keeps them, with the benchmark's query lists or intrinsics
 files. Every writer returns a :class:`Layout`.
@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
-from dran_lightning.datamodules.synthetic import export_benchmark
 
 from dran_lightning.io.images import read_image, write_image
 from dran_lightning.io.lists import QueryEntry, read_poses, read_query_list, write_query_list
+from dran_lightning.world import export_scene
 
 SIZE = (160, 120)
 
@@ -43,7 +43,7 @@ class Layout:
 
 
 def _scene(tmp: Path, seed: int, conditions, size=SIZE, **kwargs):
-    return export_benchmark(tmp, seed=seed, num_db=6, queries_per_condition=2,
+    return export_scene(tmp, seed=seed, num_db=6, queries_per_condition=2,
                             conditions=conditions, image_size=size, **kwargs)  # fmt: skip
 
 

@@ -18,9 +18,9 @@ from dran_lightning.models import DRAN
 
 @pytest.mark.slow
 def test_two_processes_on_one_new_database(tmp_path):
-    from dran_lightning.datamodules.synthetic import export_benchmark
+    from dran_lightning.world import export_scene
 
-    paths = export_benchmark(tmp_path / "b", seed=1, num_db=4, queries_per_condition=1,
+    paths = export_scene(tmp_path / "b", seed=1, num_db=4, queries_per_condition=1,
                              image_size=(160, 120))  # fmt: skip
     torch.manual_seed(0)
     save_dran(DRAN(width=0.125), tmp_path / "tiny.ckpt")

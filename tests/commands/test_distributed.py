@@ -30,10 +30,10 @@ def dran(*args, cwd: Path) -> str:
 
 @pytest.fixture(scope="module")
 def street(tmp_path_factory):
-    from dran_lightning.datamodules.synthetic import export_benchmark
+    from dran_lightning.world import export_scene
 
     root = tmp_path_factory.mktemp("street")
-    return export_benchmark(root / "b", seed=3, num_db=8, queries_per_condition=2,
+    return export_scene(root / "b", seed=3, num_db=8, queries_per_condition=2,
                             image_size=(320, 240))  # fmt: skip
 
 

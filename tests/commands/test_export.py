@@ -29,9 +29,9 @@ def _run_checkpoint(path, steps: int, data: dict) -> None:
 
 
 def test_export_records_each_stage_of_the_recipe(tmp_path):
-    from dran_lightning.datamodules.synthetic import export_benchmark
+    from dran_lightning.world import export_scene
 
-    bench = export_benchmark(tmp_path / "b", num_db=4, queries_per_condition=0,
+    bench = export_scene(tmp_path / "b", num_db=4, queries_per_condition=0,
                              image_size=(96, 64))  # fmt: skip
     _run_checkpoint(tmp_path / "one.ckpt", 40, {"_class_path": "Synthetic", "textures": "photos"})
     colmap = {"_class_path": "Colmap", "sfm": str(bench.sfm), "images": str(bench.images)}

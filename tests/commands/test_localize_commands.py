@@ -12,10 +12,10 @@ from dran_lightning.models import DRAN
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
-    from dran_lightning.datamodules.synthetic import export_benchmark
+    from dran_lightning.world import export_scene
 
     root = tmp_path_factory.mktemp("bench")
-    paths = export_benchmark(root / "b", seed=1, num_db=4, queries_per_condition=1,
+    paths = export_scene(root / "b", seed=1, num_db=4, queries_per_condition=1,
                              image_size=(160, 120))  # fmt: skip
     torch.manual_seed(0)
     save_dran(DRAN(width=0.125), root / "tiny.ckpt")

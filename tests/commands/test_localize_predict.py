@@ -20,9 +20,9 @@ def test_config_parses(tmp_path):
 
 
 def test_predict_writes_poses(tmp_path):
-    from dran_lightning.datamodules.synthetic import export_benchmark
+    from dran_lightning.world import export_scene
 
-    paths = export_benchmark(tmp_path / "b", seed=2, num_db=4, queries_per_condition=1,
+    paths = export_scene(tmp_path / "b", seed=2, num_db=4, queries_per_condition=1,
                              image_size=(160, 120))  # fmt: skip
     torch.manual_seed(0)
     ckpt = save_dran(DRAN(width=0.125), tmp_path / "tiny.ckpt")

@@ -31,10 +31,10 @@ ROOT = Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
-    from dran_lightning.datamodules.synthetic import export_benchmark
+    from dran_lightning.world import export_scene
 
     root = tmp_path_factory.mktemp("runs")
-    paths = export_benchmark(root / "b", seed=3, num_db=5, queries_per_condition=3,
+    paths = export_scene(root / "b", seed=3, num_db=5, queries_per_condition=3,
                              image_size=(160, 120))  # fmt: skip
     torch.manual_seed(0)
     save_dran(DRAN(width=0.125), root / "tiny.ckpt")

@@ -58,10 +58,10 @@ def test_print_config_of_a_preset_is_a_valid_config(tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
-    from dran_lightning.datamodules.synthetic import export_benchmark
+    from dran_lightning.world import export_scene
 
     root = tmp_path_factory.mktemp("bench")
-    return export_benchmark(root / "b", seed=1, num_db=4, queries_per_condition=1,
+    return export_scene(root / "b", seed=1, num_db=4, queries_per_condition=1,
                             image_size=(160, 120))  # fmt: skip
 
 

@@ -8,17 +8,17 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pycolmap
-from dran_lightning.datamodules.synthetic import (
+
+from dran_lightning.io.images import write_image
+from dran_lightning.world import (
     build_reconstruction,
     camera_pose,
     make_scene,
     pinhole_K,
     render,
 )
-from dran_lightning.datamodules.synthetic.render import render_distorted
-from dran_lightning.datamodules.synthetic.sfm import MapOptions
-
-from dran_lightning.io.images import write_image
+from dran_lightning.world.render import render_distorted
+from dran_lightning.world.sfm import MapOptions
 
 SCENE_SEED = 5
 

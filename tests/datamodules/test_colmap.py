@@ -13,11 +13,11 @@ import pytest
 import torch
 from dran_lightning.datamodules import ColmapPairsDataModule, ColmapRetrievalDataModule
 from dran_lightning.datamodules.colmap import ColmapMap
-from dran_lightning.datamodules.synthetic import export_benchmark
 
 from dran_lightning.commands.lightning import run_lightning_cli
 from dran_lightning.geometry import Camera, Pose
 from dran_lightning.io.checkpoint import DEFAULT_CHECKPOINT, load_dran
+from dran_lightning.world import export_scene
 
 from .consistency import photometric_errors
 
@@ -28,7 +28,7 @@ TEMPLE = REPO / ".." / "shared" / "data" / "middlebury_temple_ring"
 @pytest.fixture(scope="module")
 def export(tmp_path_factory):
     root = tmp_path_factory.mktemp("colmap_export")
-    return export_benchmark(root, num_db=12, queries_per_condition=0, image_size=(160, 120))
+    return export_scene(root, num_db=12, queries_per_condition=0, image_size=(160, 120))
 
 
 @pytest.fixture(scope="module")

@@ -3,10 +3,10 @@ import pytest
 import torch
 from dran_lightning.datamodules import SyntheticPairsDataModule, SyntheticRetrievalDataModule
 from dran_lightning.datamodules.sampling import EpochSampler
-from dran_lightning.datamodules.synthetic import make_scene, raycast
 from torch.utils.data import DataLoader
 
 from dran_lightning.geometry import Camera
+from dran_lightning.world import make_scene, raycast
 
 from .consistency import photometric_errors
 

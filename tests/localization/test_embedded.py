@@ -19,10 +19,10 @@ pytestmark = pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no emb
 
 @pytest.fixture(scope="module")
 def embedded(tmp_path_factory):
-    from dran_lightning.datamodules.synthetic import export_benchmark
+    from dran_lightning.world import export_scene
 
     root = tmp_path_factory.mktemp("embedded")
-    bench = export_benchmark(root / "b", seed=0, num_db=6, queries_per_condition=1,
+    bench = export_scene(root / "b", seed=0, num_db=6, queries_per_condition=1,
                              image_size=(320, 240))  # fmt: skip
     loc = Localizer.from_checkpoint(None, num_candidates=3)  # the options the weights record
     loc.load_map(bench.sfm, bench.images, root / "db.h5", progress=False)

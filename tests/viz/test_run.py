@@ -12,10 +12,10 @@ from dran_lightning.viz.run import initial_pose, picture_name, write_run_picture
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
-    from dran_lightning.datamodules.synthetic import export_benchmark
+    from dran_lightning.world import export_scene
 
     root = tmp_path_factory.mktemp("bench")  # a street whose day query the embedded model refines
-    return export_benchmark(root / "b", seed=3, num_db=6, queries_per_condition=1,
+    return export_scene(root / "b", seed=3, num_db=6, queries_per_condition=1,
                             image_size=(240, 180))  # fmt: skip
 
 

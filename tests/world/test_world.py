@@ -1,7 +1,8 @@
 import cv2
 import numpy as np
 import pytest
-from dran_lightning.datamodules.synthetic import (
+
+from dran_lightning.world import (
     CONDITIONS,
     appearance,
     camera_pose,
@@ -10,7 +11,7 @@ from dran_lightning.datamodules.synthetic import (
     raycast,
     render,
 )
-from dran_lightning.datamodules.synthetic.trajectory import db_pose, path_frame
+from dran_lightning.world.trajectory import db_pose, path_frame
 
 SIZE = (96, 72)
 
@@ -143,7 +144,7 @@ def test_supersampling_antialiases(street):
 
 
 def test_pinhole_lift_and_project_are_inverse():
-    from dran_lightning.datamodules.synthetic.pinhole import lift, project
+    from dran_lightning.world.pinhole import lift, project
 
     K = np.array([[300.0, 0, 159.5], [0, 310.0, 119.5], [0, 0, 1]])
     xy = np.array([[0.0, 0.0], [159.5, 119.5], [300.2, 17.9]])

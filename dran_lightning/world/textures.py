@@ -141,7 +141,18 @@ def facade(a, b, seed, colors, params, footprint, wall=None):
     for mask, fn in ((brick_flag > 0.5, _bricks), (brick_flag <= 0.5, _plaster)):
         if wall is None and mask.any():
             albedo[mask] = fn(a[mask], b[mask], seed[mask], colors[mask], footprint[mask])
-    # windows of the upper storeys
+    _windows(albedo, emission, a, b, seed, colors, footprint, spacing, storey, lit_fraction)
+    _ground_floor(albedo, emission, a, b, seed, footprint)
+    # grime near the ground
+    near = np.flatnonzero(b < 4.0)
+    dirt = fbm(a[near], b[near], seed[near] + 53, footprint[near], 2.0, 4)
+    albedo[near] *= np.clip(1.0 - 0.25 * np.exp(-b[near] / 0.8) * dirt, 0, 1)[:, None]
+    return albedo, emission
+
+
+def _windows(albedo, emission, a, b, seed, colors, footprint, spacing, storey, lit_fraction):
+    """Paint the windows of the upper storeys into ``albedo`` and ``emission`` (N, 3), in place:
+    frames in the third colour, panes of glass, some lit."""
     col, row, u, v, h = _grid(a, b, spacing, storey, seed + 101)
     half_w = 0.22 + 0.12 * hash2(col, np.zeros_like(col), seed + 5)  # same width per column
     half_h = 0.25 + 0.08 * hash2(row, np.zeros_like(row), seed + 6)
@@ -157,18 +168,16 @@ def facade(a, b, seed, colors, params, footprint, wall=None):
     warmth = hash2(col[glass], row[glass], seed[glass] + 29)[lit]
     warm = np.stack([np.ones_like(warmth), 0.75 + 0.2 * warmth, 0.45 + 0.4 * warmth], 1)
     emission[glass[lit]] = warm * (0.6 + 0.4 * noise[lit])[:, None]
-    # ground floor: posters, shop windows under sign bands (lit at night for some shops)
+
+
+def _ground_floor(albedo, emission, a, b, seed, footprint):
+    """Paint the ground floor into ``albedo`` and ``emission`` (N, 3), in place: posters, shop
+    windows under sign bands (lit at night for some shops)."""
     low = np.flatnonzero(b < 3.1)
     a_l, b_l, seed_l = a[low], b[low], seed[low]
-    street = b_l < 2.4
-    albedo[low[street]] = _posters(
-        a_l[street],
-        b_l[street],
-        seed_l[street],
-        albedo[low[street]],
-        footprint[low[street]],
-        1.3,
-        0.4,
+    street = low[b_l < 2.4]
+    albedo[street] = _posters(
+        a[street], b[street], seed[street], albedo[street], footprint[street], 1.3, 0.4
     )
     shop_col = np.floor(a_l / 4.0)
     shop_hash = hash2(shop_col, np.full_like(shop_col, 3.0), seed_l + 31)
@@ -183,11 +192,6 @@ def facade(a, b, seed, colors, params, footprint, wall=None):
     noise = fbm(a[k], b[k], seed[k] + 17, footprint[k], 3.0, 3)
     albedo[k] = 0.8 * _glass(noise)
     emission[k] = (0.6 * noise * (shop_hash[shop] < 0.5))[:, None] * rgb[shop]
-    # grime near the ground
-    near = np.flatnonzero(b < 4.0)
-    dirt = fbm(a[near], b[near], seed[near] + 53, footprint[near], 2.0, 4)
-    albedo[near] *= np.clip(1.0 - 0.25 * np.exp(-b[near] / 0.8) * dirt, 0, 1)[:, None]
-    return albedo, emission
 
 
 def _glass(noise: np.ndarray) -> np.ndarray:

@@ -6,7 +6,7 @@ import shutil
 import numpy as np
 import pytest
 
-from dran_lightning.io.benchmarks import (
+from dran_lightning.io.dataset_layouts import (
     aachen_parts,
     benchmark_parts,
     cmu_parts,

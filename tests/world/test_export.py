@@ -1,16 +1,16 @@
 import numpy as np
 import pycolmap
 import pytest
-from dran_lightning.datamodules.synthetic import export_benchmark, make_scene, raycast
-from dran_lightning.datamodules.synthetic.benchmark import rotation_to_quaternion
 
 from dran_lightning.io.images import read_image
+from dran_lightning.world import export_scene, make_scene, raycast
+from dran_lightning.world.export import rotation_to_quaternion
 
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
     root = tmp_path_factory.mktemp("bench")
-    return export_benchmark(
+    return export_scene(
         root,
         seed=2,
         num_db=8,
@@ -86,9 +86,8 @@ def test_queries_are_off_the_db_trajectory(bench):
 
 def test_query_images_are_seen_from_their_gt_poses(bench):
     """A re-render from the GT pose correlates with the written day query, other poses less."""
-    from dran_lightning.datamodules.synthetic import pinhole_K, render
-
     from dran_lightning.io.lists import read_poses
+    from dran_lightning.world import pinhole_K, render
 
     world, K = make_scene("street", 2), pinhole_K(160, 120)
     poses = read_poses(bench.gt_poses)
@@ -118,9 +117,9 @@ def test_quaternion_convention():
 
 def test_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="num_db"):
-        export_benchmark(tmp_path, num_db=1)
+        export_scene(tmp_path, num_db=1)
     with pytest.raises(ValueError, match="appearance condition"):
-        export_benchmark(tmp_path, num_db=4, conditions=("fog!",))
+        export_scene(tmp_path, num_db=4, conditions=("fog!",))
 
 
 @pytest.mark.parametrize("model", ["SIMPLE_RADIAL", "OPENCV"])
@@ -128,12 +127,12 @@ def test_distorted_queries_match_their_camera(tmp_path, model):
     """Pixels of a distorted query lifted with the listed camera and the GT pose lie on the
     surface rendered there; ignoring the distortion puts them far off it."""
     import torch
-    from dran_lightning.datamodules.synthetic.render import render_distorted
 
     from dran_lightning.geometry import Camera, Pose
     from dran_lightning.io.lists import read_poses, read_query_list
+    from dran_lightning.world.render import render_distorted
 
-    bench = export_benchmark(
+    bench = export_scene(
         tmp_path,
         seed=4,
         num_db=4,

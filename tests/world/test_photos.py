@@ -8,10 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from dran_lightning.datamodules import SyntheticPairsDataModule
-from dran_lightning.datamodules.synthetic import appearance, camera_pose, make_scene, pinhole_K
-from dran_lightning.datamodules.synthetic import photos as photos_module
-from dran_lightning.datamodules.synthetic.appearance import photographic
-from dran_lightning.datamodules.synthetic.photos import (
+from torch.utils.data import DataLoader
+
+from dran_lightning.world import appearance, camera_pose, make_scene, pinhole_K
+from dran_lightning.world import photos as photos_module
+from dran_lightning.world.appearance import photographic
+from dran_lightning.world.photos import (
     BENCHMARK_SETS,
     PhotoBank,
     PhotoLayer,
@@ -19,11 +21,10 @@ from dran_lightning.datamodules.synthetic.photos import (
     mipmaps,
     photo_bank,
 )
-from dran_lightning.datamodules.synthetic.render import render, sensor
-from dran_lightning.datamodules.synthetic.trajectory import path_frame
-from torch.utils.data import DataLoader
+from dran_lightning.world.render import render, sensor
+from dran_lightning.world.trajectory import path_frame
 
-from .consistency import photometric_errors
+from ..datamodules.consistency import photometric_errors
 
 REPO = Path(__file__).resolve().parents[2]
 STAGED = REPO.parent / "shared" / "data"  # the staged image sets, when this machine has them

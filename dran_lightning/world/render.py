@@ -190,10 +190,29 @@ def shade(
     footprint = z * d_norm / f / np.maximum(cos_view, 0.2)
     a = hits.a.reshape(-1)[idx] + scene.tex_offsets[m, 0]
     b = hits.b.reshape(-1)[idx] + scene.tex_offsets[m, 1]
-    albedo = np.empty((len(idx), 3), np.float32)
-    emission = np.zeros((len(idx), 3), np.float32)
+    albedo, emission = _albedo(scene, m, a, b, footprint)
+    if look.snow > 0:
+        up = n_world[:, 2] > 0.7
+        patches = fbm(a[up], b[up], scene.seeds[m[up]] + 999, footprint[up], 1.5, 6, gain=0.6)
+        cover = np.clip((look.snow - patches) * 8.0 + 0.5, 0.0, 1.0)
+        albedo[up] += (0.92 - albedo[up]) * cover[:, None]
+    grey = albedo.mean(axis=1, keepdims=True)
+    albedo = (grey + look.saturation * (albedo - grey)) * np.asarray(look.tint, np.float32)
+    p_world = (d * z[:, None] - t) @ R if look.lamps > 0 else None
+    irradiance = _irradiance(scene, look, n_world, p_world)
+    radiance[idx] = albedo * irradiance + look.emission * emission
+    return np.clip(radiance.reshape(height, width, 3) * look.exposure, 0.0, 1.0)
+
+
+def _albedo(
+    scene: Scene, m: np.ndarray, a: np.ndarray, b: np.ndarray, footprint: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Albedo and emission (N, 3) of the surface points ``(a, b)`` (N,) of quads ``m`` (N,), seen
+    with texel footprints ``footprint`` (N,): their materials, or their photo textures."""
+    albedo = np.empty((len(m), 3), np.float32)
+    emission = np.zeros((len(m), 3), np.float32)
     materials = scene.materials[m]
-    photo = np.zeros(len(idx), bool) if scene.photos is None else scene.photos.seed[m] >= 0
+    photo = np.zeros(len(m), bool) if scene.photos is None else scene.photos.seed[m] >= 0
 
     def material(fn, sel, **kwargs):
         ms, fp = m[sel], footprint[sel]
@@ -211,26 +230,26 @@ def shade(
     sel = np.flatnonzero(photo & (materials == Material.FACADE))
     if sel.size:
         albedo[sel], emission[sel] = material(MATERIALS[Material.FACADE], sel, wall=albedo[sel])
-    if look.snow > 0:
-        up = n_world[:, 2] > 0.7
-        patches = fbm(a[up], b[up], scene.seeds[m[up]] + 999, footprint[up], 1.5, 6, gain=0.6)
-        cover = np.clip((look.snow - patches) * 8.0 + 0.5, 0.0, 1.0)
-        albedo[up] += (0.92 - albedo[up]) * cover[:, None]
-    grey = albedo.mean(axis=1, keepdims=True)
-    albedo = (grey + look.saturation * (albedo - grey)) * np.asarray(look.tint, np.float32)
+    return albedo, emission
+
+
+def _irradiance(
+    scene: Scene, look: Appearance, n_world: np.ndarray, p_world: np.ndarray | None
+) -> np.ndarray:
+    """Irradiance (N, 3) of surface points with world normals ``n_world`` (N, 3): ambient and sun
+    light, plus the scene's lamps at the points ``p_world`` (N, 3) (None when ``look`` has no
+    lamps)."""
     irradiance = look.ambient * (0.75 + 0.25 * n_world[:, 2]) + look.sun * np.clip(
         n_world @ look.sun_direction, 0.0, None
     )
     irradiance = np.repeat(irradiance[:, None], 3, axis=1).astype(np.float32)
-    if look.lamps > 0:
-        p_world = (d * z[:, None] - t) @ R
+    if p_world is not None:
         for position, color in zip(scene.light_positions, scene.light_colors):
             to_light = position - p_world
             r2 = np.einsum("nd,nd->n", to_light, to_light)
             cos = np.clip(np.einsum("nd,nd->n", n_world, to_light), 0.0, None) / np.sqrt(r2)
             irradiance += look.lamps * (cos / (r2 + 0.5))[:, None] * color
-    radiance[idx] = albedo * irradiance + look.emission * emission
-    return np.clip(radiance.reshape(height, width, 3) * look.exposure, 0.0, 1.0)
+    return irradiance
 
 
 def sensor(image: np.ndarray, look: Appearance, seed: int = 0) -> np.ndarray:
