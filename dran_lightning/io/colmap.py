@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -33,6 +34,9 @@ class SfMModel:
         points3D: ``(P, 3)`` float64 world coordinates; ``point3D_ids``: ``(P,)`` int64 COLMAP ids.
         track_lengths: ``(P,)`` int64 number of observations in the whole model.
         observations: ``M`` arrays of unique point indices (into ``points3D``) seen by each image.
+        keypoint_observations: the same points per image in the order of the image's 2D points,
+            each at its first 2D point (the order in which the reference collects them,
+            docs/reference.md §4.1).
     """
 
     path: Path
@@ -46,6 +50,7 @@ class SfMModel:
     point3D_ids: np.ndarray
     track_lengths: np.ndarray
     observations: tuple[np.ndarray, ...]
+    keypoint_observations: tuple[np.ndarray, ...]
 
     @property
     def num_images(self) -> int:
@@ -58,9 +63,14 @@ class SfMModel:
         except ValueError:
             raise KeyError(f"image {name!r} is not in the model {self.path}") from None
 
-    def observed_points(self, index: int, min_track_length: int = 1) -> np.ndarray:
-        """Point indices ``(K,)`` observed by keyframe ``index`` with a long enough track."""
-        obs = self.observations[index]
+    def observed_points(
+        self, index: int, min_track_length: int = 1, order: Literal["index", "keypoints"] = "index"
+    ) -> np.ndarray:
+        """Point indices ``(K,)`` observed by keyframe ``index`` with a long enough track, in
+        increasing order ("index") or in the order of the image's 2D points ("keypoints")."""
+        if order not in ("index", "keypoints"):
+            raise ValueError(f"order must be 'index' or 'keypoints', got {order!r}")
+        obs = self.observations[index] if order == "index" else self.keypoint_observations[index]
         return obs[self.track_lengths[obs] >= min_track_length]
 
 
@@ -124,11 +134,13 @@ def _images(rec, image_ids: list[int], path: Path) -> tuple[list, list, list, li
     return names, models, cams, Rs, ts
 
 
-def _points(rec, image_ids: list[int]) -> tuple[list, list, list, list[list[int]]]:
-    """Point ids, xyz, track lengths, and per registered image the indices of its points."""
+def _points(rec, image_ids: list[int]) -> tuple[list, list, list, list[list[int]], list[list[int]]]:
+    """Point ids, xyz, track lengths, and per registered image the indices of its points and
+    the indices of the 2D points that observe them (in the same order)."""
     id_to_index = {image_id: i for i, image_id in enumerate(image_ids)}
     point_ids, xyz, track_lengths = [], [], []
     obs_lists: list[list[int]] = [[] for _ in image_ids]
+    keypoint_lists: list[list[int]] = [[] for _ in image_ids]
     for p_index, (point_id, point) in enumerate(rec.points3D.items()):
         point_ids.append(point_id)
         xyz.append(point.xyz)
@@ -138,7 +150,16 @@ def _points(rec, image_ids: list[int]) -> tuple[list, list, list, list[list[int]
             k = id_to_index.get(element.image_id)
             if k is not None:
                 obs_lists[k].append(p_index)
-    return point_ids, xyz, track_lengths, obs_lists
+                keypoint_lists[k].append(element.point2D_idx)
+    return point_ids, xyz, track_lengths, obs_lists, keypoint_lists
+
+
+def _in_keypoint_order(points: list[int], keypoints: list[int]) -> np.ndarray:
+    """``points`` ordered by the 2D point that observes them, each at its first one."""
+    points = np.asarray(points, dtype=np.int64)
+    ordered = points[np.argsort(np.asarray(keypoints, dtype=np.int64), kind="stable")]
+    _, first = np.unique(ordered, return_index=True)
+    return ordered[np.sort(first)]
 
 
 def read_model(path: str | Path, image_root: str | Path | None = None) -> SfMModel:
@@ -158,7 +179,7 @@ def read_model(path: str | Path, image_root: str | Path | None = None) -> SfMMod
     rec = _open_reconstruction(path)
     image_ids = sorted(rec.reg_image_ids())
     names, models, cams, Rs, ts = _images(rec, image_ids, path)
-    point_ids, xyz, track_lengths, obs_lists = _points(rec, image_ids)
+    point_ids, xyz, track_lengths, obs_lists, keypoint_lists = _points(rec, image_ids)
     if image_root is not None:
         image_root = Path(image_root)
         absent = [n for n in names if not (image_root / n).is_file()]
@@ -180,4 +201,5 @@ def read_model(path: str | Path, image_root: str | Path | None = None) -> SfMMod
         point3D_ids=np.asarray(point_ids, dtype=np.int64),
         track_lengths=np.asarray(track_lengths, dtype=np.int64),
         observations=tuple(np.unique(np.asarray(o, dtype=np.int64)) for o in obs_lists),
+        keypoint_observations=tuple(map(_in_keypoint_order, obs_lists, keypoint_lists)),
     )

@@ -110,8 +110,9 @@ class DatabaseOptions:
             only above ``resize_max``, no crop; ``features.prepare_image``), for keyframes and
             queries alike.
         point_set: the points kept per keyframe: "ours" (valid in the hypercolumn and at the 3
-            LM levels) or "reference" (every point valid in the hypercolumn; the LM uses those
-            valid at every level; ``features.select_points``).
+            LM levels, by increasing point index) or "reference" (every point valid in the
+            hypercolumn, in the order of the image's 2D points; the LM uses those valid at every
+            level; ``features.select_points``).
         multiscale: global descriptors as the mean of scales 1, 1/sqrt 2 and 1/2 (cirtorch's
             multi-scale, as the reference's retrieval; ``DRANNet(scales=MULTISCALE)``), for
             keyframes and queries alike; else one scale (ours).
@@ -170,6 +171,7 @@ class Keyframe:
     features: tuple[torch.Tensor, ...]  # per level (N, C_l), L2-normalised
     confidences: tuple[torch.Tensor, ...]  # per level (N,)
     lm_valid: torch.Tensor | None = None  # (N,) bool, the points the LM may use; None = all
+    point_index: torch.Tensor | None = None  # (N,) int64 CPU, the points' indices in the model
 
 
 def default_database_path(sfm: str | Path, images: str | Path, hypercolumn: str) -> Path:
@@ -622,6 +624,7 @@ class MapDatabase:
                 features=tuple(tensor(record.feature_values(level)) for level in levels),
                 confidences=tuple(tensor(record.confidence_values(level)) for level in levels),
                 lm_valid=lm_valid,
+                point_index=torch.from_numpy(record.point_index.astype(np.int64)),
             )
         return Keyframe(
             p3d=torch.from_numpy(record.p3d).to(self.device),
@@ -629,6 +632,7 @@ class MapDatabase:
             features=tuple(tensor(f) for f in record.features),
             confidences=tuple(tensor(c) for c in record.confidences),
             lm_valid=lm_valid,
+            point_index=torch.from_numpy(np.asarray(record.point_index, dtype=np.int64)),
         )
 
     def describe(self) -> str:
@@ -641,6 +645,23 @@ class MapDatabase:
             f"map database: compact storage (hypercolumns as int8 coordinates in {dims} of "
             f"{channels} principal directions, features int8, confidences uint8)"
         )
+
+    def observed_in_keypoint_order(self, index: int) -> torch.Tensor:
+        """The ids (as ``Keyframe.point_index``) of every point keyframe ``index`` observes with
+        a track of at least ``min_track_length``, in the order of its 2D points: the points its
+        record keeps and those it drops (invalid in its maps), for the reference's order of the
+        candidates' points (``rerank.reference_order``). The COLMAP model is read once.
+
+        Raises:
+            ValueError: a database opened without its model (not by :meth:`build`).
+        """
+        if self._job is None:
+            raise ValueError(
+                f"{self.path}: the order of a keyframe's 2D points needs the COLMAP model; open "
+                "the database with MapDatabase.build (Localizer.load_map)"
+            )
+        points = self._job.model.observed_points(index, self.options.min_track_length, "keypoints")
+        return torch.from_numpy(points)
 
     def keyframe_points(self, index: int) -> torch.Tensor:
         """The world points ``(N, 3)`` (float64, CPU) of keyframe ``index``, without its features
@@ -953,7 +974,9 @@ def process_keyframe(
 
 def keyframe_record(model, index, camera, out, b, options) -> KeyframeRecord:
     """The record of keyframe ``index`` from item ``b`` of the network's output ``out``."""
-    point_index = model.observed_points(index, options.min_track_length)
+    # the reference's points come in the order of the image's 2D points (docs/reference.md §4.1)
+    order = "keypoints" if options.point_set == "reference" else "index"
+    point_index = model.observed_points(index, options.min_track_length, order)
     p3d = torch.from_numpy(model.points3D[point_index])
     pose = Pose(
         torch.from_numpy(model.R_cam_from_world[index]),

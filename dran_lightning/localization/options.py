@@ -20,6 +20,7 @@ from .pnp import PNP_BACKENDS, PnPBackend
 Mode = Literal["full", "R+A", "R+P", "light"]
 MODES: tuple[str, ...] = get_args(Mode)
 ComputeDtype = Literal["float32", "bfloat16"]
+MatchOrder = Literal["keyframe", "reference"]
 Whitening = Literal["none", "pca", "file"]
 
 
@@ -53,8 +54,8 @@ class LocalizerOptions:
     The defaults are ours; :data:`PRESETS` holds the reference's settings per benchmark
     (``reference-cmu``, ``reference-aachen``, ``reference-robotcar``). Where ours differ from the
     reference's (N = 5, ratio 0.9 at k = 0.12 h w on raw cosines, OpenCV PnP gated at more than
-    12 matches and 5 inliers with 12 px, 4a + 2 match pixels, the benchmark's pad and LM
-    iterations), each field below says so.
+    12 matches and 5 inliers with 12 px, 4a + 2 match pixels in the reference's order, the
+    benchmark's pad and LM iterations), each field below says so.
 
     Attributes:
         mode: "full" (R+P+A), "R+A", "R+P" or "light".
@@ -77,6 +78,10 @@ class LocalizerOptions:
             reference; see ``matching.best_per_cell``).
         match_pixel: the pixel of a matched stride-4 cell: "center" (4a + 1.5, ours) or
             "reference" (4a + 2, ``features.match_pixels``).
+        match_order: the order of a candidate's matches at PnP, which picks RANSAC's samples:
+            "keyframe" (the order of the keyframe's points in the map database, ours) or
+            "reference" (the points of the candidates by first appearance, candidates in
+            retrieval order; ``rerank.reference_order``).
         pnp_backend: "pycolmap" (LO-RANSAC + refinement, ours) or "opencv" (the reference's P3P
             RANSAC + iterative ``solvePnP``; ``pnp.PNP_BACKENDS``).
         pnp_max_error: RANSAC threshold in pixels (at a longer image side of 1024 when
@@ -139,6 +144,7 @@ class LocalizerOptions:
     center_hypercolumns: bool = True
     unique_cells: bool = True
     match_pixel: MatchPixel = "center"
+    match_order: MatchOrder = "keyframe"
     pnp_backend: PnPBackend = "pycolmap"
     pnp_max_error: float = 12.0
     pnp_scale_error: bool = True
@@ -164,6 +170,7 @@ class LocalizerOptions:
         for name, choices in (
             ("compute_dtype", get_args(ComputeDtype)),
             ("match_pixel", MATCH_PIXELS),
+            ("match_order", get_args(MatchOrder)),
             ("pnp_backend", tuple(PNP_BACKENDS)),
             ("whitening", get_args(Whitening)),
             ("match_screen", ("auto", *SCREENS)),
@@ -228,6 +235,7 @@ _REFERENCE: dict[str, Any] = {
     "center_hypercolumns": False,
     "unique_cells": False,
     "match_pixel": "reference",
+    "match_order": "reference",
     "pnp_backend": "opencv",
     "pnp_max_error": 12.0,
     "pnp_scale_error": False,

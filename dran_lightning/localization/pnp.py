@@ -17,7 +17,10 @@ Pixels are in our convention ((0, 0) = centre of the top-left pixel). OpenCV's p
 the same convention, so ``p2d`` and ``K`` go to OpenCV unchanged; for pycolmap they cross into
 COLMAP's through ``Camera.pixels_to_colmap`` and the camera through ``Camera.to_colmap``.
 
-Both backends are seeded or deterministic: the same matches give the same pose.
+Both backends are seeded or deterministic: the same matches give the same pose. OpenCV's RANSAC
+seeds its own generator with a fixed value at each call, so its minimal samples, and with them
+the inliers near the threshold, depend on the order of the matches: the reference's order is
+``LocalizerOptions.match_order`` "reference" (docs/reference.md §4.1).
 """
 
 from __future__ import annotations

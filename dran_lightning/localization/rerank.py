@@ -1,6 +1,7 @@
 """Re-ranking of the retrieved keyframes: their points matched into the query in one batched
 product (``matching``), each match at the pixel of ``LocalizerOptions.match_pixel``
-(``features.match_pixels``), then PnP + RANSAC per keyframe with the backend of
+(``features.match_pixels``) and in the order of ``LocalizerOptions.match_order``
+(:func:`reference_order`), then PnP + RANSAC per keyframe with the backend of
 ``LocalizerOptions.pnp_backend`` (``pnp``), side by side on threads."""
 
 from __future__ import annotations
@@ -59,6 +60,58 @@ def pnp_threshold(options: LocalizerOptions, camera: Camera) -> float:
     return options.pnp_max_error * float(camera.size.max()) / PNP_REFERENCE_SIZE
 
 
+def reference_order(
+    observed: Sequence[torch.Tensor], kept: Sequence[torch.Tensor]
+) -> list[torch.Tensor]:
+    """The reference's order of the candidates' points (docs/reference.md §4.1, 4.2 step 8).
+
+    The reference collects the points of all candidates in one dictionary, candidate after
+    candidate in retrieval order and each image's points in the order of its 2D points, and
+    then lists each candidate's points in the dictionary's order: by first appearance over all
+    candidates, counting the points an image observes but does not match (invalid in its maps).
+
+    Args:
+        observed: per candidate, ``(P_i,)`` int64 ids of every point it observes, in the order
+            of its 2D points (``MapDatabase.observed_in_keypoint_order``).
+        kept: per candidate, ``(N_i,)`` int64 ids of the points it matches (some of its
+            ``observed``), in any order.
+
+    Returns:
+        Per candidate, the ``(N_i,)`` permutation of ``kept`` into the reference's order.
+
+    Raises:
+        ValueError: a kept point that its candidate does not observe.
+    """
+    ids = torch.cat([i.to(torch.int64) for i in observed])
+    unique, inverse = torch.unique(ids, return_inverse=True)
+    first = torch.full((len(unique),), len(ids), dtype=torch.int64)
+    first = first.scatter_reduce(0, inverse, torch.arange(len(ids)), "amin")
+    orders = []
+    for candidate, (seen, points) in enumerate(zip(observed, kept)):
+        points = points.to(torch.int64)
+        if not bool(torch.isin(points, seen.to(torch.int64)).all()):
+            raise ValueError(
+                f"candidate {candidate} keeps points that it does not observe: the map database "
+                "does not belong to this COLMAP model"
+            )
+        orders.append(torch.argsort(first[torch.searchsorted(unique, points)], stable=True))
+    return orders
+
+
+def _reference_orders(database, cached, picks, keyframes) -> list[torch.Tensor]:
+    """:func:`reference_order` of the cached keyframes' points (``picks`` of them)."""
+    kept = []
+    for keyframe, pick in zip(cached, picks):
+        if keyframe.point_index is None:
+            raise ValueError(
+                "match_order 'reference' needs the point ids of the map database's keyframes "
+                "(Keyframe.point_index); this database gives none"
+            )
+        ids = keyframe.point_index.cpu()
+        kept.append(ids if pick is None else ids[torch.as_tensor(pick)])
+    return reference_order([database.observed_in_keypoint_order(i) for i in keyframes], kept)
+
+
 def candidate_matches(
     database: MapDatabase,
     keyframes: Sequence[int],
@@ -69,8 +122,9 @@ def candidate_matches(
 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Per keyframe, the ratio-test matches of its points (``subset`` of them, e.g. light mode)
     in the ``(C, h, w)`` query hypercolumn of the image of ``camera``: ``(p2d (M, 2), p3d (M,
-    3))`` on the CPU, one match per query cell when ``options.unique_cells``. All keyframes
-    share one batched product."""
+    3))`` on the CPU, one match per query cell when ``options.unique_cells``, in the order of
+    ``options.match_order`` (:func:`reference_order` for "reference"). All keyframes share one
+    batched product."""
     cached = [database.keyframe(i) for i in keyframes]
     picks = [subset(len(kf.p3d)) if subset else None for kf in cached]
     # without a subset every point is taken: no indexed copy of the hypercolumns
@@ -93,17 +147,23 @@ def candidate_matches(
     )
     width, height = (round(v) for v in camera.size.tolist())
     p2d_all = match_pixels(cells_all, hypercolumn.shape[-2:], (height, width), options.match_pixel)
+    if options.match_order == "reference":
+        orders = _reference_orders(database, cached, picks, keyframes)
+    else:
+        orders = [
+            torch.arange(len(kf.p3d) if s is None else len(s)) for kf, s in zip(cached, picks)
+        ]
     out, start = [], 0
-    for kf, pick in zip(cached, picks):
-        p3d = kf.p3d.cpu() if pick is None else kf.p3d[pick].cpu()
-        part = slice(start, start + len(p3d))
-        valid = valid_all[part].clone()
+    for kf, pick, order in zip(cached, picks, orders):
+        p3d = (kf.p3d.cpu() if pick is None else kf.p3d[pick].cpu())[order]
+        index = start + order
+        valid, cells, p2d = valid_all[index], cells_all[index], p2d_all[index]
         if options.unique_cells:
             index_valid = valid.nonzero().squeeze(1)
-            keep = best_per_cell(cells_all[part][valid], scores_all[part][valid])
+            keep = best_per_cell(cells[valid], scores_all[index][valid])
             valid[index_valid[~keep]] = False
-        out.append((p2d_all[part][valid], p3d[valid]))
-        start = part.stop
+        out.append((p2d[valid], p3d[valid]))
+        start += len(order)
     return out
 
 

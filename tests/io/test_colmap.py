@@ -235,3 +235,20 @@ def test_non_numeric_text_fields_name_file_and_line(tmp_path):
             assert f"{text / name}:{lineno}: {expected}" in message, message
         (text / name).write_text(files[name])
     read_model(text)
+
+
+def test_keypoint_order_follows_the_images_2d_points(tmp_path):
+    """observed_points(order="keypoints") lists an image's points as its 2D points do (each at
+    its first one), the order in which the reference collects them; "index" sorts them."""
+    path, _, _ = make_reconstruction(tmp_path, num_images=3, num_points=50)
+    model = read_model(path)
+    rec = pycolmap.Reconstruction(str(path))
+    index = {int(pid): k for k, pid in enumerate(model.point3D_ids)}
+    for i, image_id in enumerate(model.image_ids):
+        points2D = rec.image(int(image_id)).points2D
+        expected = list(dict.fromkeys(index[p.point3D_id] for p in points2D if p.has_point3D()))
+        long = [k for k in expected if model.track_lengths[k] >= 3]
+        assert model.observed_points(i, 3, order="keypoints").tolist() == long
+        assert model.observed_points(i, 3).tolist() == sorted(long) != long
+    with pytest.raises(ValueError, match="order must be"):
+        model.observed_points(0, order="random")

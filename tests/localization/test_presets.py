@@ -22,6 +22,7 @@ from dran_lightning.localization import (
     preset_options,
 )
 from dran_lightning.localization import pnp as pnp_module
+from dran_lightning.localization.database import Keyframe, MapDatabase
 from dran_lightning.localization.features import match_pixels, prepare_image
 from dran_lightning.localization.options import preset_database_options
 from dran_lightning.localization.refine import refine_pose
@@ -43,6 +44,7 @@ COMMON = {
     "center_hypercolumns": False,
     "unique_cells": False,
     "match_pixel": "reference",
+    "match_order": "reference",  # §4.1: the candidates' points by first appearance
     "pnp_backend": "opencv",
     "pnp_max_error": 12.0,
     "pnp_scale_error": False,
@@ -228,23 +230,44 @@ def test_reference_point_set_keeps_hypercolumn_points_and_masks_them_for_the_lm(
         a, b = ours.database.keyframe(index), reference.database.keyframe(index)
         mask = b.lm_valid if b.lm_valid is not None else torch.ones(len(b.p3d), dtype=torch.bool)
         assert a.lm_valid is None
-        assert torch.equal(b.p3d[mask], a.p3d)  # ours = the reference's valid at every level
-        torch.testing.assert_close(b.hypercolumn[mask], a.hypercolumn)
+        # ours = the reference's valid at every level; ours by point index, the reference's in
+        # the order of the image's 2D points
+        keep = mask.nonzero().squeeze(1)
+        keep = keep[torch.argsort(b.point_index[keep])]
+        observed = reference.database.observed_in_keypoint_order(index)
+        assert observed.tolist() == model.observed_points(index, 3, "keypoints").tolist()
+        assert torch.equal(observed[torch.isin(observed, b.point_index)], b.point_index)
+        assert torch.equal(b.p3d[keep], a.p3d)
+        torch.testing.assert_close(b.hypercolumn[keep], a.hypercolumn)
         for x, y in zip(b.features, a.features):
-            torch.testing.assert_close(x[mask], y)
+            torch.testing.assert_close(x[keep], y)
         more += len(b.p3d) - len(a.p3d)
     assert more > 0
-    # the LM uses only the masked points: the same refinement as from our keyframes
+    with pytest.raises(ValueError, match="needs the COLMAP model"):
+        MapDatabase(reference.database.path).observed_in_keypoint_order(0)
+    # the LM uses only the masked points: the same refinement as from our keyframes (the
+    # reference's points put in our order: the float32 sums depend on it)
     tensor, camera = ours._prepare_image(image, camera)
     maps = ours._network(tensor[None])[0]
     start = ours.database.poses[2]
     runs = [
-        refine_pose(loc.optimizers, [loc.database.keyframe(1), loc.database.keyframe(2)],
+        refine_pose(loc.optimizers, [order(loc.database.keyframe(i)) for i in (1, 2)],
                     maps.features, maps.confidences, camera, start)
         for loc in (ours, reference)
     ]  # fmt: skip
     assert runs[0].num_points == runs[1].num_points
     assert torch.equal(runs[0].pose.matrix(), runs[1].pose.matrix())
+
+
+def order(keyframe: Keyframe) -> Keyframe:
+    """``keyframe`` with its points by increasing point index."""
+    index = torch.argsort(keyframe.point_index)
+    lm_valid = None if keyframe.lm_valid is None else keyframe.lm_valid[index]
+    return Keyframe(
+        keyframe.p3d[index], keyframe.hypercolumn[index],
+        tuple(f[index] for f in keyframe.features), tuple(c[index] for c in keyframe.confidences),
+        lm_valid, keyframe.point_index[index],
+    )  # fmt: skip
 
 
 @pytest.fixture
