@@ -99,3 +99,20 @@ def test_no_import_cycle_between_modules():
         for name, imports in graph.items()
     }
     assert _cycles(graph) == []
+
+
+def test_the_library_does_not_import_datamodules_or_callbacks():
+    """``dran_lightning`` (the procedural world included) never imports the datamodules or the
+    callbacks at module level: the application layer reaches them inside its functions."""
+    modules = _modules()
+    upward = ("dran_lightning.datamodules", "dran_lightning.callbacks")
+    offenders = {
+        name: sorted(m for m in _imports(name, path, modules) if m.startswith(upward))
+        for name, path in modules.items()
+        if not name.startswith(upward)
+    }
+    assert {name: found for name, found in offenders.items() if found} == {}
+    world = _imports("dran_lightning.world.photos", modules["dran_lightning.world.photos"], modules)
+    assert "dran_lightning.world.scene" in world  # photos textures scenes; scene knows no photos
+    scene = _imports("dran_lightning.world.scene", modules["dran_lightning.world.scene"], modules)
+    assert "dran_lightning.world.photos" not in scene
