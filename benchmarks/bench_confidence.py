@@ -1,4 +1,4 @@
-"""The ``reliable`` rule on the embedded benchmark: kept share and recall over the reliable queries.
+"""The ``reliable`` rule on the demo street: kept share and recall over the reliable queries.
 
 Localizes the ``dran demo`` street (``export_scene(seed, num_db=40, queries_per_condition=10,
 image_size=(640, 480))``, the embedded weights with the LM options they record, mode full)

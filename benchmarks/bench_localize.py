@@ -1,6 +1,6 @@
 """Per-query seconds by stage of the localization pipeline against the reference design.
 
-Both designs localize the same queries of a procedural benchmark with the same network, the same
+Both designs localize the same queries of a procedural scene with the same network, the same
 retrieved candidates, the same options (the ratio-test factor the reference's Aachen and CMU
 configurations use, 0.12, unless ``--ratio-factor``), the same PnP and the same LM, so they must
 give the same PnP poses, and the same refined poses where ours accepts the refinement (checked):

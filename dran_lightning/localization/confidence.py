@@ -33,7 +33,7 @@ Every localized query gets a :class:`Confidence`, measured at the pose it return
 5. the refinement moved the PnP pose by at most ``max_shift_position`` of the depth and
    ``max_shift_rotation`` degrees.
 
-The defaults were chosen on the embedded benchmark and checked on a second street
+The defaults were chosen on the street of ``dran demo`` and checked on a second street
 (``benchmarks/bench_confidence.py``, docs/trust.md §4).
 """
 

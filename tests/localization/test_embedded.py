@@ -1,4 +1,4 @@
-"""The pipeline with the embedded default weights on a tiny procedural benchmark."""
+"""The pipeline with the embedded default weights on a tiny exported procedural scene."""
 
 from dataclasses import replace
 
