@@ -1,6 +1,7 @@
-"""Training data: the embedded procedural world, MegaDepth, Extended CMU Seasons and any COLMAP
-model with its images, and the two-view / retrieval sampling they share. Batch layouts are
-documented in `datamodules.sampling` (pairs) and `SyntheticRetrievalDataModule` (tuples)."""
+"""Training data: views of the procedural world (`dran_lightning.world`), MegaDepth, Extended CMU
+Seasons and any COLMAP model with its images, and the two-view / retrieval sampling they share.
+Batch layouts are documented in `datamodules.sampling` (pairs) and `SyntheticRetrievalDataModule`
+(tuples)."""
 
 from .cmu import CMUDataModule, preprocess_cmu
 from .colmap import ColmapPairsDataModule, ColmapRetrievalDataModule
