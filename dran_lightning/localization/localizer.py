@@ -19,6 +19,11 @@ Modes (the paper's Table II): ``full`` (R+P+A), ``R+A`` (refine the top-1 keyfra
 its features, no PnP), ``R+P`` (PnP only) and ``light`` (light hypercolumns, 512 points per
 candidate, the two finest levels; needs a database built with ``hypercolumn="light"``).
 Every query returns a :class:`QueryResult` with a pose and a status; nothing raises mid-list.
+The mode is read once as a :class:`~.stages.ModePlan` (``Localizer.plan``).
+
+This module constructs the localizer, attaches a map and runs the queries in batches; the values
+between the stages are in ``stages``, the keyframes' geometry and a prior's candidates in
+``map_geometry``, and the verdict on a query's outcome (its :class:`QueryResult`) in ``verdict``.
 
 Options: :class:`LocalizerOptions` and the database's :class:`DatabaseOptions`; a preset
 (``options.PRESETS``: ``ours``, ``reference`` and ``reference-{cmu,aachen,robotcar}``) sets both,
@@ -31,11 +36,10 @@ from __future__ import annotations
 
 import copy
 import logging
-import math
 import re
 import time
 from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -55,16 +59,26 @@ from dran_lightning.io.whitening_file import read_whitening_file
 from dran_lightning.models import apply_whitening, fit_pca_whitening, whitening_from_lw
 from dran_lightning.optim import FixedDamping
 
-from .checks import map_extent, refinement_problem
-from .confidence import DEFAULT_RULE, measure
 from .database import DatabaseOptions, MapDatabase, descriptor_scales
 from .features import prepare_image, run_network
-from .options import LocalizerOptions, resolve_options
+from .map_geometry import MapGeometry
+from .options import LocalizerOptions, Mode, resolve_options
 from .refine import Refinement, refine_pose
-from .rerank import Candidate, Reranking, candidate_matches, pnp_threshold
+from .rerank import Candidate, Reranking, candidate_matches
 from .rerank import rerank as rerank_candidates
-from .results import QueryDetails, QueryResult, QueryStatus
+from .results import QueryResult, QueryStatus
 from .retrieval import rerank_shortlist
+from .stages import (
+    NO_RETRIEVAL,
+    Evidence,
+    ModePlan,
+    PreparedQuery,
+    QueryMaps,
+    Retrieval,
+    Start,
+    listed_prior,
+)
+from .verdict import Outcome, StageSeconds, verdict
 
 logger = logging.getLogger(__name__)
 
@@ -91,50 +105,6 @@ def blank_image_problem(image: torch.Tensor) -> str | None:
     if spread < MIN_IMAGE_STD:
         return f"the image is blank (largest per-channel pixel standard deviation {spread:.2g})"
     return None
-
-
-#: From a prior pose: keyframes searched (nearest first), the largest angle between their optical
-#: axis and the prior's (degrees), the fewest map points they must show inside the query image
-#: (the reference's ``min_points_opt``).
-PRIOR_SEARCH_KEYFRAMES = 32
-PRIOR_MAX_ANGLE = 45.0
-MIN_PRIOR_POINTS = 10
-
-
-@dataclass(frozen=True)
-class PreparedQuery:
-    """A query ready for the network: name, ``(3, H, W)`` image, its camera, preparation seconds,
-    and what the caller knows: keyframe ``candidates`` (indices, best first: retrieval skipped)
-    or a ``prior`` world-to-query pose (its nearest keyframes replace the retrieval)."""
-
-    name: str
-    image: torch.Tensor
-    camera: Camera
-    seconds: float
-    candidates: tuple[int, ...] | None = None
-    prior: Pose | None = None
-
-
-@dataclass(frozen=True)
-class QueryMaps:
-    """The network outputs of one query: global descriptor ``(D,)``, hypercolumn ``(C, h, w)``,
-    features ``(C_l, H_l, W_l)`` and confidences ``(1, H_l, W_l)`` per level, fine to coarse."""
-
-    global_descriptor: torch.Tensor
-    hypercolumn: torch.Tensor
-    features: tuple[torch.Tensor, ...]
-    confidences: tuple[torch.Tensor, ...]
-
-
-@dataclass(frozen=True)
-class Retrieval:
-    """The top-K keyframe indices with their similarities (best first) and the first N of them,
-    the candidates re-ranked by matching and PnP."""
-
-    keyframes: tuple[int, ...]
-    scores: tuple[float, ...]
-    candidates: tuple[int, ...]
-    seconds: float
 
 
 class Localizer:
@@ -169,6 +139,7 @@ class Localizer:
         options = options or LocalizerOptions()  # bfloat16 only where it is native
         dtype = hardware.compute_dtype(options.compute_dtype, self.device)
         self.options = replace(options, compute_dtype=dtype)
+        self.plan = ModePlan.of(self.options.mode)
         self.model = model.eval().to(self.device)
         self.localization = localization
         self.default_database_options = dict(database_options or {})
@@ -185,6 +156,7 @@ class Localizer:
             if self.options.lm_damping is not None:
                 optimizer.dampingnet = FixedDamping(self.options.lm_damping)
         self.database: MapDatabase | None = None
+        self.geometry: MapGeometry | None = None
         self.images_root: Path | None = None
         self._whitening: tuple[torch.Tensor, torch.Tensor] | None = None
         # an Lw file is read now: a missing or bad file fails before any map is built
@@ -312,18 +284,13 @@ class Localizer:
 
     def _attach(self, database: MapDatabase, images: str | Path) -> None:
         """Use ``database`` (with its image root) and derive what queries read of it: the
-        whitening of ``options.whitening`` and the whitened descriptors, name -> index, keyframe
-        centres, the retrieval mask of ``options.retrieval_filter``."""
+        whitening of ``options.whitening`` and the whitened descriptors, name -> index, the
+        keyframes' :class:`MapGeometry`, the retrieval mask of ``options.retrieval_filter``."""
         self.database, self.images_root = database, Path(images)
         self._whitening = self._whitening_of(database.global_descriptors)
         self._db_descriptors = self._whiten(database.global_descriptors)
         self._keyframe_index = {name: i for i, name in enumerate(database.names)}
-        world_from_keyframe = database.poses.inv().to("cpu", torch.float64)
-        self._keyframe_centres = world_from_keyframe.t
-        self._keyframe_axes = database.poses.R[..., 2, :].to("cpu", torch.float64)  # z in world
-        sample = range(0, len(database), max(1, len(database) // 16))  # a few keyframes suffice
-        depth = float(np.median([self._median_depth([i], database.poses[i]) for i in sample]))
-        self._map_extent = map_extent(self._keyframe_centres, depth)
+        self.geometry = MapGeometry.of(database)
         self._retrieval_mask, self._num_allowed = None, len(database)
         pattern = self.options.retrieval_filter
         if pattern is not None:
@@ -354,11 +321,9 @@ class Localizer:
         """Read and prepare one query of a list; a failure result when it cannot be."""
         tic = time.perf_counter()
         try:
-            hints = self._hints(
-                entry.name,
-                None if candidates is None else candidates.get(entry.name, ()),
-                None if priors is None else priors.get(entry.name, False),
-            )
+            prior = listed_prior(priors, entry.name)
+            listed = None if candidates is None else candidates.get(entry.name, ())
+            hints = self._hints(listed, prior)
             image = read_image(image_root / entry.name)
             tensor, camera = self._prepare_image(image, entry.camera())
         except (FileNotFoundError, ValueError) as err:
@@ -377,10 +342,10 @@ class Localizer:
             raise ValueError(problem)
         return tensor, camera
 
-    def _hints(self, name: str, candidates, prior) -> tuple[tuple[int, ...] | None, Pose | None]:
-        """Keyframe indices of candidate names, and the prior (``False``: asked for, absent)."""
-        if prior is False:
-            raise ValueError("no prior pose given for this query")
+    def _hints(
+        self, candidates: Sequence[str] | None, prior: Pose | None
+    ) -> tuple[tuple[int, ...] | None, Pose | None]:
+        """Keyframe indices of candidate names (None: retrieve), and the prior."""
         if candidates is None:
             return None, prior
         if not candidates:
@@ -429,7 +394,7 @@ class Localizer:
         self,
         entries: Sequence[QueryEntry],
         image_root: str | Path,
-        modes: Sequence[str],
+        modes: Sequence[Mode],
         batch_size: int = 1,
         progress: bool = False,
         details: Collection[str] = (),
@@ -511,7 +476,7 @@ class Localizer:
         """
         self._require_map()
         tic = time.perf_counter()
-        hints = self._hints(name, candidates, prior)
+        hints = self._hints(candidates, prior)
         tensor, camera = self._prepare_image(image, camera)
         query = PreparedQuery(name, tensor, camera, time.perf_counter() - tic, *hints)
         return self._localize_prepared([query], return_details)[0]
@@ -605,52 +570,22 @@ class Localizer:
             seconds=time.perf_counter() - tic,
         )
 
-    def _prior_observers(self, prior: Pose, camera: Camera) -> tuple[list[int], str]:
-        """The candidates of a prior pose: the nearest keyframes (by camera centre;
-        ``prior_candidates`` of them) that look the same way (optical axes within
-        ``PRIOR_MAX_ANGLE``: the features are not viewpoint invariant) and see at least
-        ``MIN_PRIOR_POINTS`` of their points inside the query image from the prior; and a
-        reason when there are none."""
-        prior = prior.to("cpu", torch.float64)
-        distance = torch.linalg.vector_norm(self._keyframe_centres - prior.inv().t, dim=-1)
-        cosine = self._keyframe_axes @ prior.R[2]
-        observers, best = [], 0
-        for index in torch.argsort(distance)[:PRIOR_SEARCH_KEYFRAMES].tolist():
-            if cosine[index] < math.cos(math.radians(PRIOR_MAX_ANGLE)):
-                continue
-            _, visible = camera.project(prior.transform(self.database.keyframe_points(index)))
-            count = int(visible.sum())
-            best = max(best, count)
-            if count >= MIN_PRIOR_POINTS:
-                observers.append(index)
-            if len(observers) == self.options.prior_candidates:
-                break
-        if not observers:
-            return [], (
-                f"from the prior, no keyframe looking the same way sees {MIN_PRIOR_POINTS} map "
-                f"points (at most {best})"
-            )
-        return observers, ""
-
     def _candidates(
         self, query: PreparedQuery, maps: QueryMaps
-    ) -> tuple[Retrieval, list[int], str, Pose, QueryStatus]:
+    ) -> tuple[Retrieval, list[int], Start]:
         """The retrieval, the candidates (the keyframes near the prior, else the retrieved or
-        given ones), why there are none, the fallback start (the prior, else the top-1
-        keyframe's pose) and the status a pose from that start has."""
+        given ones) and the fallback start: the prior (with why it found no candidates, if so),
+        else the top-1 keyframe's pose."""
         if query.prior is not None:
-            candidates, message = self._prior_observers(query.prior, query.camera)
-            return (
-                Retrieval((), (), (), 0.0),
-                candidates,
-                message,
-                query.prior,
-                QueryStatus.PRIOR_ONLY,
+            found = self.geometry.prior_candidates(
+                self.database, query.prior, query.camera, self.options.prior_candidates
             )
+            start = Start(query.prior, QueryStatus.PRIOR_ONLY, found.problem)
+            return NO_RETRIEVAL, list(found.keyframes), start
         retrieval = self._retrieve(maps, query.candidates)
         candidates = list(retrieval.candidates)
-        start = self.database.poses[candidates[0]]
-        return retrieval, candidates, "", start, QueryStatus.RETRIEVAL_ONLY
+        start = Start(self.database.poses[candidates[0]], QueryStatus.RETRIEVAL_ONLY)
+        return retrieval, candidates, start
 
     def _reranking(
         self,
@@ -661,19 +596,45 @@ class Localizer:
     ) -> Reranking | None:
         """The candidates' matches and PnP (none in mode R+A or without candidates); ``shared``
         keeps them for the localizers of other modes (see :meth:`_localize_one`)."""
-        opts = self.options
-        if opts.mode == "R+A" or not candidates:
+        if not self.plan.reranks or not candidates:
             return None
-        key = (tuple(candidates), opts.mode == "light")
+        key = (tuple(candidates), self.plan.light)
         rerank = None if shared is None else shared.get(key)
         if rerank is None:
-            subset = self.light_subset if opts.mode == "light" else None
+            subset = self.light_subset if self.plan.light else None
             rerank = rerank_candidates(
-                self.database, candidates, maps.hypercolumn, query.camera, opts, subset
+                self.database, candidates, maps.hypercolumn, query.camera, self.options, subset
             )
         if shared is not None:
             shared[key] = rerank
         return rerank
+
+    def _start(
+        self, query: PreparedQuery, candidates: list[int], rerank: Reranking | None, fallback: Start
+    ) -> tuple[Start, list[int], Evidence, Candidate | None]:
+        """The start of the refinement, its observers (the keyframes whose features the LM
+        uses), the evidence it is checked against and the winning candidate: the best PnP pose
+        with its inliers, else the fallback start with every re-ranked candidate's matches."""
+        opts = self.options
+        ranked = rerank.ranked() if rerank else []
+        if ranked:
+            winner = ranked[0]
+            observers = [c.keyframe for c in ranked[: opts.refine_candidates]]
+            mask = torch.from_numpy(winner.pnp.inlier_mask)
+            inliers = (winner.p2d[mask], winner.p3d[mask])
+            start = Start(winner.pnp.q_from_world, QueryStatus.PNP_ONLY)
+            return start, observers, Evidence(inliers=inliers, start=start.pose), winner
+        if query.prior is not None:
+            observers = candidates[: opts.refine_candidates]
+        elif not self.plan.reranks:
+            observers = candidates[:1]
+        else:
+            observers = candidates  # the reference's fallback: every candidate's points
+        if rerank is None:
+            return fallback, observers, Evidence(), None
+        message = fallback.message or "no candidate passed PnP"
+        support = [(c.p2d, c.p3d) for c in rerank.candidates]
+        return replace(fallback, message=message), observers, Evidence(support=support), None
 
     def _localize_one(
         self,
@@ -687,136 +648,27 @@ class Localizer:
         PnP, then the LM from the best PnP pose, or from the fallback start (the prior, else the
         top-1 keyframe's pose) without one. ``shared`` keeps the re-ranking of this query for
         the localizers of other modes (the same candidates and point subset re-rank alike)."""
-        opts, db = self.options, self.database
-        subset = self.light_subset if opts.mode == "light" else None
-        retrieval, candidates, message, start, status = self._candidates(query, maps)
+        retrieval, candidates, fallback = self._candidates(query, maps)
         rerank = self._reranking(query, maps, candidates, shared)
-        ranked = rerank.ranked() if rerank else []
-        winner = ranked[0] if ranked else None
-        evidence: dict = {}
-        if winner is not None:
-            T_init, status, message = winner.pnp.q_from_world, QueryStatus.PNP_ONLY, ""
-            observers = [c.keyframe for c in ranked[: opts.refine_candidates]]
-            mask = torch.from_numpy(winner.pnp.inlier_mask)
-            evidence["inliers"] = (winner.p2d[mask], winner.p3d[mask])
-            evidence["start"] = T_init
-        else:
-            T_init = start
-            if query.prior is not None or opts.mode == "R+A":
-                observers = candidates[: opts.refine_candidates if query.prior is not None else 1]
-            else:
-                observers = candidates  # the reference's fallback: every candidate's points
-            if rerank is not None:
-                message = message or "no candidate passed PnP"
-                evidence["support"] = [(c.p2d, c.p3d) for c in rerank.candidates]
+        start, observers, evidence, winner = self._start(query, candidates, rerank, fallback)
         tic, refinement = time.perf_counter(), None
-        if opts.mode != "R+P" and observers:
-            refinement = self._refine(observers, maps, query.camera, T_init)
-        seconds = {"network": network_seconds, "refinement": time.perf_counter() - tic}
+        if self.plan.refines and observers:
+            refinement = self._refine(observers, maps, query.camera, start.pose)
+        seconds = StageSeconds(network_seconds, time.perf_counter() - tic)
         if rerank is None and refinement is not None and refinement.pose is not None:
             tic = time.perf_counter()  # R+A: matches to check the refined pose against
-            evidence["support"] = candidate_matches(
-                db, observers, maps.hypercolumn, query.camera, opts, subset
+            subset = self.light_subset if self.plan.light else None
+            support = candidate_matches(
+                self.database, observers, maps.hypercolumn, query.camera, self.options, subset
             )
-            seconds["matching"] = time.perf_counter() - tic
+            evidence = replace(evidence, support=support)
+            seconds = replace(seconds, matching=time.perf_counter() - tic)
         keyframe = winner.keyframe if winner else (candidates[0] if candidates else None)
-        return self._result(
-            query, maps, T_init, status, message, refinement, evidence,
-            retrieval, rerank, keyframe, winner, seconds, return_details,
+        outcome = Outcome(
+            query, maps, retrieval, start.pose, start.status, start.message, refinement,
+            evidence, rerank, winner, keyframe, seconds, return_details,
         )  # fmt: skip
-
-    def _median_depth(self, keyframes: Sequence[int], q_from_world: Pose) -> float:
-        """Median depth of the keyframes' points in the frame of ``q_from_world``."""
-        pose = q_from_world.to("cpu", torch.float64)
-        points = torch.cat([self.database.keyframe_points(i) for i in keyframes])
-        return float(pose.transform(points)[:, 2].median())
-
-    @staticmethod
-    def _timings(query, retrieval, rerank, seconds) -> dict[str, float]:
-        """Seconds per stage of one query, and their ``total``."""
-        timings = {
-            "image": query.seconds,
-            "network": seconds["network"],
-            "retrieval": retrieval.seconds,
-            "matching": (rerank.seconds_matching if rerank else 0.0) + seconds.get("matching", 0),
-            "pnp": rerank.seconds_pnp if rerank else 0.0,
-            "refinement": seconds["refinement"],
-        }
-        timings["total"] = sum(timings.values())
-        return timings
-
-    def _result(
-        self, query, maps, T_init, status, message, refinement, evidence, retrieval, rerank,
-        keyframe, winner, seconds, return_details,
-    ) -> QueryResult:  # fmt: skip
-        """The :class:`QueryResult` of the stages' outcomes: ``refined`` when the refinement gave
-        a pose that passes ``checks.refinement_problem`` (with the ``evidence`` of its start),
-        else ``status`` with the initial pose and the reason."""
-        pose = T_init
-        if refinement is not None and refinement.pose is not None:
-            problem = refinement_problem(
-                refinement.pose, query.camera, self._keyframe_centres, self._map_extent,
-                pnp_threshold(self.options, query.camera), self.options.pnp_min_inliers,
-                self.options.pnp_min_inlier_ratio, **evidence,
-                max_shift=(DEFAULT_RULE.max_shift_position, DEFAULT_RULE.max_shift_rotation),
-            )  # fmt: skip
-            if problem:
-                message = "; ".join(m for m in (message, f"refinement rejected: {problem}") if m)
-            else:
-                pose, status = refinement.pose, QueryStatus.REFINED
-        elif refinement is not None:
-            message = "; ".join(m for m in (message, refinement.message) if m)
-        covariance, confidence = None, None
-        if status == QueryStatus.REFINED:
-            covariance = refinement.covariance
-        elif status == QueryStatus.PNP_ONLY:
-            covariance = winner.pnp.covariance
-        if keyframe is not None:
-            confidence = measure(
-                pose, query.camera, covariance, self._median_depth([keyframe], pose),
-                winner.pnp.q_from_world if winner else None,
-                winner.pnp.covariance if winner else None, evidence.get("inliers"),
-                winner.pnp.num_matches if winner else 0,
-                refinement.costs[-1][1] if refinement and refinement.costs else math.nan,
-            )  # fmt: skip
-        reliability = DEFAULT_RULE.problem(status, confidence)
-        db = self.database
-        return QueryResult(
-            name=query.name,
-            status=status,
-            q_from_world=pose.to("cpu", torch.float64),
-            q_from_world_init=T_init.to("cpu", torch.float64),
-            num_inliers=winner.pnp.num_inliers if winner else 0,
-            num_matches=winner.pnp.num_matches if winner else 0,
-            keyframe=None if keyframe is None else db.names[keyframe],
-            retrieved=tuple(db.names[i] for i in retrieval.keyframes),
-            retrieval_scores=retrieval.scores,
-            candidates=tuple(
-                (db.names[c.keyframe], c.pnp.num_inliers)
-                for c in (rerank.candidates if rerank else ())
-            ),
-            timings=self._timings(query, retrieval, rerank, seconds),
-            message=message,
-            refinement=refinement,
-            covariance=covariance,
-            confidence=confidence,
-            reliable=not reliability,
-            reliability=reliability,
-            details=self._details(query, maps, winner, keyframe) if return_details else None,
-        )
-
-    @staticmethod
-    def _details(
-        query: PreparedQuery, maps: QueryMaps, winner: Candidate | None, keyframe: int | None
-    ) -> QueryDetails:
-        if winner is None:
-            p2d, p3d, inliers = np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, bool)
-        else:
-            p2d, p3d, inliers = winner.p2d.numpy(), winner.p3d.numpy(), winner.pnp.inlier_mask
-        return QueryDetails(
-            query.image, query.camera, list(maps.features), list(maps.confidences), keyframe,
-            p2d, p3d, inliers,
-        )  # fmt: skip
+        return verdict(outcome, self.options, self.database, self.geometry)
 
     def _refine(
         self, observers: list[int], maps: QueryMaps, camera: Camera, T_init: Pose
@@ -830,7 +682,7 @@ class Localizer:
             camera,
             T_init,
             self.options.levels,
-            self.light_subset if self.options.mode == "light" else None,
+            self.light_subset if self.plan.light else None,
         )
 
     def light_subset(self, n: int) -> np.ndarray:
