@@ -1,14 +1,14 @@
 """Maps of thousands of keyframes: disk, build time, open time, memory, per-stage query time and
 recall as the map grows, on a procedural city.
 
-The city: streets of the project's procedural world (`datamodules.synthetic.scene.street`, seeds
+The city: streets of the project's procedural world (`dran_lightning.world.scene.street`, seeds
 from 5,000,000 on, none of which training draws), ``--street-keyframes`` reference views each,
 1.5 m apart, at ``--image-size`` (320x240), laid out on a grid 150 m x 100 m apart (no street sees
-another). Each street's COLMAP map comes from `synthetic.sfm.build_reconstruction` with a corner
+another). Each street's COLMAP map comes from `world.sfm.build_reconstruction` with a corner
 budget of ``--max-corners`` (over 1,000 observations per keyframe in the database); a map of N
 keyframes is the first N keyframes of the streets in order, so every map contains the smaller
 ones. The queries (``--queries``, two thirds day and one third night, made by
-`export_benchmark`'s rules: off the path by `QueryPerturbation()`, a random appearance of the
+`export_scene`'s rules: off the path by `QueryPerturbation()`, a random appearance of the
 condition) lie on the streets of the smallest map, the same queries at every size: the larger
 maps only add streets.
 
@@ -85,7 +85,7 @@ def city_from_street(T_cam_from_street: np.ndarray, offset: np.ndarray) -> np.nd
 
 
 def street_scene(city: City, index: int):
-    from dran_lightning.datamodules.synthetic.scene import street
+    from dran_lightning.world.scene import street
 
     return street(STREET_SEED + index, length=city.street_keyframes * SPACING)
 
@@ -94,11 +94,11 @@ def render_street(city: City, index: int, root: Path) -> Path:
     """Render street ``index``'s keyframes to ``root/images/db/sNNNN/`` and write its COLMAP map
     (city frame, image names relative to ``root/images``) to ``root/streets/sNNNN``; cached."""
     import pycolmap
-    from dran_lightning.datamodules.synthetic import MapOptions, build_reconstruction
-    from dran_lightning.datamodules.synthetic.render import pinhole_K, render
-    from dran_lightning.datamodules.synthetic.trajectory import db_arc_positions, db_pose
 
     from dran_lightning.io.images import write_image
+    from dran_lightning.world import MapOptions, build_reconstruction
+    from dran_lightning.world.render import pinhole_K, render
+    from dran_lightning.world.trajectory import db_arc_positions, db_pose
 
     out = root / "streets" / f"s{index:04d}"
     if (out / "done").is_file():
@@ -167,15 +167,14 @@ def merged_map(streets: list[Path], num_keyframes: int, out: Path) -> Path:
 
 def render_queries(city: City, num_streets: int, num_queries: int, root: Path) -> Path:
     """``num_queries`` queries (the first two thirds day, the rest night) spread over streets
-    ``0 .. num_streets - 1`` by `export_benchmark`'s rules; writes ``queries_with_intrinsics.txt``
+    ``0 .. num_streets - 1`` by `export_scene`'s rules; writes ``queries_with_intrinsics.txt``
     and ``gt_poses.txt`` (city frame) to the returned folder; cached."""
-    from dran_lightning.datamodules.synthetic import QueryPerturbation, appearance, query_pose
-    from dran_lightning.datamodules.synthetic.benchmark import rotation_to_quaternion
-    from dran_lightning.datamodules.synthetic.render import pinhole_K, render
-
     from dran_lightning.geometry import Camera
     from dran_lightning.io.images import write_image
     from dran_lightning.io.lists import QueryEntry, write_poses, write_query_list
+    from dran_lightning.world import QueryPerturbation, appearance, query_pose
+    from dran_lightning.world.export import rotation_to_quaternion
+    from dran_lightning.world.render import pinhole_K, render
 
     out = root / f"queries-{num_streets}x{num_queries}"
     if (out / "done").is_file():
@@ -383,10 +382,58 @@ def run_worker(kind: str, spec: dict, in_process: bool) -> dict:
     return json.loads(out.read_text())
 
 
-def two_process_build_s(spec: dict, processes: int) -> float | None:
-    """Seconds of a build by ``processes`` processes: None while the map database has no
-    multi-process build to call (the column stays empty)."""
-    return None
+def multi_process_build(spec: dict, processes: int) -> dict:
+    """A fresh build of the map database by ``processes`` ranks, as a user runs it: ``dran
+    predict --config localize_predict.yaml`` with ``trainer.devices`` ``processes``, DDP over
+    gloo, one thread per rank, on a list of the first ``processes`` queries (one per rank; each
+    rank builds its share of the keyframes, rank 0 merges them:
+    ``LocalizationPredictModule.setup``). Returns the command's wall seconds (start-up and the
+    queries included) and whether its file is the one-process database byte for byte; the file
+    is then deleted."""
+    from dran_lightning.io.lists import read_query_list, write_query_list
+
+    folder = Path(spec["database"] + f".{processes}proc")
+    folder.mkdir(exist_ok=True)
+    database = folder / "database.h5"
+    database.unlink(missing_ok=True)
+    entries = read_query_list(Path(spec["queries"]) / "queries_with_intrinsics.txt")
+    write_query_list(folder / "queries.txt", entries[:processes])
+    options = [
+        f"--model.init_args.{group}.{key}={json.dumps(value)}"
+        for group, key_values in (
+            ("options", spec["localizer_options"]),
+            ("database_options", spec["database_options"]),
+        )
+        for key, value in key_values.items()
+    ]
+    if spec["checkpoint"]:
+        options.append(f"--model.init_args.checkpoint={spec['checkpoint']}")
+    command = [
+        str(Path(sys.executable).with_name("dran")), "predict",
+        "--config", "localize_predict.yaml", "--trainer.accelerator=cpu",
+        f"--trainer.devices={processes}", "--trainer.strategy=ddp",
+        f"--trainer.default_root_dir={folder}",
+        f"--trainer.callbacks.init_args.output={folder}/poses.txt",
+        f"--model.init_args.sfm={spec['sfm']}", f"--model.init_args.images={spec['images']}",
+        f"--model.init_args.database={database}", f"--data.init_args.queries={folder}/queries.txt",
+        f"--data.init_args.images={spec['images']}", *options,
+    ]  # fmt: skip
+    tic = time.perf_counter()
+    subprocess.run(command, check=True, cwd=folder, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    seconds = time.perf_counter() - tic
+    identical = _same_bytes(database, Path(spec["database"]))
+    database.unlink()
+    return {"seconds": seconds, "identical": identical}
+
+
+def _same_bytes(a: Path, b: Path, block: int = 1 << 24) -> bool:
+    if a.stat().st_size != b.stat().st_size:
+        return False
+    with a.open("rb") as fa, b.open("rb") as fb:
+        while chunk := fa.read(block):
+            if chunk != fb.read(block):
+                return False
+    return True
 
 
 # ---- the benchmark ----
@@ -433,7 +480,7 @@ def run(args: argparse.Namespace) -> dict:
         label = f"k{n}" + ("" if args.checkpoint is None else f"-{Path(args.checkpoint).stem}")
         spec["database"] = _database_path(args.cache, city, label, database_options)
         built = run_worker("build", spec, args.in_process)
-        two = two_process_build_s(spec, args.processes) if args.processes > 1 else None
+        two = multi_process_build(spec, args.processes) if args.processes > 1 else None
         local = run_worker("localize", spec, args.in_process)
         row = {
             "keyframes": built["keyframes"],
@@ -446,9 +493,11 @@ def run(args: argparse.Namespace) -> dict:
             "peak_rss_mb": round(local["peak_rss_mb"], 1),
             "recall": local["recall"],
         }
+        if two is not None:
+            row["build_s_per_keyframe_2proc"] = round(two["seconds"] / built["keyframes"], 4)
+            row["build_2proc_identical"] = two["identical"]
         report["sizes"].append(row)
-        details.append({**row, "bytes": built["bytes"], "build_s_per_keyframe_2proc":
-                        None if two is None else two / built["keyframes"], **local})  # fmt: skip
+        details.append({**row, "bytes": built["bytes"], **local})
         print(f"size {n}: done", flush=True)
     report.setdefault("full_width", None)
     return report, details
@@ -460,11 +509,8 @@ def table(report: dict, details: list[dict], processes: int) -> str:
         "far>10m  recall % (0.25m,2d / 0.5m,5d / 5m,10d)  day | night (0.25m,2d)"
     ]
     for d in details:
-        two = (
-            "null"
-            if d["build_s_per_keyframe_2proc"] is None
-            else f"{d['build_s_per_keyframe_2proc']:.3f}"
-        )
+        two = d.get("build_s_per_keyframe_2proc")
+        two = "-" if two is None else f"{two:.3f}" + ("" if d["build_2proc_identical"] else "!")
         cond = d["recall_by_condition"]
         lines.append(
             f"{d['keyframes']:9d}  {d['observations'] / d['keyframes']:6.0f}  "
@@ -482,7 +528,11 @@ def table(report: dict, details: list[dict], processes: int) -> str:
         cells = [f"{cold[s]:8.4f}|{warm[s]:8.4f}" for s in STAGES]
         lines.append(f"{d['keyframes']:9d}  " + "  ".join(cells))
     if processes > 1:
-        lines.append(f"2-proc: the map database has no {processes}-process build to measure yet")
+        lines.append(
+            f"{processes}-proc: dran predict over {processes} DDP ranks (gloo, one thread each), "
+            "wall seconds with start-up and one query per rank, per keyframe; '!' marks a "
+            "database that differs from the one-process file"
+        )
     fw = report.get("full_width")
     if fw:
         lines.append(
@@ -515,8 +565,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="a DatabaseOptions field, e.g. storage=compact")  # fmt: skip
     parser.add_argument("--localizer-option", action="append", default=[], metavar="KEY=VALUE",
                         help="a LocalizerOptions field, e.g. whitening=pca")  # fmt: skip
-    parser.add_argument("--processes", type=int, default=1,
-                        help="also time a build by this many processes")  # fmt: skip
+    parser.add_argument("--processes", type=int, default=2,
+                        help="also time a build by this many processes (1: skip)")  # fmt: skip
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--in-process", action="store_true",
                         help="run the builds and localizations in this process (for tests: "

@@ -43,24 +43,29 @@ def test_the_city_is_deterministic_and_its_streets_lie_apart(tmp_path):
 
 
 def test_the_json_report_has_the_required_keys(tmp_path):
+    """A tiny city through every step, with a two-process build."""
     bench = _script()
     out = tmp_path / "report.json"
     bench.main(
         ["--sizes", "4,8", "--queries", "2", "--street-keyframes", "4", "--image-size", "128",
          "96", "--max-corners", "400", "--full-width-keyframes", "4", "--threads", "1",
-         "--cache", str(tmp_path / "cache"), "--json", str(out), "--in-process"]
+         "--cache", str(tmp_path / "cache"), "--json", str(out), "--in-process",
+         "--processes", "2"]
     )  # fmt: skip
     report = json.loads(out.read_text())
     assert set(report) == {"full_width", "sizes"}
     assert set(report["full_width"]) == {"keyframes", "bytes_per_observation"}
     assert report["full_width"]["keyframes"] == 4
     keys = {"keyframes", "observations", "bytes_per_observation", "build_s_per_keyframe",
-            "open_s", "query_s_warm", "query_s_cold", "peak_rss_mb", "recall"}  # fmt: skip
+            "open_s", "query_s_warm", "query_s_cold", "peak_rss_mb", "recall",
+            "build_s_per_keyframe_2proc", "build_2proc_identical"}  # fmt: skip
     assert [set(row) for row in report["sizes"]] == [keys, keys]
     assert [row["keyframes"] for row in report["sizes"]] == [4, 8]
     for row in report["sizes"]:
         assert row["observations"] > 0 and len(row["recall"]) == 3
         assert all(0.0 <= r <= 100.0 for r in row["recall"])
+        # two ranks of `dran predict` built the one-process file byte for byte
+        assert row["build_2proc_identical"] is True and row["build_s_per_keyframe_2proc"] > 0
     # the full-width hypercolumns (2048 channels) take more bytes than the embedded model's
     assert (
         report["full_width"]["bytes_per_observation"] > report["sizes"][0]["bytes_per_observation"]
