@@ -72,6 +72,13 @@ class QueryListDataModule(pl.LightningDataModule):
         if not self.images.is_dir():
             raise FileNotFoundError(f"query image root not found: {self.images}")
         self.dataset = QueryListDataset(read_query_list(self.queries), self.images)
+        ranks = self.trainer.world_size if self.trainer is not None else 1
+        if len(self.dataset) < ranks:
+            # Lightning's prediction sampler gives every rank at least one query or stops
+            raise ValueError(
+                f"{self.queries}: {len(self.dataset)} queries for {ranks} processes; each "
+                f"process needs one at least: run with at most {len(self.dataset)} devices"
+            )
 
     def predict_dataloader(self) -> DataLoader:
         return DataLoader(
