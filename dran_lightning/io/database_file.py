@@ -1,6 +1,6 @@
 """On-disk cache of a map database (HDF5): per keyframe, what localization needs.
 
-Layout of ``DB.h5`` (format 4)::
+Layout of ``DB.h5`` (format 5)::
 
     attrs: format (int), storage ("exact" or "compact"), fingerprint (JSON), model_signatures
            (JSON), complete (bool), checksum (of the six arrays below)
@@ -66,7 +66,7 @@ import torch
 
 logger = logging.getLogger(__name__)
 
-FORMAT_VERSION = 4
+FORMAT_VERSION = 5
 NUM_LEVELS = 3
 #: How keyframe records are stored (module docstring).
 Storage = Literal["compact", "exact"]

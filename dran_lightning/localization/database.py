@@ -73,8 +73,10 @@ from dran_lightning.io.images import read_image
 from dran_lightning.models import MULTISCALE
 
 from .features import (
+    DESCRIPTORS,
     POINT_SETS,
     RESIZE_MODES,
+    Descriptor,
     PointSet,
     ResizeMode,
     prepare_image,
@@ -113,7 +115,10 @@ class DatabaseOptions:
             LM levels, by increasing point index) or "reference" (every point valid in the
             hypercolumn, in the order of the image's 2D points; the LM uses those valid at every
             level; ``features.select_points``).
-        multiscale: global descriptors as the mean of scales 1, 1/sqrt 2 and 1/2 (cirtorch's
+        descriptor: the retrieval descriptor of keyframes and queries: "regions" (ours: GeM of
+            the hypercolumn over the image's quarters, ``models.retrieval.regional_descriptor``)
+            or "global" (the network's GeM of conv5, the reference's); ``features.run_network``.
+        multiscale: "global" descriptors as the mean of scales 1, 1/sqrt 2 and 1/2 (cirtorch's
             multi-scale, as the reference's retrieval; ``DRANNet(scales=MULTISCALE)``), for
             keyframes and queries alike; else one scale (ours).
         pad: border in pixels at every level inside which samples are invalid.
@@ -135,6 +140,7 @@ class DatabaseOptions:
     resize_max: int | None = 1024
     resize: ResizeMode = "ours"
     point_set: PointSet = "ours"
+    descriptor: Descriptor = "regions"
     multiscale: bool = False
     pad: int = 2
     storage: Storage = "compact"
@@ -145,6 +151,7 @@ class DatabaseOptions:
             ("hypercolumn", ("full", "light")),
             ("resize", RESIZE_MODES),
             ("point_set", POINT_SETS),
+            ("descriptor", DESCRIPTORS),
             ("storage", STORAGES),
         ):
             if getattr(self, name) not in choices:
@@ -155,6 +162,11 @@ class DatabaseOptions:
             )
         if self.resize_max is not None and self.resize_max < 16:
             raise ValueError(f"resize_max must be >= 16 or None, got {self.resize_max}")
+        if self.multiscale and self.descriptor != "global":
+            raise ValueError(
+                "multiscale averages the 'global' descriptor over image scales; the "
+                f"{self.descriptor!r} descriptor has one scale: pass descriptor='global' with it"
+            )
         if self.half and self.storage != "exact":
             raise ValueError(
                 "half stores the exact storage's float32 arrays as float16; the compact storage "
@@ -956,6 +968,7 @@ def process_keyframes(
         compute_dtype,
         device,
         channels_last,
+        descriptor=options.descriptor,
     )
     return [
         keyframe_record(model, item.index, item.camera, out, b, options)

@@ -35,7 +35,7 @@ through, so that a keyframe's descriptors and maps are those its image would get
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -45,6 +45,7 @@ import torch.nn.functional as F
 from dran_lightning.geometry import Camera, Pose, interpolate
 from dran_lightning.io.images import resize_image
 from dran_lightning.models import NetOutput
+from dran_lightning.models.retrieval import regional_descriptor
 
 STRIDES = (1, 4, 16)
 HYPERCOLUMN_STRIDE = 4
@@ -54,9 +55,11 @@ MIN_SIZE = 16
 ResizeMode = Literal["ours", "reference"]
 PointSet = Literal["ours", "reference"]
 MatchPixel = Literal["center", "reference"]
+Descriptor = Literal["regions", "global"]
 RESIZE_MODES = ("ours", "reference")
 POINT_SETS = ("ours", "reference")
 MATCH_PIXELS = ("center", "reference")
+DESCRIPTORS = ("regions", "global")
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
@@ -122,6 +125,8 @@ def run_network(
     compute_dtype: torch.dtype | None,
     device: torch.device,
     channels_last: bool = True,
+    *,
+    descriptor: Descriptor,
 ) -> NetOutput:
     """The network's pass over prepared images, for the map's keyframes and the queries alike.
 
@@ -133,18 +138,27 @@ def run_network(
         compute_dtype: network compute dtype (None = float32).
         device: where the network runs.
         channels_last: hand the network channels-last images (see ``DRANNet.forward``).
+        descriptor: the retrieval descriptor, the database's kind: "regions" (ours,
+            ``models.retrieval.regional_descriptor`` of the hypercolumn; the frozen conv5 is then
+            not run) or "global" (the network's GeM of conv5 at ``scales``, the reference's).
 
     Returns:
-        The :class:`NetOutput` with the global descriptor, the hypercolumn and the features.
+        The :class:`NetOutput` with the retrieval descriptor as ``global_descriptor``, the
+        hypercolumn and the features.
     """
+    _check_choice("descriptor", descriptor, DESCRIPTORS)
     layout = torch.channels_last if channels_last else torch.contiguous_format
-    return net(
+    wanted = ("hypercolumn", "features") + (("global",) if descriptor == "global" else ())
+    out = net(
         images.to(device).contiguous(memory_format=layout),
-        outputs=("global", "hypercolumn", "features"),
+        outputs=wanted,
         hypercolumn=hypercolumn,
         scales=scales,
         compute_dtype=compute_dtype,
     )
+    if descriptor == "regions":
+        out = replace(out, global_descriptor=regional_descriptor(out.hypercolumn))
+    return out
 
 
 @dataclass(frozen=True)

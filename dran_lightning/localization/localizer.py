@@ -62,7 +62,7 @@ from dran_lightning.optim import FixedDamping
 from .database import DatabaseOptions, MapDatabase, descriptor_scales
 from .features import prepare_image, run_network
 from .map_geometry import MapGeometry
-from .options import LocalizerOptions, Mode, resolve_options
+from .options import AUTO_PCA_KEYFRAMES, LocalizerOptions, Mode, resolve_options
 from .refine import Refinement, refine_pose
 from .rerank import Candidate, Reranking, candidate_matches
 from .rerank import rerank as rerank_candidates
@@ -259,8 +259,10 @@ class Localizer:
 
     def _whitening_of(self, descriptors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The ``options.whitening`` of ``(M, D)`` database descriptors: weight ``(D_out, D)``
-        and bias ``(D_out,)`` on the device, None for "none"."""
+        and bias ``(D_out,)`` on the device, None for "none" ("auto": see ``LocalizerOptions``)."""
         kind = self.options.whitening
+        if kind == "auto":
+            kind = "pca" if len(descriptors) >= AUTO_PCA_KEYFRAMES else "none"
         if kind == "none":
             return None
         if kind == "pca":
@@ -491,6 +493,7 @@ class Localizer:
             descriptor_scales(self.database.options),
             self.options.torch_dtype,
             self.device,
+            descriptor=self.database.options.descriptor,
         )
         synchronize(self.device)  # queued kernels belong to the network's seconds
         return [

@@ -21,7 +21,9 @@ Mode = Literal["full", "R+A", "R+P", "light"]
 MODES: tuple[str, ...] = get_args(Mode)
 ComputeDtype = Literal["float32", "bfloat16"]
 MatchOrder = Literal["keyframe", "reference"]
-Whitening = Literal["none", "pca", "file"]
+Whitening = Literal["auto", "none", "pca", "file"]
+#: Keyframes from which ``LocalizerOptions.whitening`` "auto" learns a PCA whitening on the map.
+AUTO_PCA_KEYFRAMES = 500
 
 
 #: The number fields of :class:`LocalizerOptions`: type, lower bound, upper bound, and whether
@@ -110,16 +112,17 @@ class LocalizerOptions:
             (``io.checkpoint.read_localization_settings``: Aachen 1, CMU 2), else its training
             pad.
         light_points: points per candidate in light mode (sampled with a fixed seed).
-        whitening: of the global descriptors before retrieval: "none" (ours), "pca" (learned on
-            the map database's descriptors, the reference's ``pcawhitenlearn`` for CMU and
-            RobotCar, all dimensions when there are more keyframes than dimensions) or "file"
-            (a cirtorch ``Lw`` file, ``whitening_file``: the reference's
-            ``sfm120k_whiten_ms.pth`` for Aachen).
+        whitening: of the retrieval descriptors: "auto" (ours: "pca" for a map of at least
+            :data:`AUTO_PCA_KEYFRAMES` keyframes, else "none"), "none", "pca" (learned on the
+            map database's descriptors, the reference's ``pcawhitenlearn`` for CMU and RobotCar,
+            all dimensions when there are more keyframes than dimensions) or "file" (a cirtorch
+            ``Lw`` file, ``whitening_file``: the reference's ``sfm120k_whiten_ms.pth`` for
+            Aachen). Learned on a few keyframes the whitening lost night queries on ``make
+            demo``'s 40-keyframe street; on a procedural city of 1,000 and 5,000 it keeps the
+            queries' places among the retrieved keyframes (``docs/results.md``).
         whitening_file: the ``Lw`` file of ``whitening`` "file" (read only then).
         whitening_shrinkage: of ``whitening`` "pca": added to every eigenvalue, relative to their
-            mean (``models.fit_pca_lw``; the reference's 0). On a procedural city, 4 keeps more
-            queries' places among the retrieved keyframes as the map grows
-            (``benchmarks/bench_scale.py``).
+            mean (``models.fit_pca_lw``; ours 0.3, the reference's 0).
         compute_dtype: "float32" or "bfloat16" (network under autocast + channels-last, and the
             correlation; LM and PnP stay float32/float64). bfloat16 runs only where the hardware
             computes it natively; elsewhere the localizer warns and runs float32
@@ -157,9 +160,9 @@ class LocalizerOptions:
     lm_damping: float | None = None
     pad: int | None = None
     light_points: int = 512
-    whitening: Whitening = "none"
+    whitening: Whitening = "auto"
     whitening_file: str | None = None
-    whitening_shrinkage: float = 0.0
+    whitening_shrinkage: float = 0.3
     compute_dtype: ComputeDtype = "float32"
     match_screen: Literal["auto", Screen] = "auto"
     match_chunk_bytes: int = 128 * 2**20
@@ -248,6 +251,7 @@ _REFERENCE: dict[str, Any] = {
     "resize": "reference",
     "resize_max": 1024,
     "point_set": "reference",
+    "descriptor": "global",
     "multiscale": True,
     "min_track_length": 3,
     "storage": "exact",  # the float32 samples the reference computes

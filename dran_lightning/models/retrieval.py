@@ -42,6 +42,40 @@ class GeM(nn.Module):
         return x.clamp(min=GEM_EPS).pow(p).mean(dim=(-2, -1)).pow(1.0 / p)
 
 
+#: Exponent of :func:`regional_descriptor`'s GeM.
+REGIONAL_GEM_P = 3.0
+
+
+def regional_descriptor(hypercolumn: torch.Tensor, p: float = REGIONAL_GEM_P) -> torch.Tensor:
+    """A place descriptor from the hypercolumn of the same forward pass: GeM (exponent ``p``) of
+    each quarter of the map (the 2 x 2 grid, rows split at ``h // 2``, columns at ``w // 2``),
+    each L2-normalised, concatenated (top-left, top-right, bottom-left, bottom-right) and halved
+    to unit norm.
+
+    The hypercolumn holds the encoder's mid-level layers as well as its deepest; the quarters keep
+    where in the view things are. On a procedural city of 5,000 keyframes both rank the right
+    place far above the frozen conv5 GeM (``GeM``, the reference's descriptor):
+    ``docs/results.md``.
+
+    Args:
+        hypercolumn: ``(B, C, h, w)`` per-pixel L2-normalised, h, w >= 2.
+    Returns:
+        ``(B, 4 C)`` float32, unit norm.
+    """
+    if hypercolumn.ndim != 4 or min(hypercolumn.shape[-2:]) < 2:
+        raise ValueError(
+            f"hypercolumn must be (B, C, h, w) with h, w >= 2, got {tuple(hypercolumn.shape)}"
+        )
+    h, w = hypercolumn.shape[-2:]
+    x = hypercolumn.float().clamp(min=GEM_EPS).pow(p)
+    regions = [
+        x[..., rows, cols].mean(dim=(-2, -1)).pow(1.0 / p)
+        for rows in (slice(0, h // 2), slice(h // 2, h))
+        for cols in (slice(0, w // 2), slice(w // 2, w))
+    ]
+    return torch.cat([l2n(r) for r in regions], dim=1) / 2.0
+
+
 class RetrievalHead(nn.Module):
     """GeM + L2N (+ whitening + L2N). state_dict: ``pool.p`` (+ ``whiten.weight``, ``whiten.bias``).
 

@@ -27,7 +27,8 @@ def test_build_contents_and_cache_reuse(tmp_path, small_map):
     path = tmp_path / "db.h5"
     db = MapDatabase.build(path, sfm, images, TextureNet(), DatabaseOptions(pad=2), progress=False)
     assert db.names == model.image_names and len(db) == 4
-    assert db.global_descriptors.shape == (4, 48)
+    # the regional descriptor: the 4 quarters of the 24-channel hypercolumn
+    assert db.global_descriptors.shape == (4, 96)
     for i in range(4):
         kf = db.keyframe(i)
         record = db.file.keyframe(i)
@@ -37,6 +38,9 @@ def test_build_contents_and_cache_reuse(tmp_path, small_map):
         np.testing.assert_allclose(kf.p3d.numpy(), model.points3D[record.point_index])
         for f in kf.features:
             torch.testing.assert_close(f.norm(dim=-1), torch.ones(len(f)))
+    options = DatabaseOptions(pad=2, descriptor="global")
+    glob = MapDatabase.build(tmp_path / "g.h5", sfm, images, TextureNet(), options, progress=False)
+    assert glob.global_descriptors.shape == (4, 48)  # the network's own descriptor
     mtime = path.stat().st_mtime_ns
     again = MapDatabase.build(
         path, sfm, images, TextureNet(), DatabaseOptions(pad=2), progress=False
@@ -419,12 +423,16 @@ def test_a_keyframe_gets_the_global_descriptor_of_its_image_as_a_query(
 
     sfm, images, model = small_map
     loc = Localizer(stub_model, LocalizerOptions(num_candidates=2))
-    db = loc.load_map(sfm, images, tmp_path / "db.h5", progress=False, multiscale=True)
+    db = loc.load_map(
+        sfm, images, tmp_path / "db.h5", progress=False, descriptor="global", multiscale=True
+    )
     camera = database_module.Camera(torch.from_numpy(model.cameras[1]), model.camera_models[1])
     tensor, _ = loc._prepare_image(read_image(images / model.image_names[1]), camera)
     query = loc._network(tensor[None])[0].global_descriptor
     # the keyframe pass ran on a batch of 4: equal within float32 rounding of the batched filters
     torch.testing.assert_close(query, db.global_descriptors[1], rtol=0, atol=1e-6)
     # a query pass that drifted to one scale would be seen: 2.4e-3 off
-    single = run_network(stub_model.extractor, tensor[None], "full", (1.0,), None, loc.device)
+    single = run_network(
+        stub_model.extractor, tensor[None], "full", (1.0,), None, loc.device, descriptor="global"
+    )
     assert float((single.global_descriptor[0] - db.global_descriptors[1]).abs().max()) > 1e-3

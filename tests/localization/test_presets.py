@@ -28,6 +28,7 @@ from dran_lightning.localization.options import preset_database_options
 from dran_lightning.localization.refine import refine_pose
 from dran_lightning.localization.rerank import candidate_matches, pnp_threshold
 from dran_lightning.models import DRAN, MULTISCALE, apply_whitening, fit_pca_lw, fit_pca_whitening
+from dran_lightning.models.retrieval import regional_descriptor
 from dran_lightning.optim import coarse_to_fine
 from tests.optim.problems import make_levels, perturb
 
@@ -53,11 +54,13 @@ COMMON = {
     "pnp_min_inlier_ratio": 0.0,
     "refine_candidates": 1,
     "lm_damping": None,
+    "whitening_shrinkage": 0.0,  # §8.1: pcawhitenlearn's plain eigenvalues
 }
 COMMON_DATABASE = {
     "resize": "reference",
     "resize_max": 1024,
     "point_set": "reference",
+    "descriptor": "global",  # §2.4: the GeM of conv5
     "multiscale": True,
     "min_track_length": 3,
     "storage": "exact",  # the float32 samples, as the reference computes them
@@ -118,9 +121,16 @@ def test_our_defaults_where_they_differ():
         "pycolmap",
         True,
     )
-    assert (ours.pad, ours.whitening) == (None, "none")
+    assert (ours.pad, ours.whitening, ours.whitening_shrinkage) == (None, "auto", 0.3)
     db = DatabaseOptions()
-    assert (db.resize, db.point_set, db.multiscale) == ("ours", "ours", False)
+    assert (db.resize, db.point_set, db.descriptor, db.multiscale) == (
+        "ours",
+        "ours",
+        "regions",
+        False,
+    )
+    with pytest.raises(ValueError, match="multiscale averages the 'global' descriptor"):
+        DatabaseOptions(multiscale=True)
 
 
 def test_the_threshold_is_scaled_only_when_asked():
@@ -192,12 +202,14 @@ def test_reference_changes_nothing_of_the_network(two_presets):
     assert torch.equal(a.hypercolumn, b.hypercolumn)
     for x, y in zip(a.features + a.confidences, b.features + b.confidences):
         assert torch.equal(x, y)
-    # retrieval differs as docs/reference.md §8.1 says: the mean of three scales
+    # retrieval differs: ours the hypercolumn's quarters, the reference's the GeM of conv5 as
+    # the mean of three scales (docs/reference.md §8.1)
     net = reference.model.extractor
     with torch.no_grad():
         single = net(ours_input[None], outputs=("global",)).global_descriptor[0]
         multi = net(ours_input[None], outputs=("global",), scales=MULTISCALE).global_descriptor[0]
-    torch.testing.assert_close(a.global_descriptor, single, rtol=1e-5, atol=1e-6)
+    regions = regional_descriptor(a.hypercolumn[None])[0]
+    torch.testing.assert_close(a.global_descriptor, regions, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(b.global_descriptor, multi, rtol=1e-5, atol=1e-6)
     assert not torch.allclose(single, multi, atol=1e-4)
 
@@ -333,7 +345,8 @@ def test_whitening_pca_and_file_whiten_database_and_queries(two_presets, tmp_pat
     lw = write_whitening_file(tmp_path / "lw.pth", *fit_pca_lw(descriptors))
     from_file = reference.with_options(whitening="file", whitening_file=str(lw))
     torch.testing.assert_close(from_file._db_descriptors, reference._db_descriptors)
-    assert torch.equal(ours._db_descriptors, ours.database.global_descriptors)  # "none"
+    # "auto": no whitening below AUTO_PCA_KEYFRAMES keyframes
+    assert torch.equal(ours._db_descriptors, ours.database.global_descriptors)
     name, image, camera = query_image(model, images, 1)
     for loc in (reference, from_file):
         result = loc.localize(image, camera, name)

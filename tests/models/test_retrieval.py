@@ -141,3 +141,22 @@ def test_multiscale_descriptor_with_an_lw_whitening_from_a_file(tmp_path):
     expected = (P @ (plain.numpy().T - m)).T
     expected /= np.linalg.norm(expected, axis=1, keepdims=True) + 1e-6
     np.testing.assert_allclose(white.numpy(), expected, rtol=0, atol=2e-6)
+
+
+def test_regional_descriptor_is_the_gem_of_each_quarter():
+    from dran_lightning.models.retrieval import regional_descriptor
+
+    g = torch.Generator().manual_seed(0)
+    hc = torch.rand(2, 6, 5, 7, generator=g)  # odd sizes: rows split at 2, columns at 3
+    out = regional_descriptor(hc, p=3.0)
+    assert out.shape == (2, 24)
+    torch.testing.assert_close(out.norm(dim=1), torch.ones(2))
+    quarters = [hc[..., :2, :3], hc[..., :2, 3:], hc[..., 2:, :3], hc[..., 2:, 3:]]
+    for k, q in enumerate(quarters):
+        gem = (q**3).mean(dim=(-2, -1)) ** (1 / 3)
+        expected = gem / gem.norm(dim=1, keepdim=True) / 2
+        torch.testing.assert_close(out[:, 6 * k : 6 * (k + 1)], expected)
+    # the quarters keep where things are: a mirrored map gives another descriptor
+    assert (out - regional_descriptor(hc.flip(-1))).abs().max() > 0.05
+    with pytest.raises(ValueError, match="h, w >= 2"):
+        regional_descriptor(torch.rand(1, 6, 1, 7))
