@@ -5,7 +5,8 @@ The city: streets of the project's procedural world (`dran_lightning.world.scene
 from 5,000,000 on, none of which training draws), ``--street-keyframes`` reference views each,
 1.5 m apart, at ``--image-size`` (320x240), laid out on a grid 150 m x 100 m apart (no street sees
 another). Each street's COLMAP map comes from `world.sfm.build_reconstruction` with a corner
-budget of ``--max-corners`` (over 1,000 observations per keyframe in the database); a map of N
+budget of ``--max-corners`` at a relative corner quality of ``--quality-level`` (over 1,000
+observations per keyframe in the database at the defaults); a map of N
 keyframes is the first N keyframes of the streets in order, so every map contains the smaller
 ones. The queries (``--queries``, two thirds day and one third night, made by
 `export_scene`'s rules: off the path by `QueryPerturbation()`, a random appearance of the
@@ -27,7 +28,7 @@ random-weight ``DRANNet(width=1.0)`` and reports its bytes per point observation
 Generated streets, queries and maps are cached under ``--cache`` (default
 ``outputs/bench_scale``) and reused by later runs.
 
-    python benchmarks/bench_scale.py [--sizes 100,1000,5000] [--queries 120] [--json FILE]
+    python benchmarks/bench_scale.py [--sizes 100,1000,5000] [--queries 60] [--json FILE]
         [--database-option storage=compact] [--localizer-option whitening=pca] [--processes 2]
 """
 
@@ -63,12 +64,16 @@ class City:
 
     image_size: tuple[int, int] = (320, 240)
     street_keyframes: int = 50
-    max_corners: int = 2400
+    max_corners: int = 3000
+    quality_level: float = 0.005
     fov_deg: float = 60.0
 
     def key(self) -> str:
         w, h = self.image_size
-        return f"city-{w}x{h}-k{self.street_keyframes}-c{self.max_corners}-f{self.fov_deg:g}"
+        return (
+            f"city-{w}x{h}-k{self.street_keyframes}-c{self.max_corners}-"
+            f"q{self.quality_level:g}-f{self.fov_deg:g}"
+        )
 
 
 def street_offset(index: int) -> np.ndarray:
@@ -112,7 +117,8 @@ def render_street(city: City, index: int, root: Path) -> Path:
         names.append(f"db/s{index:04d}/{i:04d}.png")
         write_image(root / "images" / names[-1], view.image)
         views.append(view)
-    rec = build_reconstruction(views, names, MapOptions(max_corners=city.max_corners), seed)
+    options = MapOptions(max_corners=city.max_corners, quality_level=city.quality_level)
+    rec = build_reconstruction(views, names, options, seed)
     rec.transform(pycolmap.Sim3d(1.0, pycolmap.Rotation3d(), street_offset(index)))
     out.mkdir(parents=True, exist_ok=True)
     rec.write(str(out))
@@ -447,7 +453,7 @@ def _database_path(cache: Path, city: City, label: str, options: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> dict:
-    city = City(tuple(args.image_size), args.street_keyframes, args.max_corners)
+    city = City(tuple(args.image_size), args.street_keyframes, args.max_corners, args.quality_level)
     sizes = sorted(int(s) for s in args.sizes.split(","))
     full = args.full_width_keyframes
     data = generate(city, sizes, args.queries, args.cache, full)
@@ -552,12 +558,14 @@ def cpu_name() -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="100,1000,5000", help="map sizes in keyframes")
-    parser.add_argument("--queries", type=int, default=120)
+    parser.add_argument("--queries", type=int, default=60)
     parser.add_argument("--json", type=Path, help="write the report here")
     parser.add_argument("--cache", type=Path, default=ROOT / "outputs" / "bench_scale")
     parser.add_argument("--image-size", type=int, nargs=2, default=(320, 240))
     parser.add_argument("--street-keyframes", type=int, default=50)
-    parser.add_argument("--max-corners", type=int, default=2400)
+    parser.add_argument("--max-corners", type=int, default=City.max_corners)
+    parser.add_argument("--quality-level", type=float, default=City.quality_level,
+                        help="the corner detector's relative quality threshold")  # fmt: skip
     parser.add_argument("--full-width-keyframes", type=int, default=100,
                         help="keyframes of the full-width database (0: skip it)")  # fmt: skip
     parser.add_argument("--checkpoint", default=None, help="default: the embedded weights")
