@@ -22,8 +22,9 @@ Every query returns a :class:`QueryResult` with a pose and a status; nothing rai
 The mode is read once as a :class:`~.stages.ModePlan` (``Localizer.plan``).
 
 This module constructs the localizer, attaches a map and runs the queries in batches; the values
-between the stages are in ``stages``, the keyframes' geometry and a prior's candidates in
-``map_geometry``, and the verdict on a query's outcome (its :class:`QueryResult`) in ``verdict``.
+between the stages are in ``stages``, the map's retrieval (whitening, filter, ranking) in
+``retrieval_index``, the keyframes' geometry and a prior's candidates in ``map_geometry``, and the
+verdict on a query's outcome (its :class:`QueryResult`) in ``verdict``.
 
 Options: :class:`LocalizerOptions` and the database's :class:`DatabaseOptions`; a preset
 (``options.PRESETS``: ``ours``, ``reference`` and ``reference-{cmu,aachen,robotcar}``) sets both,
@@ -36,7 +37,6 @@ from __future__ import annotations
 
 import copy
 import logging
-import re
 import time
 from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from dataclasses import replace
@@ -56,18 +56,18 @@ from dran_lightning.io.checkpoint import (
 from dran_lightning.io.images import read_image
 from dran_lightning.io.lists import QueryEntry
 from dran_lightning.io.whitening_file import read_whitening_file
-from dran_lightning.models import apply_whitening, fit_pca_whitening, whitening_from_lw
+from dran_lightning.models import whitening_from_lw
 from dran_lightning.optim import FixedDamping
 
 from .database import DatabaseOptions, MapDatabase, descriptor_scales
 from .features import prepare_image, run_network
 from .map_geometry import MapGeometry
-from .options import AUTO_PCA_KEYFRAMES, LocalizerOptions, Mode, resolve_options
+from .options import LocalizerOptions, Mode, resolve_options
 from .refine import Refinement, refine_pose
 from .rerank import Candidate, Reranking, candidate_matches
 from .rerank import rerank as rerank_candidates
 from .results import QueryResult, QueryStatus
-from .retrieval import rerank_shortlist
+from .retrieval_index import RetrievalIndex
 from .stages import (
     NO_RETRIEVAL,
     Evidence,
@@ -158,7 +158,7 @@ class Localizer:
         self.database: MapDatabase | None = None
         self.geometry: MapGeometry | None = None
         self.images_root: Path | None = None
-        self._whitening: tuple[torch.Tensor, torch.Tensor] | None = None
+        self.retrieval_index: RetrievalIndex | None = None
         # an Lw file is read now: a missing or bad file fails before any map is built
         self._lw_file = None
         if self.options.whitening == "file":
@@ -257,56 +257,14 @@ class Localizer:
             "progress": progress,
         }  # fmt: skip
 
-    def _whitening_of(self, descriptors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """The ``options.whitening`` of ``(M, D)`` database descriptors: weight ``(D_out, D)``
-        and bias ``(D_out,)`` on the device, None for "none" ("auto": see ``LocalizerOptions``)."""
-        kind = self.options.whitening
-        if kind == "auto":
-            kind = "pca" if len(descriptors) >= AUTO_PCA_KEYFRAMES else "none"
-        if kind == "none":
-            return None
-        if kind == "pca":
-            if len(descriptors) < 2:
-                raise ValueError(
-                    f"whitening 'pca' is learned on the map's descriptors: it needs at least 2 "
-                    f"keyframes, the map has {len(descriptors)}"
-                )
-            weight, bias = fit_pca_whitening(
-                descriptors, shrinkage=self.options.whitening_shrinkage
-            )
-        else:
-            weight, bias = self._lw_file
-            if weight.shape[1] != descriptors.shape[1]:
-                raise ValueError(
-                    f"{self.options.whitening_file}: the whitening takes {weight.shape[1]}-"
-                    f"dimensional descriptors, the network's are {descriptors.shape[1]}-"
-                    "dimensional"
-                )
-        return weight.to(self.device), bias.to(self.device)
-
     def _attach(self, database: MapDatabase, images: str | Path) -> None:
-        """Use ``database`` (with its image root) and derive what queries read of it: the
-        whitening of ``options.whitening`` and the whitened descriptors, name -> index, the
-        keyframes' :class:`MapGeometry`, the retrieval mask of ``options.retrieval_filter``."""
+        """Use ``database`` (with its image root) and derive what queries read of it: its
+        :class:`RetrievalIndex` under these options, name -> index, the keyframes'
+        :class:`MapGeometry`."""
         self.database, self.images_root = database, Path(images)
-        self._whitening = self._whitening_of(database.global_descriptors)
-        self._db_descriptors = self._whiten(database.global_descriptors)
+        self.retrieval_index = RetrievalIndex.of(database, self.options, self._lw_file, self.device)
         self._keyframe_index = {name: i for i, name in enumerate(database.names)}
         self.geometry = MapGeometry.of(database)
-        self._retrieval_mask, self._num_allowed = None, len(database)
-        pattern = self.options.retrieval_filter
-        if pattern is not None:
-            regex = re.compile(pattern)
-            allowed = [bool(regex.search(name)) for name in database.names]
-            if not any(allowed):
-                raise ValueError(f"retrieval filter {pattern!r} matches no keyframe of the map")
-            self._retrieval_mask = torch.tensor(allowed, device=self.device)
-            self._num_allowed = sum(allowed)
-
-    def _whiten(self, x: torch.Tensor) -> torch.Tensor:
-        if self._whitening is None:
-            return x
-        return apply_whitening(x, *self._whitening)
 
     def _require_map(self) -> MapDatabase:
         if self.database is None:
@@ -548,31 +506,6 @@ class Localizer:
             logger.exception("query %s failed", query.name)
             return QueryResult.failure(query.name, f"{type(err).__name__}: {err}")
 
-    def _retrieve(self, maps: QueryMaps, given: tuple[int, ...] | None = None) -> Retrieval:
-        """The top keyframes by global-descriptor similarity (among those the retrieval filter
-        allows), or the ``given`` ones in their order with their similarities."""
-        opts, tic = self.options, time.perf_counter()
-        scores = self._db_descriptors @ self._whiten(maps.global_descriptor[None].float())[0]
-        if given is not None:
-            keyframes, values = list(given), scores[list(given)].tolist()
-        else:
-            if self._retrieval_mask is not None:
-                scores = scores.masked_fill(~self._retrieval_mask, -torch.inf)
-            allowed = len(scores) if self._retrieval_mask is None else self._num_allowed
-            wanted = max(opts.retrieval_top_k, opts.num_candidates, opts.retrieval_shortlist)
-            top = torch.topk(scores, min(wanted, allowed))
-            keyframes, values = top.indices.tolist(), top.values.tolist()
-        candidates = keyframes[: opts.num_candidates]
-        if given is None and opts.retrieval_shortlist > opts.num_candidates:  # see retrieval.py
-            shortlist = keyframes[: opts.retrieval_shortlist]
-            candidates = rerank_shortlist(self.database, shortlist, maps.hypercolumn)
-        return Retrieval(
-            keyframes=tuple(keyframes[: max(opts.retrieval_top_k, len(given or ()))]),
-            scores=tuple(values[: max(opts.retrieval_top_k, len(given or ()))]),
-            candidates=tuple(candidates[: opts.num_candidates]),
-            seconds=time.perf_counter() - tic,
-        )
-
     def _candidates(
         self, query: PreparedQuery, maps: QueryMaps
     ) -> tuple[Retrieval, list[int], Start]:
@@ -585,7 +518,9 @@ class Localizer:
             )
             start = Start(query.prior, QueryStatus.PRIOR_ONLY, found.problem)
             return NO_RETRIEVAL, list(found.keyframes), start
-        retrieval = self._retrieve(maps, query.candidates)
+        retrieval = self.retrieval_index.retrieve(
+            maps.global_descriptor, maps.hypercolumn, query.candidates
+        )
         candidates = list(retrieval.candidates)
         start = Start(self.database.poses[candidates[0]], QueryStatus.RETRIEVAL_ONLY)
         return retrieval, candidates, start

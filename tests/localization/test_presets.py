@@ -340,13 +340,15 @@ def test_whitening_pca_and_file_whiten_database_and_queries(two_presets, tmp_pat
     descriptors = reference.database.global_descriptors
     weight, bias = fit_pca_whitening(descriptors)
     torch.testing.assert_close(
-        reference._db_descriptors, apply_whitening(descriptors, weight, bias)
+        reference.retrieval_index.descriptors, apply_whitening(descriptors, weight, bias)
     )
     lw = write_whitening_file(tmp_path / "lw.pth", *fit_pca_lw(descriptors))
     from_file = reference.with_options(whitening="file", whitening_file=str(lw))
-    torch.testing.assert_close(from_file._db_descriptors, reference._db_descriptors)
+    torch.testing.assert_close(
+        from_file.retrieval_index.descriptors, reference.retrieval_index.descriptors
+    )
     # "auto": no whitening below AUTO_PCA_KEYFRAMES keyframes
-    assert torch.equal(ours._db_descriptors, ours.database.global_descriptors)
+    assert torch.equal(ours.retrieval_index.descriptors, ours.database.global_descriptors)
     name, image, camera = query_image(model, images, 1)
     for loc in (reference, from_file):
         result = loc.localize(image, camera, name)

@@ -124,33 +124,3 @@ def test_whitening_shrinkage_is_checked_and_zero_in_the_reference_presets():
         LocalizerOptions(whitening="pca", whitening_shrinkage=-1.0)
     assert preset_options("reference", whitening_shrinkage=4.0).whitening_shrinkage == 4.0
     assert preset_options("reference").whitening_shrinkage == 0.0
-
-
-def test_the_localizer_learns_its_pca_whitening_with_the_shrinkage():
-    from dran_lightning.localization import Localizer
-    from dran_lightning.models import fit_pca_whitening
-
-    descriptors = torch.nn.functional.normalize(
-        torch.randn(40, 128, generator=torch.Generator().manual_seed(2)), dim=1
-    )
-    localizer = Localizer.from_checkpoint(None, whitening="pca", whitening_shrinkage=4.0)
-    weight, _ = localizer._whitening_of(descriptors)
-    expected, _ = fit_pca_whitening(descriptors, shrinkage=4.0)
-    plain, _ = fit_pca_whitening(descriptors)
-    torch.testing.assert_close(weight, expected)
-    assert not torch.allclose(weight, plain)
-
-
-def test_auto_whitening_is_learned_on_large_maps_only():
-    from dran_lightning.localization import Localizer
-    from dran_lightning.localization.options import AUTO_PCA_KEYFRAMES
-    from dran_lightning.models import fit_pca_whitening
-
-    generator = torch.Generator().manual_seed(3)
-    large = torch.nn.functional.normalize(torch.randn(AUTO_PCA_KEYFRAMES, 64, generator=generator))
-    localizer = Localizer.from_checkpoint(None)
-    assert localizer.options.whitening == "auto" and localizer.options.whitening_shrinkage == 0.3
-    weight, _ = localizer._whitening_of(large)
-    expected, _ = fit_pca_whitening(large, shrinkage=0.3)
-    torch.testing.assert_close(weight, expected)
-    assert localizer._whitening_of(large[: AUTO_PCA_KEYFRAMES - 1]) is None

@@ -1,0 +1,140 @@
+"""The map's retrieval index: what a query's global descriptor is compared with.
+
+:meth:`RetrievalIndex.of` derives it once per map from the database and the options: the
+whitening of ``LocalizerOptions.whitening`` (:func:`whitening_of`), the whitened database
+descriptors and the keyframes that ``retrieval_filter`` allows. :meth:`RetrievalIndex.retrieve`
+ranks the keyframes by the dot product of the whitened descriptors, re-ranks a
+``retrieval_shortlist`` by its local scores (``retrieval.rerank_shortlist``) and returns the
+query's :class:`~.stages.Retrieval`.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass
+
+import torch
+
+from dran_lightning.models import apply_whitening, fit_pca_whitening
+
+from .database import MapDatabase
+from .options import AUTO_PCA_KEYFRAMES, LocalizerOptions
+from .retrieval import rerank_shortlist
+from .stages import Retrieval
+
+#: A whitening: weight ``(D_out, D)`` and bias ``(D_out,)``.
+Whitening = tuple[torch.Tensor, torch.Tensor]
+
+
+def whitening_of(
+    descriptors: torch.Tensor,
+    options: LocalizerOptions,
+    lw_file: Whitening | None,
+    device: torch.device | str,
+) -> Whitening | None:
+    """The ``options.whitening`` of ``(M, D)`` database descriptors on ``device``, None for
+    "none" ("auto": see ``LocalizerOptions``); ``lw_file`` is the whitening read from
+    ``options.whitening_file`` (used for "file")."""
+    kind = options.whitening
+    if kind == "auto":
+        kind = "pca" if len(descriptors) >= AUTO_PCA_KEYFRAMES else "none"
+    if kind == "none":
+        return None
+    if kind == "pca":
+        if len(descriptors) < 2:
+            raise ValueError(
+                f"whitening 'pca' is learned on the map's descriptors: it needs at least 2 "
+                f"keyframes, the map has {len(descriptors)}"
+            )
+        weight, bias = fit_pca_whitening(descriptors, shrinkage=options.whitening_shrinkage)
+    else:
+        weight, bias = lw_file
+        if weight.shape[1] != descriptors.shape[1]:
+            raise ValueError(
+                f"{options.whitening_file}: the whitening takes {weight.shape[1]}-"
+                f"dimensional descriptors, the network's are {descriptors.shape[1]}-"
+                "dimensional"
+            )
+    return weight.to(device), bias.to(device)
+
+
+@dataclass(frozen=True, eq=False)
+class RetrievalIndex:
+    """The retrieval of one map under one set of options.
+
+    Attributes:
+        database: the map (its shortlist index re-ranks ``retrieval_shortlist``).
+        options: the localizer's options (``retrieval_top_k``, ``num_candidates``,
+            ``retrieval_shortlist``).
+        whitening: of the descriptors (:func:`whitening_of`), None without one.
+        descriptors: ``(M, D_out)`` the database's global descriptors, whitened.
+        allowed: ``(M,)`` bool, the keyframes ``retrieval_filter`` allows; None without a filter.
+        num_allowed: how many keyframes retrieval may return.
+    """
+
+    database: MapDatabase
+    options: LocalizerOptions
+    whitening: Whitening | None
+    descriptors: torch.Tensor
+    allowed: torch.Tensor | None
+    num_allowed: int
+
+    @classmethod
+    def of(
+        cls,
+        database: MapDatabase,
+        options: LocalizerOptions,
+        lw_file: Whitening | None,
+        device: torch.device | str,
+    ) -> RetrievalIndex:
+        """The index of ``database``: the whitening first (its errors before the filter's),
+        then the keyframes ``options.retrieval_filter`` allows (none is an error)."""
+        descriptors = database.global_descriptors
+        whitening = whitening_of(descriptors, options, lw_file, device)
+        if whitening is not None:
+            descriptors = apply_whitening(descriptors, *whitening)
+        allowed, num_allowed = None, len(database)
+        pattern = options.retrieval_filter
+        if pattern is not None:
+            regex = re.compile(pattern)
+            matches = [bool(regex.search(name)) for name in database.names]
+            if not any(matches):
+                raise ValueError(f"retrieval filter {pattern!r} matches no keyframe of the map")
+            allowed, num_allowed = torch.tensor(matches, device=device), sum(matches)
+        return cls(database, options, whitening, descriptors, allowed, num_allowed)
+
+    def whiten(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., D)`` descriptors whitened as the database's (unchanged without a whitening)."""
+        return x if self.whitening is None else apply_whitening(x, *self.whitening)
+
+    def retrieve(
+        self,
+        descriptor: torch.Tensor,
+        hypercolumn: torch.Tensor,
+        given: tuple[int, ...] | None = None,
+    ) -> Retrieval:
+        """The top keyframes by similarity to a query's ``(D,)`` global descriptor (among those
+        the filter allows; a shortlist re-ranked against its ``(C, h, w)`` hypercolumn), or the
+        ``given`` ones in their order with their similarities."""
+        opts, tic = self.options, time.perf_counter()
+        scores = self.descriptors @ self.whiten(descriptor[None].float())[0]
+        if given is not None:
+            keyframes, values = list(given), scores[list(given)].tolist()
+        else:
+            if self.allowed is not None:
+                scores = scores.masked_fill(~self.allowed, -torch.inf)
+            wanted = max(opts.retrieval_top_k, opts.num_candidates, opts.retrieval_shortlist)
+            top = torch.topk(scores, min(wanted, self.num_allowed))
+            keyframes, values = top.indices.tolist(), top.values.tolist()
+        candidates = keyframes[: opts.num_candidates]
+        if given is None and opts.retrieval_shortlist > opts.num_candidates:  # see retrieval.py
+            shortlist = keyframes[: opts.retrieval_shortlist]
+            candidates = rerank_shortlist(self.database, shortlist, hypercolumn)
+        shown = max(opts.retrieval_top_k, len(given or ()))
+        return Retrieval(
+            keyframes=tuple(keyframes[:shown]),
+            scores=tuple(values[:shown]),
+            candidates=tuple(candidates[: opts.num_candidates]),
+            seconds=time.perf_counter() - tic,
+        )
