@@ -8,8 +8,8 @@
 # init_from is the embedded default model (a path relative to the repository root: from
 # elsewhere pass --model.init_args.init_from PATH); the network settings must match it.
 # What is trained is the paper's localization branch (head, decoder, damping; the hypercolumn
-# matching loss trains the head's part of the hypercolumns): the encoder stays frozen, so the
-# retrieval descriptors are unchanged and the map database of conv5 + GeM stays valid.
+# matching loss trains the head's part of the hypercolumns): the encoder stays frozen. The map
+# database is keyed by the weights, so the fine-tuned model builds its own.
 seed_everything: 0
 trainer:
   accelerator: auto
