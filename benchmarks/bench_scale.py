@@ -537,7 +537,9 @@ def table(report: dict, details: list[dict], processes: int) -> str:
         lines.append(
             f"{processes}-proc: dran predict over {processes} DDP ranks (gloo, one thread each), "
             "wall seconds with start-up and one query per rank, per keyframe; '!' marks a "
-            "database that differs from the one-process file"
+            "database that differs from the one-process file, which is expected when the "
+            "one-process build ran another number of threads (oneDNN's convolutions round "
+            "differently); at one thread per process the files are the same"
         )
     fw = report.get("full_width")
     if fw:

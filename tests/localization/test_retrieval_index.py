@@ -12,10 +12,11 @@ from dran_lightning.models import apply_whitening, fit_pca_whitening
 
 
 class _Database:
-    """A stand-in for a MapDatabase: names and ``(M, D)`` global descriptors."""
+    """A stand-in for a MapDatabase: names, ``(M, D)`` global descriptors and a file."""
 
-    def __init__(self, names: list[str], descriptors: torch.Tensor):
-        self.names, self.global_descriptors = names, descriptors
+    def __init__(self, names: list[str], descriptors: torch.Tensor, path):
+        self.names, self.global_descriptors, self.path = names, descriptors, path
+        path.write_bytes(b"records")
 
     def __len__(self) -> int:
         return len(self.names)
@@ -47,16 +48,16 @@ def test_auto_whitening_is_learned_on_large_maps_only():
     assert whitening_of(large[: AUTO_PCA_KEYFRAMES - 1], options, None, "cpu") is None
 
 
-def test_pca_whitening_needs_two_keyframes():
-    database = _Database(["db/0.png"], _descriptors(1, 8, 4))
+def test_pca_whitening_needs_two_keyframes(tmp_path):
+    database = _Database(["db/0.png"], _descriptors(1, 8, 4), tmp_path / "db.h5")
     with pytest.raises(ValueError, match="needs at least 2 keyframes, the map has 1"):
         RetrievalIndex.of(database, LocalizerOptions(whitening="pca"), None, "cpu")
 
 
-def test_the_index_ranks_the_allowed_keyframes_and_scores_given_ones():
+def test_the_index_ranks_the_allowed_keyframes_and_scores_given_ones(tmp_path):
     descriptors = _descriptors(6, 16, 5)
     names = [f"{'a' if i % 2 else 'b'}/{i}.png" for i in range(6)]
-    database = _Database(names, descriptors)
+    database = _Database(names, descriptors, tmp_path / "db.h5")
     query = descriptors[3] + 0.1 * descriptors[1]
     options = LocalizerOptions(retrieval_top_k=3, num_candidates=2, retrieval_filter="^a/")
     index = RetrievalIndex.of(database, options, None, "cpu")
@@ -76,3 +77,28 @@ def test_the_index_ranks_the_allowed_keyframes_and_scores_given_ones():
     )
     with pytest.raises(ValueError, match=r"retrieval filter '\^c/' matches no keyframe"):
         RetrievalIndex.of(database, LocalizerOptions(retrieval_filter="^c/"), None, "cpu")
+
+
+def test_the_pca_is_kept_beside_the_database_and_fitted_again_when_it_changes(
+    tmp_path, monkeypatch
+):
+    from dran_lightning.localization import retrieval_index
+
+    fits = []
+
+    def counting(descriptors, shrinkage):
+        fits.append(shrinkage)
+        return fit_pca_whitening(descriptors, shrinkage=shrinkage)
+
+    monkeypatch.setattr(retrieval_index, "fit_pca_whitening", counting)
+    database = _Database([f"{i}.png" for i in range(20)], _descriptors(20, 8, 6), tmp_path / "d")
+    options = LocalizerOptions(whitening="pca")
+    first = RetrievalIndex.of(database, options, None, "cpu")
+    again = RetrievalIndex.of(database, options, None, "cpu")
+    assert fits == [0.3] and (tmp_path / "d.pca.pt").is_file()  # read back, not fitted
+    torch.testing.assert_close(again.descriptors, first.descriptors, rtol=0, atol=0)
+    RetrievalIndex.of(database, LocalizerOptions(whitening="pca", whitening_shrinkage=1.0),
+                      None, "cpu")  # fmt: skip
+    database.path.write_bytes(b"other records")  # a rebuilt database
+    RetrievalIndex.of(database, options, None, "cpu")
+    assert fits == [0.3, 1.0, 0.3]
