@@ -194,7 +194,7 @@ def render_queries(city: City, num_streets: int, num_queries: int, root: Path) -
     entries, poses = [], {}
     for q in range(num_queries):
         condition = "day" if q < num_day else "night"
-        name = f"query/{condition}/{q:04d}.png"
+        name = f"{out.name}/{condition}/{q:04d}.png"  # one folder per query set
         index = q % num_streets
         rng = np.random.default_rng([STREET_SEED, index, q])
         T = query_pose(scenes[index], rng.uniform(0.0, span), rng, QueryPerturbation())
@@ -524,7 +524,7 @@ def table(report: dict, details: list[dict], processes: int) -> str:
             f"{d['build_s_per_keyframe']:10.3f}  {two:>11}  {d['open_s']:6.2f}  "
             f"{d['peak_rss_mb']:11.0f}  {100 * d['far_share']:6.1f}%  "
             f"{' / '.join(f'{r:.1f}' for r in d['recall']):>37}  "
-            f"{cond.get('query/day', [0])[0]:.1f} | {cond.get('query/night', [0])[0]:.1f}"
+            f"{_condition(cond, 'day'):.1f} | {_condition(cond, 'night'):.1f}"
         )
     lines.append("")
     lines.append("per-query seconds by stage (mean), cold | warm keyframe cache:")
@@ -548,6 +548,14 @@ def table(report: dict, details: list[dict], processes: int) -> str:
             "observation"
         )
     return "\n".join(lines)
+
+
+def _condition(recall_by_condition: dict, condition: str) -> float:
+    """The tightest recall of the queries of ``condition`` (their folder ``<set>/<condition>``)."""
+    for key, recall in recall_by_condition.items():
+        if key.endswith(f"/{condition}"):
+            return recall[0]
+    return 0.0
 
 
 def cpu_name() -> str:
