@@ -213,7 +213,7 @@ def test_a_killed_run_resumes_to_the_same_submission(finished, tiny, tmp_path):
     ("name", "values"),
     [
         ("aachen", {"retrieval_top_k": 50, "num_candidates": 5, "ratio_factor": 0.003,
-                    "lm_iters": 150, "whitening": "none"}),
+                    "lm_iters": 150, "whitening": "auto"}),
         ("cmu", {"retrieval_top_k": 10, "num_candidates": 5, "ratio_factor": 0.003,
                  "lm_iters": 100, "whitening": "pca"}),
         ("robotcar", {"retrieval_top_k": 20, "num_candidates": 5, "ratio_factor": 0.003,
