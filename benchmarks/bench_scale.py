@@ -35,6 +35,7 @@ Generated streets, queries and maps are cached under ``--cache`` (default
 from __future__ import annotations
 
 import argparse
+import filecmp
 import json
 import math
 import os
@@ -427,19 +428,9 @@ def multi_process_build(spec: dict, processes: int) -> dict:
     tic = time.perf_counter()
     subprocess.run(command, check=True, cwd=folder, env={**os.environ, "OMP_NUM_THREADS": "1"})
     seconds = time.perf_counter() - tic
-    identical = _same_bytes(database, Path(spec["database"]))
+    identical = filecmp.cmp(database, spec["database"], shallow=False)
     database.unlink()
     return {"seconds": seconds, "identical": identical}
-
-
-def _same_bytes(a: Path, b: Path, block: int = 1 << 24) -> bool:
-    if a.stat().st_size != b.stat().st_size:
-        return False
-    with a.open("rb") as fa, b.open("rb") as fb:
-        while chunk := fa.read(block):
-            if chunk != fb.read(block):
-                return False
-    return True
 
 
 # ---- the benchmark ----

@@ -20,7 +20,7 @@ from __future__ import annotations
 import functools
 import logging
 import weakref
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
@@ -36,6 +36,27 @@ _INDEXES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 #: Points per keyframe and dimensions of the projected hypercolumns the score compares.
 SHORTLIST_POINTS = 256
 SHORTLIST_DIMS = 32
+
+
+def kept_beside(
+    database: Path, suffix: str, key: list, compute: Callable[[], dict], what: str
+) -> dict:
+    """Tensors derived from a database file, kept beside it (``<database><suffix>``): read back
+    while the file's size and time and ``key`` are those they were computed for, else
+    ``compute()``d and written there (a warning naming ``what`` when the folder is not
+    writable)."""
+    stat, path = database.stat(), Path(f"{database}{suffix}")
+    full_key = [stat.st_size, stat.st_mtime_ns, *key]
+    if path.is_file():
+        saved = torch.load(path, map_location="cpu", weights_only=True)
+        if saved.get("key") == full_key:
+            return saved
+    values = compute()
+    try:
+        torch.save({"key": full_key, **values}, path)
+    except OSError as err:
+        logger.warning("%s not kept beside the database (%s)", what, err)
+    return values
 
 
 @functools.lru_cache(maxsize=4)
@@ -75,19 +96,16 @@ class ShortlistIndex:
     def of(cls, database: MapDatabase) -> ShortlistIndex:
         """The index of ``database``: read from beside its file when current, else built (and
         written there when the folder is writable)."""
-        path = Path(str(database.path) + ".shortlist.pt")
-        stat = Path(database.path).stat()
-        key = [stat.st_size, stat.st_mtime_ns, SHORTLIST_POINTS, SHORTLIST_DIMS]
-        if path.is_file():
-            saved = torch.load(path, map_location="cpu", weights_only=True)
-            if saved.get("key") == key:
-                return cls(saved["rows"], saved["counts"])
-        index = cls.build(database)
-        try:
-            torch.save({"key": key, "rows": index.rows, "counts": index.counts}, path)
-        except OSError as err:
-            logger.warning("shortlist index not kept beside the database (%s)", err)
-        return index
+
+        def build() -> dict:
+            index = cls.build(database)
+            return {"rows": index.rows, "counts": index.counts}
+
+        saved = kept_beside(
+            Path(database.path), ".shortlist.pt", [SHORTLIST_POINTS, SHORTLIST_DIMS], build,
+            "shortlist index",
+        )  # fmt: skip
+        return cls(saved["rows"], saved["counts"])
 
     @classmethod
     def build(cls, database: MapDatabase) -> ShortlistIndex:

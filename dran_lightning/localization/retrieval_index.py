@@ -10,7 +10,6 @@ query's :class:`~.stages.Retrieval`.
 
 from __future__ import annotations
 
-import logging
 import re
 import time
 from dataclasses import dataclass
@@ -22,10 +21,8 @@ from dran_lightning.models import apply_whitening, fit_pca_whitening
 
 from .database import MapDatabase
 from .options import AUTO_PCA_KEYFRAMES, LocalizerOptions
-from .retrieval import rerank_shortlist
+from .retrieval import kept_beside, rerank_shortlist
 from .stages import Retrieval
-
-logger = logging.getLogger(__name__)
 
 #: A whitening: weight ``(D_out, D)`` and bias ``(D_out,)``.
 Whitening = tuple[torch.Tensor, torch.Tensor]
@@ -38,18 +35,14 @@ def fitted_pca(descriptors: torch.Tensor, shrinkage: float, database: Path | Non
     2 s, reading it back a few milliseconds. ``database`` None: fitted, not kept."""
     if database is None:
         return fit_pca_whitening(descriptors, shrinkage=shrinkage)
-    stat, path = database.stat(), Path(f"{database}.pca.pt")
-    key = [stat.st_size, stat.st_mtime_ns, float(shrinkage), *descriptors.shape]
-    if path.is_file():
-        saved = torch.load(path, map_location="cpu", weights_only=True)
-        if saved.get("key") == key:
-            return saved["weight"], saved["bias"]
-    weight, bias = fit_pca_whitening(descriptors, shrinkage=shrinkage)
-    try:
-        torch.save({"key": key, "weight": weight.cpu(), "bias": bias.cpu()}, path)
-    except OSError as err:
-        logger.warning("PCA whitening not kept beside the database (%s)", err)
-    return weight, bias
+
+    def fit() -> dict:
+        weight, bias = fit_pca_whitening(descriptors, shrinkage=shrinkage)
+        return {"weight": weight.cpu(), "bias": bias.cpu()}
+
+    key = [float(shrinkage), *descriptors.shape]
+    saved = kept_beside(database, ".pca.pt", key, fit, "PCA whitening")
+    return saved["weight"], saved["bias"]
 
 
 def whitening_of(
