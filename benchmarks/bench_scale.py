@@ -532,6 +532,15 @@ def table(report: dict, details: list[dict], processes: int) -> str:
             "one-process build ran another number of threads (oneDNN's convolutions round "
             "differently); at one thread per process the files are the same"
         )
+    base = details[0]
+    for d in details[1:]:
+        seconds = d["stages"]["warm"]["total"] / base["stages"]["warm"]["total"]
+        lines.append(
+            f"{d['keyframes']} against {base['keyframes']} keyframes, the same run: per-query "
+            f"seconds (warm) x{seconds:.2f}, "
+            f"peak memory x{d['peak_rss_mb'] / base['peak_rss_mb']:.2f}, recall at "
+            f"(0.25 m, 2 deg) {d['recall'][0] - base['recall'][0]:+.1f} points"
+        )
     fw = report.get("full_width")
     if fw:
         lines.append(
