@@ -86,7 +86,7 @@ def _level_inputs(level, p3d, keyframes, picks, features, confidences, camera) -
 def _covariance(optimizer, x: LMLevel, pose: Pose) -> np.ndarray | None:
     """The ``(6, 6)`` covariance of the LM's ``pose`` (B = 1) at level inputs ``x``, None when
     its system is singular."""
-    system = optimizer.covariance(x.p3d, x.F_ref, x.W_ref, x.F_q, x.C_q, x.camera, pose, x.mask)
+    system = optimizer.covariance(x, pose)
     if not bool(torch.isfinite(system.covariance).all()):
         return None
     return system.covariance[0].cpu().numpy()

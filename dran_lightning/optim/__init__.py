@@ -1,11 +1,12 @@
 """Differentiable feature-metric Levenberg-Marquardt pose optimization."""
 
-from .coarse_to_fine import LMLevel, coarse_to_fine
+from .coarse_to_fine import coarse_to_fine
 from .costs import FixedDamping, LearnedDamping, scaled_cauchy
 from .lm import (
     FeatureMetricLM,
     JacobianFn,
     LMCovariance,
+    LMLevel,
     LMResult,
     LMStatus,
     analytic_jacobian,

@@ -3,38 +3,13 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 
-import torch
 from torch import nn
 
-from ..geometry import Camera, Pose
-from .lm import LMResult
+from ..geometry import Pose
+from .lm import LMLevel, LMResult
 
-__all__ = ["LMLevel", "coarse_to_fine"]
-
-
-@dataclass(frozen=True)
-class LMLevel:
-    """Inputs of one level (see :meth:`FeatureMetricLM.forward` for shapes).
-
-    ``camera`` is the query camera at this level, e.g. ``camera.scale(1 / stride)``.
-    """
-
-    p3d: torch.Tensor
-    F_ref: torch.Tensor
-    W_ref: torch.Tensor
-    F_q: torch.Tensor
-    C_q: torch.Tensor
-    camera: Camera
-    mask: torch.Tensor | None = None
-
-    def to(self, *args, **kwargs) -> LMLevel:
-        """All tensors and the camera moved/cast like ``Tensor.to`` (the mask only moved)."""
-        tensors = (self.p3d, self.F_ref, self.W_ref, self.F_q, self.C_q)
-        p3d, F_ref, W_ref, F_q, C_q = (x.to(*args, **kwargs) for x in tensors)
-        mask = None if self.mask is None else self.mask.to(p3d.device)
-        return LMLevel(p3d, F_ref, W_ref, F_q, C_q, self.camera.to(*args, **kwargs), mask)
+__all__ = ["coarse_to_fine"]
 
 
 def coarse_to_fine(

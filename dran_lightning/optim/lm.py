@@ -41,6 +41,7 @@ __all__ = [
     "FeatureMetricLM",
     "JacobianFn",
     "LMCovariance",
+    "LMLevel",
     "LMResult",
     "LMStatus",
     "analytic_jacobian",
@@ -80,6 +81,29 @@ class LMResult:
     def failed(self) -> torch.Tensor:
         """(B,) bool: too few points, singular or NaN."""
         return self.status >= LMStatus.TOO_FEW_POINTS
+
+
+@dataclass(frozen=True)
+class LMLevel:
+    """Inputs of one level (see :meth:`FeatureMetricLM.forward` for shapes).
+
+    ``camera`` is the query camera at this level, e.g. ``camera.scale(1 / stride)``.
+    """
+
+    p3d: torch.Tensor
+    F_ref: torch.Tensor
+    W_ref: torch.Tensor
+    F_q: torch.Tensor
+    C_q: torch.Tensor
+    camera: Camera
+    mask: torch.Tensor | None = None
+
+    def to(self, *args, **kwargs) -> LMLevel:
+        """All tensors and the camera moved/cast like ``Tensor.to`` (the mask only moved)."""
+        tensors = (self.p3d, self.F_ref, self.W_ref, self.F_q, self.C_q)
+        p3d, F_ref, W_ref, F_q, C_q = (x.to(*args, **kwargs) for x in tensors)
+        mask = None if self.mask is None else self.mask.to(p3d.device)
+        return LMLevel(p3d, F_ref, W_ref, F_q, C_q, self.camera.to(*args, **kwargs), mask)
 
 
 class _System(NamedTuple):
@@ -306,20 +330,20 @@ class FeatureMetricLM(nn.Module):
         return (p3d, F_ref, W_ref, F_q, C_q, camera, mask), pose
 
     @torch.no_grad()
-    def covariance(
-        self,
-        p3d: torch.Tensor,
-        F_ref: torch.Tensor,
-        W_ref: torch.Tensor,
-        F_q: torch.Tensor,
-        C_q: torch.Tensor,
-        camera: Camera,
-        pose: Pose,
-        mask: torch.Tensor | None = None,
-    ) -> LMCovariance:
-        """The system and pose covariance at ``pose`` (B,) (e.g. ``forward(...).pose``); the
-        arguments as in :meth:`forward`. See :class:`LMCovariance`."""
-        inputs, pose = self._inputs(p3d, F_ref, W_ref, F_q, C_q, camera, pose, mask)
+    def covariance(self, level: LMLevel, pose: Pose) -> LMCovariance:
+        """The system and pose covariance at ``pose`` (B,) (e.g. ``forward(...).pose``) for the
+        inputs ``level`` (the arguments of :meth:`forward` but the pose). See
+        :class:`LMCovariance`."""
+        inputs, pose = self._inputs(
+            level.p3d,
+            level.F_ref,
+            level.W_ref,
+            level.F_q,
+            level.C_q,
+            level.camera,
+            pose,
+            level.mask,
+        )
         x = self._system(pose, inputs)
         dof = x.r.shape[-1] * torch.where(x.valid, x.drho, 0).double().sum(-1) - 6
         sigma2 = (x.weights * x.r.square().sum(-1)).double().sum(-1) / dof.clamp(min=1)

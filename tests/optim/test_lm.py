@@ -6,6 +6,7 @@ import torch
 from dran_lightning.geometry import Pose
 from dran_lightning.optim import (
     FeatureMetricLM,
+    LMLevel,
     LMStatus,
     analytic_jacobian,
     autograd_jacobian,
@@ -248,7 +249,7 @@ def test_covariance_hessian_is_the_gauss_newton_hessian_of_finite_difference_jac
     pose = perturb(problem.q_from_world, max_deg=1, max_dist=0.05, seed=22)  # non-zero residuals
     optimizer = FeatureMetricLM()
     p = problem
-    system = optimizer.covariance(p.p3d, p.F_ref, p.W_ref, p.F_q, p.C_q, p.camera, pose)
+    system = optimizer.covariance(p, pose)
     inputs = (p.p3d, p.F_ref, p.W_ref, p.F_q, p.C_q, p.camera, None)
     r, dF, _, drho, w_unc, valid, _ = optimizer._residuals(pose, *inputs, True)
     eps, columns = 1e-6, []
@@ -283,7 +284,7 @@ def test_covariance_predicts_the_spread_of_solutions_under_feature_noise():
                                 learned_damping=False, fixed_lambda=1e-6).eval()  # fmt: skip
     with torch.no_grad():
         result = optimizer(p3d, F_ref, W_ref, F_q, C_q, camera, truth)
-    system = optimizer.covariance(p3d, F_ref, W_ref, F_q, C_q, camera, result.pose)
+    system = optimizer.covariance(LMLevel(p3d, F_ref, W_ref, F_q, C_q, camera), result.pose)
     assert not result.failed.any()
     # the residual variance per channel is the noise's
     assert (system.sigma2.sqrt() / sigma - 1).abs().max() < 0.15
@@ -298,6 +299,6 @@ def test_covariance_is_inf_where_the_system_is_singular():
     F_q = problem.F_q.clone()
     F_q[1] = 0.5  # constant field: no information on the pose
     p = problem
-    system = FeatureMetricLM().covariance(p.p3d, p.F_ref, p.W_ref, F_q, p.C_q, p.camera,
-                                          p.q_from_world)  # fmt: skip
+    level = LMLevel(p.p3d, p.F_ref, p.W_ref, F_q, p.C_q, p.camera)
+    system = FeatureMetricLM().covariance(level, p.q_from_world)
     assert torch.isfinite(system.covariance[0]).all() and torch.isinf(system.covariance[1]).all()
