@@ -436,7 +436,7 @@ def multi_process_build(spec: dict, processes: int) -> dict:
 # ---- the benchmark ----
 
 
-def _database_path(cache: Path, city: City, label: str, options: dict) -> str:
+def database_path(cache: Path, city: City, label: str, options: dict) -> str:
     key = "-".join(f"{k}={v}" for k, v in sorted(options.items())) or "default"
     folder = cache / city.key() / "databases"
     folder.mkdir(parents=True, exist_ok=True)
@@ -463,7 +463,7 @@ def run(args: argparse.Namespace) -> dict:
     if full:
         spec = {**base, "full_width": True, "sfm": str(data["maps"][full])}
         spec["localizer_options"] = {}
-        spec["database"] = _database_path(args.cache, city, f"fullwidth-k{full}", database_options)
+        spec["database"] = database_path(args.cache, city, f"fullwidth-k{full}", database_options)
         built = run_worker("build", spec, args.in_process)
         report["full_width"] = {
             "keyframes": built["keyframes"],
@@ -475,7 +475,7 @@ def run(args: argparse.Namespace) -> dict:
     for n in sizes:
         spec = {**base, "sfm": str(data["maps"][n])}
         label = f"k{n}" + ("" if args.checkpoint is None else f"-{Path(args.checkpoint).stem}")
-        spec["database"] = _database_path(args.cache, city, label, database_options)
+        spec["database"] = database_path(args.cache, city, label, database_options)
         built = run_worker("build", spec, args.in_process)
         two = multi_process_build(spec, args.processes) if args.processes > 1 else None
         local = run_worker("localize", spec, args.in_process)

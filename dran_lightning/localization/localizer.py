@@ -5,7 +5,8 @@ Per query (docs/reference.md §4 and 8.3, with the database cache of ``database`
 1. one forward pass of the network (global descriptor, at one or three scales as the database's,
    hypercolumn, 3 feature levels) on the image resized as the database's keyframes;
 2. retrieval of the top-K keyframes by descriptor dot product (optionally whitened: PCA learned
-   on the database descriptors, or a cirtorch ``Lw`` file);
+   on the database descriptors, or a cirtorch ``Lw`` file), the first ``retrieval_shortlist`` of
+   them re-ranked by a local score of their points in the query (``retrieval``);
 3. the points of the top-N candidates matched against the query hypercolumn in one batched
    product with the ratio test (``matching``);
 4. PnP + RANSAC per candidate (``pnp``: pycolmap with the threshold scaled from 12 px at 1024 px
@@ -13,7 +14,8 @@ Per query (docs/reference.md §4 and 8.3, with the database cache of ``database`
    (first on ties, candidates in retrieval order);
 5. coarse-to-fine feature-metric LM from the PnP pose against the winner's cached features (or
    the ``refine_candidates`` best candidates'); without a PnP success, from the top-1 keyframe's
-   pose against all candidates' observations (the reference's fallback).
+   pose against the first ``fallback_candidates`` candidates' features (the reference's
+   fallback: all of them).
 
 Modes (the paper's Table II): ``full`` (R+P+A), ``R+A`` (refine the top-1 keyframe's pose with
 its features, no PnP), ``R+P`` (PnP only) and ``light`` (light hypercolumns, 512 points per
@@ -224,7 +226,7 @@ class Localizer:
                 f"mode {self.options.mode!r} needs a {self.options.hypercolumn} hypercolumn "
                 f"database, {path} has {self.database.options.hypercolumn}"
             )
-        self._attach(self.database, images)
+        self._attach(self.database, images, progress)
         return self.database
 
     def build_map_share(
@@ -257,12 +259,14 @@ class Localizer:
             "progress": progress,
         }  # fmt: skip
 
-    def _attach(self, database: MapDatabase, images: str | Path) -> None:
+    def _attach(self, database: MapDatabase, images: str | Path, progress: bool = False) -> None:
         """Use ``database`` (with its image root) and derive what queries read of it: its
-        :class:`RetrievalIndex` under these options, name -> index, the keyframes'
-        :class:`MapGeometry`."""
+        :class:`RetrievalIndex` under these options (a progress bar where it builds the
+        shortlist index and ``progress``), name -> index, the keyframes' :class:`MapGeometry`."""
         self.database, self.images_root = database, Path(images)
-        self.retrieval_index = RetrievalIndex.of(database, self.options, self._lw_file, self.device)
+        self.retrieval_index = RetrievalIndex.of(
+            database, self.options, self._lw_file, self.device, progress
+        )
         self._keyframe_index = {name: i for i, name in enumerate(database.names)}
         self.geometry = MapGeometry.of(database)
 
@@ -567,7 +571,7 @@ class Localizer:
         elif not self.plan.reranks:
             observers = candidates[:1]
         else:
-            observers = candidates  # the reference's fallback: every candidate's points
+            observers = candidates[: opts.fallback_candidates]  # None: all (the reference)
         if rerank is None:
             return fallback, observers, Evidence(), None
         message = fallback.message or "no candidate passed PnP"

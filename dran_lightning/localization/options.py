@@ -39,6 +39,7 @@ _RANGES: dict[str, tuple[type, float, float, bool]] = {
     "pnp_min_inliers": (int, 0, math.inf, False),
     "pnp_min_inlier_ratio": (float, 0, 1, False),
     "refine_candidates": (int, 1, math.inf, False),
+    "fallback_candidates": (int, 1, math.inf, False),
     "prior_candidates": (int, 1, math.inf, False),
     "lm_iters": (int, 1, math.inf, False),
     "lm_damping": (float, 0, math.inf, False),
@@ -67,7 +68,8 @@ class LocalizerOptions:
         num_candidates: keyframes re-ranked by matching + PnP (the reference's ``num_dbs`` = 5).
         retrieval_shortlist: keyframes (most similar by global descriptor) re-ranked by a cheap
             local score before the first ``num_candidates`` are matched (``retrieval``; not in
-            the reference); at most ``num_candidates`` = the descriptor order alone.
+            the reference, 0); at most ``num_candidates`` = the descriptor order alone. Ours: 50
+            (about 65 ms a query on 2 EPYC cores, ``benchmarks/bench_scale.py``).
         ratio_factor: the ratio test's rank, a share of the query map's cells: ``k = int(factor
             * h * w)``. Ours: 0.003 on centred hypercolumns (it accepts about half the points;
             the reference's 0.12, 0.006 for RobotCar, accepts all of them once centred).
@@ -99,6 +101,11 @@ class LocalizerOptions:
             the fewer matches it accepts, the larger the inlier shares of good and junk images
             alike (``benchmarks/bench_presets.py --gate`` measures them).
         refine_candidates: candidates (best inlier counts first) whose features the LM uses.
+        fallback_candidates: without a PnP success, the candidates (retrieval order) whose
+            features the LM uses from the first one's pose; None = every candidate (the
+            reference). Ours: 1, the keyframe whose pose the LM starts from: the refinement of a
+            failed PnP rarely passes its checks, and with every candidate's points it costs
+            ``num_candidates`` times a refinement.
         prior_candidates: with a prior pose, the keyframes near it (nearest first) that are
             matched and re-ranked in place of the retrieval's.
         lm_iters: LM iterations per level (reference: 100 CMU, 150 Aachen).
@@ -141,7 +148,7 @@ class LocalizerOptions:
     retrieval_top_k: int = 5
     retrieval_filter: str | None = None
     num_candidates: int = 5
-    retrieval_shortlist: int = 0
+    retrieval_shortlist: int = 50
     ratio_factor: float = 0.003
     ratio: float = 0.9
     center_hypercolumns: bool = True
@@ -155,6 +162,7 @@ class LocalizerOptions:
     pnp_min_inliers: int = 12
     pnp_min_inlier_ratio: float = 0.15
     refine_candidates: int = 1
+    fallback_candidates: int | None = 1
     prior_candidates: int = 2
     lm_iters: int = 100
     lm_damping: float | None = None
@@ -202,7 +210,7 @@ class LocalizerOptions:
         """Every number field is a number of its type, finite, in its range (:data:`_RANGES`)."""
         for name, (kind, low, high, low_open) in _RANGES.items():
             value = getattr(self, name)
-            if value is None and name in ("pad", "lm_damping"):
+            if value is None and name in ("pad", "lm_damping", "fallback_candidates"):
                 continue
             is_kind = isinstance(value, numbers.Integral if kind is int else numbers.Real)
             if isinstance(value, bool) or not is_kind or not math.isfinite(value):
@@ -246,6 +254,7 @@ _REFERENCE: dict[str, Any] = {
     "pnp_min_inliers": 5,
     "pnp_min_inlier_ratio": 0.0,
     "refine_candidates": 1,
+    "fallback_candidates": None,
     "lm_damping": None,
     # DatabaseOptions
     "resize": "reference",

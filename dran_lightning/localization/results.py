@@ -75,7 +75,8 @@ class QueryResult:
         num_inliers: PnP inliers of the winning candidate (0 without a PnP success).
         num_matches: ratio-test matches of the winning candidate.
         keyframe: the winning keyframe's name (the top-1 retrieval without PnP).
-        retrieved: the top-K keyframe names; retrieval_scores: their descriptor similarities.
+        retrieved: the top-K keyframe names in retrieval's order (a re-ranked shortlist first);
+            retrieval_scores: their descriptor similarities.
         candidates: ``(keyframe name, PnP inliers)`` of every re-ranked candidate, in order.
         timings: seconds per stage (image, network, retrieval, matching, pnp, refinement, total).
         message: why a stage failed or fell back ("" when all went well).

@@ -6,36 +6,45 @@ grows, look-alike keyframes elsewhere push the right ones out of the few that ar
 are re-ranked by a local score, and the best ``num_candidates`` of them go to the sparse-to-dense
 matching and PnP (``rerank``).
 
-The score of a keyframe is the number of mutual nearest neighbours between up to
-``SHORTLIST_POINTS`` of its points (evenly spaced through its point list) and the query's
-hypercolumn cells, both centred by the query map's mean hypercolumn (as the matching's
-``center_hypercolumns``) and projected to ``SHORTLIST_DIMS`` dimensions by a fixed random
-orthonormal projection (its inner products keep the full ones' order on average), compared by
-cosine. A compact database's rows (coordinates in its basis) are projected through that basis.
-Ties keep the descriptor order.
+The score of a keyframe is how well the query explains its points: the mean, over up to
+``SHORTLIST_POINTS`` of its points (evenly spaced through its point list), of each point's best
+cosine with a query hypercolumn cell, both centred by the query map's mean hypercolumn (as the
+matching's ``center_hypercolumns``) and projected to ``SHORTLIST_DIMS`` dimensions by a fixed
+random orthonormal projection (its inner products keep the full ones' order on average). A
+keyframe of the place has most of its points in the query; a look-alike elsewhere has the same
+kind of texture but not the same things. On ``benchmarks/bench_scale.py``'s city of 5,000
+keyframes, re-ranking the 50 first by this score puts the place among the 5 first for 88 % of the
+queries, against 78 % by the descriptor alone and 60 % by a count of mutual nearest neighbours
+(docs/results.md §5). A compact database's rows (coordinates in its basis) are projected through
+that basis. A keyframe without points is last. Ties keep the descriptor order.
 """
 
 from __future__ import annotations
 
 import functools
 import logging
+import math
 import weakref
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from tqdm import tqdm
 
 from .database import MapDatabase
 
 logger = logging.getLogger(__name__)
 
-#: The shortlist index of each open database (dropped with it).
+#: The shortlist index of each open database (dropped with it): the localizers that share a
+#: database (``Localizer.with_options``) share its index.
 _INDEXES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
-#: Points per keyframe and dimensions of the projected hypercolumns the score compares.
+#: Points per keyframe and dimensions of the projected hypercolumns the score compares, and the
+#: most query cells it compares them with (:func:`query_cells`).
 SHORTLIST_POINTS = 256
 SHORTLIST_DIMS = 32
+SHORTLIST_CELLS = 4800
 
 
 def kept_beside(
@@ -61,27 +70,26 @@ def kept_beside(
 
 @functools.lru_cache(maxsize=4)
 def projection(channels: int, dims: int = SHORTLIST_DIMS) -> torch.Tensor:
-    """A fixed random orthonormal projection ``(channels, dims)`` (seeded: the same in every
-    process), float32 on the CPU."""
+    """A fixed random orthonormal projection ``(channels, min(dims, channels))`` (seeded: the
+    same in every process), float32 on the CPU."""
     generator = torch.Generator().manual_seed(0)
-    q, _ = torch.linalg.qr(torch.randn(channels, dims, generator=generator))
+    q, _ = torch.linalg.qr(torch.randn(channels, min(dims, channels), generator=generator))
     return q
 
 
-def mutual_neighbours(points: torch.Tensor, cells: torch.Tensor) -> int:
-    """Mutual nearest neighbours by cosine between ``points (P, d)`` and ``cells (M, d)``, both
-    L2-normalised."""
-    similarity = points @ cells.T
-    nearest_cell = similarity.argmax(dim=1)
-    nearest_point = similarity.argmax(dim=0)
-    return int((nearest_point[nearest_cell] == torch.arange(len(points))).sum())
+def best_similarity(points: torch.Tensor, cells: torch.Tensor) -> float:
+    """The mean over ``points (P, d)`` of their best cosine with ``cells (M, d)``, both
+    L2-normalised; -inf without points."""
+    if len(points) == 0:
+        return -math.inf
+    return float((points @ cells.T).max(dim=1).values.mean())
 
 
 class ShortlistIndex:
     """The projected rows the score reads, of every keyframe of a database, held in memory
     (``SHORTLIST_POINTS`` x ``SHORTLIST_DIMS`` float16 per keyframe, 16 KB): the shortlist then
-    reads no keyframe record. Built on first use by reading each keyframe once, and kept beside
-    the database file (``<database>.shortlist.pt``, rebuilt when the file's size or time
+    reads no keyframe record. Built by reading each keyframe once, when the map is attached, and
+    kept beside the database file (``<database>.shortlist.pt``, rebuilt when the file's size or time
     changes).
 
     Attributes:
@@ -93,49 +101,74 @@ class ShortlistIndex:
         self.rows, self.counts = rows, counts
 
     @classmethod
-    def of(cls, database: MapDatabase) -> ShortlistIndex:
-        """The index of ``database``: read from beside its file when current, else built (and
-        written there when the folder is writable)."""
+    def of(cls, database: MapDatabase, progress: bool = False) -> ShortlistIndex:
+        """The index of ``database``: the one made for it already, else read from beside its
+        file when current, else built (with a progress bar when ``progress``; written there
+        when the folder is writable)."""
+        if database in _INDEXES:
+            return _INDEXES[database]
 
         def build() -> dict:
-            index = cls.build(database)
+            index = cls.build(database, progress)
             return {"rows": index.rows, "counts": index.counts}
 
         saved = kept_beside(
             Path(database.path), ".shortlist.pt", [SHORTLIST_POINTS, SHORTLIST_DIMS], build,
             "shortlist index",
         )  # fmt: skip
-        return cls(saved["rows"], saved["counts"])
+        _INDEXES[database] = cls(saved["rows"], saved["counts"])
+        return _INDEXES[database]
 
     @classmethod
-    def build(cls, database: MapDatabase) -> ShortlistIndex:
+    def build(cls, database: MapDatabase, progress: bool = False) -> ShortlistIndex:
         """Read every keyframe once; its evenly spaced rows, projected."""
         basis = getattr(database, "basis", None)
         rows, counts = [], []
-        for index in range(len(database)):
+        bar = tqdm(range(len(database)), desc="shortlist index", unit="keyframe",
+                   disable=not progress)  # fmt: skip
+        for index in bar:
             picked = _picked(database.keyframe(index).hypercolumn).float().cpu()
             if basis is not None:  # compact storage: coordinates in the basis (C, d)
                 picked = picked @ basis.T.float().cpu()
-            projected = torch.zeros(SHORTLIST_POINTS, SHORTLIST_DIMS)
+            project = projection(picked.shape[1])
+            projected = torch.zeros(SHORTLIST_POINTS, project.shape[1])
             if len(picked):
-                projected[: len(picked)] = picked @ projection(picked.shape[1])
+                projected[: len(picked)] = picked @ project
             rows.append(projected.half())
             counts.append(len(picked))
         return cls(torch.stack(rows), torch.tensor(counts))
 
-    def scores(self, keyframes: Sequence[int], hypercolumn: torch.Tensor) -> list[int]:
+    def rerank(self, keyframes: Sequence[int], hypercolumn: torch.Tensor) -> list[int]:
+        """``keyframes`` (descriptor order) by their scores against the query's ``(C, h, w)``
+        hypercolumn: :func:`best_first`."""
+        return best_first(keyframes, self.scores(keyframes, hypercolumn))
+
+    def scores(self, keyframes: Sequence[int], hypercolumn: torch.Tensor) -> list[float]:
         """:func:`local_scores` from the index."""
-        channels = hypercolumn.shape[0]
-        project = projection(channels)
-        cells = hypercolumn.float().cpu().reshape(channels, -1).T
-        shift = cells.mean(dim=0) @ project
-        cells = F.normalize(cells @ project - shift, dim=1)
+        cells, shift = query_cells(hypercolumn.cpu(), projection(hypercolumn.shape[0]))
         scores = []
         for index in keyframes:
             count = int(self.counts[index])
             points = F.normalize(self.rows[index, :count].float() - shift, dim=1)
-            scores.append(mutual_neighbours(points, cells) if count else 0)
+            scores.append(best_similarity(points, cells))
         return scores
+
+
+def query_cells(
+    hypercolumn: torch.Tensor, project: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The query's cells the score compares, from its ``(C, h, w)`` hypercolumn and a ``(C, d)``
+    projection: average-pooled by the smallest integer factor that leaves at most
+    ``SHORTLIST_CELLS`` (the score's cost grows with them; 80 x 60 cells at 320 x 240 pixels are
+    kept whole), centred by the mean hypercolumn, projected and L2-normalised, ``(M, d)``; and
+    that projected mean, ``(d,)``, the shift of the keyframe rows."""
+    x = hypercolumn.float()
+    shift = x.mean(dim=(1, 2)) @ project
+    factor = math.ceil(math.sqrt(x.shape[1] * x.shape[2] / SHORTLIST_CELLS))
+    if factor > 1:
+        x = F.avg_pool2d(x[None], factor)[0]
+    cells = x.reshape(x.shape[0], -1).T
+    return F.normalize(cells @ project - shift, dim=1), shift
 
 
 def _picked(rows: torch.Tensor) -> torch.Tensor:
@@ -148,36 +181,20 @@ def _picked(rows: torch.Tensor) -> torch.Tensor:
 
 def local_scores(
     database: MapDatabase, keyframes: Sequence[int], hypercolumn: torch.Tensor
-) -> list[int]:
+) -> list[float]:
     """The score of each of ``keyframes`` (module docstring) against the query's ``(C, h, w)``
     hypercolumn."""
-    channels = hypercolumn.shape[0]
-    project = projection(channels).to(hypercolumn.device)
-    cells = hypercolumn.float().reshape(channels, -1).T
-    shift = cells.mean(dim=0) @ project
-    cells = F.normalize(cells @ project - shift, dim=1)
+    project = projection(hypercolumn.shape[0]).to(hypercolumn.device)
+    cells, shift = query_cells(hypercolumn, project)
     # a compact database stores coordinates in its basis (C, d): rows (N, d) mean rows @ basis.T
     basis = getattr(database, "basis", None)
     project_rows = project if basis is None else basis.T.float() @ project
     scores = []
     for index in keyframes:
         rows = _picked(database.keyframe(index).hypercolumn)
-        if len(rows) == 0:
-            scores.append(0)
-            continue
         points = F.normalize(rows.float() @ project_rows - shift, dim=1)
-        scores.append(mutual_neighbours(points, cells))
+        scores.append(best_similarity(points, cells))
     return scores
-
-
-def rerank_shortlist(
-    database: MapDatabase, keyframes: Sequence[int], hypercolumn: torch.Tensor
-) -> list[int]:
-    """``keyframes`` (descriptor order) ordered by their local scores from the database's
-    :class:`ShortlistIndex` (built once, held while the database is): :func:`best_first`."""
-    if database not in _INDEXES:
-        _INDEXES[database] = ShortlistIndex.of(database)
-    return best_first(keyframes, _INDEXES[database].scores(keyframes, hypercolumn))
 
 
 def best_first(keyframes: Sequence[int], scores: Sequence[float]) -> list[int]:

@@ -4,7 +4,7 @@
 whitening of ``LocalizerOptions.whitening`` (:func:`whitening_of`), the whitened database
 descriptors and the keyframes that ``retrieval_filter`` allows. :meth:`RetrievalIndex.retrieve`
 ranks the keyframes by the dot product of the whitened descriptors, re-ranks a
-``retrieval_shortlist`` by its local scores (``retrieval.rerank_shortlist``) and returns the
+``retrieval_shortlist`` by its local scores (``retrieval.ShortlistIndex``) and returns the
 query's :class:`~.stages.Retrieval`.
 """
 
@@ -21,7 +21,7 @@ from dran_lightning.models import apply_whitening, fit_pca_whitening
 
 from .database import MapDatabase
 from .options import AUTO_PCA_KEYFRAMES, LocalizerOptions
-from .retrieval import kept_beside, rerank_shortlist
+from .retrieval import ShortlistIndex, kept_beside
 from .stages import Retrieval
 
 #: A whitening: weight ``(D_out, D)`` and bias ``(D_out,)``.
@@ -84,21 +84,24 @@ class RetrievalIndex:
     """The retrieval of one map under one set of options.
 
     Attributes:
-        database: the map (its shortlist index re-ranks ``retrieval_shortlist``).
         options: the localizer's options (``retrieval_top_k``, ``num_candidates``,
             ``retrieval_shortlist``).
         whitening: of the descriptors (:func:`whitening_of`), None without one.
         descriptors: ``(M, D_out)`` the database's global descriptors, whitened.
         allowed: ``(M,)`` bool, the keyframes ``retrieval_filter`` allows; None without a filter.
         num_allowed: how many keyframes retrieval may return.
+        shortlist: the map's index that re-ranks ``retrieval_shortlist`` keyframes, None where
+            the options re-rank none: a shortlist of at most ``num_candidates``, or mode R+A,
+            which starts from the first candidate's pose (the score prefers a keyframe whose
+            points the query sees, the descriptor the view most like the query's).
     """
 
-    database: MapDatabase
     options: LocalizerOptions
     whitening: Whitening | None
     descriptors: torch.Tensor
     allowed: torch.Tensor | None
     num_allowed: int
+    shortlist: ShortlistIndex | None
 
     @classmethod
     def of(
@@ -107,9 +110,11 @@ class RetrievalIndex:
         options: LocalizerOptions,
         lw_file: Whitening | None,
         device: torch.device | str,
+        progress: bool = False,
     ) -> RetrievalIndex:
         """The index of ``database``: the whitening first (its errors before the filter's),
-        then the keyframes ``options.retrieval_filter`` allows (none is an error)."""
+        then the keyframes ``options.retrieval_filter`` allows (none is an error), then the
+        shortlist index (``ShortlistIndex.of``, a progress bar when ``progress`` and built)."""
         descriptors = database.global_descriptors
         whitening = whitening_of(descriptors, options, lw_file, device, Path(database.path))
         if whitening is not None:
@@ -122,7 +127,10 @@ class RetrievalIndex:
             if not any(matches):
                 raise ValueError(f"retrieval filter {pattern!r} matches no keyframe of the map")
             allowed, num_allowed = torch.tensor(matches, device=device), sum(matches)
-        return cls(database, options, whitening, descriptors, allowed, num_allowed)
+        shortlist = None
+        if options.retrieval_shortlist > options.num_candidates and options.mode != "R+A":
+            shortlist = ShortlistIndex.of(database, progress)
+        return cls(options, whitening, descriptors, allowed, num_allowed, shortlist)
 
     def whiten(self, x: torch.Tensor) -> torch.Tensor:
         """``(..., D)`` descriptors whitened as the database's (unchanged without a whitening)."""
@@ -135,26 +143,26 @@ class RetrievalIndex:
         given: tuple[int, ...] | None = None,
     ) -> Retrieval:
         """The top keyframes by similarity to a query's ``(D,)`` global descriptor (among those
-        the filter allows; a shortlist re-ranked against its ``(C, h, w)`` hypercolumn), or the
-        ``given`` ones in their order with their similarities."""
+        the filter allows), the first ``retrieval_shortlist`` of them re-ranked against its
+        ``(C, h, w)`` hypercolumn; or the ``given`` ones in their order. The first
+        ``num_candidates`` are the candidates: a list of the retrieved keyframes given back
+        (``--pairs``) makes the same ones."""
         opts, tic = self.options, time.perf_counter()
         scores = self.descriptors @ self.whiten(descriptor[None].float())[0]
         if given is not None:
-            keyframes, values = list(given), scores[list(given)].tolist()
+            keyframes = list(given)
         else:
             if self.allowed is not None:
                 scores = scores.masked_fill(~self.allowed, -torch.inf)
             wanted = max(opts.retrieval_top_k, opts.num_candidates, opts.retrieval_shortlist)
-            top = torch.topk(scores, min(wanted, self.num_allowed))
-            keyframes, values = top.indices.tolist(), top.values.tolist()
-        candidates = keyframes[: opts.num_candidates]
-        if given is None and opts.retrieval_shortlist > opts.num_candidates:  # see retrieval.py
-            shortlist = keyframes[: opts.retrieval_shortlist]
-            candidates = rerank_shortlist(self.database, shortlist, hypercolumn)
+            keyframes = torch.topk(scores, min(wanted, self.num_allowed)).indices.tolist()
+            if self.shortlist is not None:  # see retrieval.py
+                head = self.shortlist.rerank(keyframes[: opts.retrieval_shortlist], hypercolumn)
+                keyframes[: len(head)] = head
         shown = max(opts.retrieval_top_k, len(given or ()))
         return Retrieval(
             keyframes=tuple(keyframes[:shown]),
-            scores=tuple(values[:shown]),
-            candidates=tuple(candidates[: opts.num_candidates]),
+            scores=tuple(scores[keyframes[:shown]].tolist()),
+            candidates=tuple(keyframes[: opts.num_candidates]),
             seconds=time.perf_counter() - tic,
         )

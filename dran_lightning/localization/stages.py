@@ -49,7 +49,8 @@ class QueryMaps:
 
 @dataclass(frozen=True)
 class Retrieval:
-    """The top-K keyframe indices with their similarities (best first) and the first N of them,
+    """The top-K keyframe indices in retrieval's order (by descriptor similarity, a shortlist
+    re-ranked by its local score) with their descriptor similarities, and the first N of them,
     the candidates re-ranked by matching and PnP."""
 
     keyframes: tuple[int, ...]

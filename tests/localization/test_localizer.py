@@ -124,10 +124,20 @@ def test_fallback_without_pnp_and_bad_queries(tmp_path, localizer, small_map):
     strict = localizer.with_options(pnp_min_matches=10_000)  # PnP never runs
     name = model.image_names[2]
     res = strict.localize(read_image(images / name), camera(model, 2), name)
-    # no PnP success: refined from the top-1 keyframe's pose with all candidates' observations
+    # no PnP success: refined from the top-1 keyframe's pose with its observations alone
     assert res.status == "refined" and res.num_inliers == 0
     assert res.message == "no candidate passed PnP"
     assert errors(res.q_from_world, gt_pose(model, 2))[1] < 0.03
+    db = localizer.database
+    top = db.keyframe(db.names.index(res.retrieved[0]))
+    usable = len(top.p3d) if top.lm_valid is None else int(top.lm_valid.sum())
+    assert res.refinement.num_points == usable
+    # the reference's fallback: every candidate's observations, the same start
+    every = strict.with_options(fallback_candidates=None)
+    ref = every.localize(read_image(images / name), camera(model, 2), name)
+    assert ref.status == "refined" and ref.message == "no candidate passed PnP"
+    assert ref.refinement.num_points > 2 * res.refinement.num_points
+    assert errors(ref.q_from_world, gt_pose(model, 2))[1] < 0.03
     rp = strict.with_options(mode="R+P").localize(read_image(images / name), camera(model, 2))
     assert rp.status == "retrieval_only" and "no candidate passed PnP" in rp.message
     torch.testing.assert_close(rp.q_from_world.t, gt_pose(model, 2).t)  # the top-1 pose
@@ -148,6 +158,14 @@ def test_fallback_without_pnp_and_bad_queries(tmp_path, localizer, small_map):
     assert "not found" in results[0].message and results[0].q_from_world is None
     assert "cannot decode" in results[2].message
     assert "camera says 640x480" in results[3].message
+
+
+def test_the_shortlist_is_re_ranked_except_in_mode_r_a(localizer):
+    # R+A starts from its first candidate's pose: the descriptor's first keyframe
+    assert localizer.retrieval_index.shortlist is not None
+    assert localizer.with_options(mode="R+P").retrieval_index.shortlist is not None
+    assert localizer.with_options(mode="R+A").retrieval_index.shortlist is None
+    assert localizer.with_options(retrieval_shortlist=3).retrieval_index.shortlist is None
 
 
 def test_lm_options_apply_to_own_optimizer_copies(stub_model):

@@ -41,6 +41,7 @@ from tests.optim.problems import make_levels, perturb
 #: no crop), 4.1 (min_track_length 3).
 COMMON = {
     "num_candidates": 5,
+    "retrieval_shortlist": 0,  # §4.1: the first 5 retrieved, in retrieval order
     "ratio": 0.9,
     "center_hypercolumns": False,
     "unique_cells": False,
@@ -53,6 +54,7 @@ COMMON = {
     "pnp_min_inliers": 5,
     "pnp_min_inlier_ratio": 0.0,
     "refine_candidates": 1,
+    "fallback_candidates": None,  # §4.2: without a PnP success, every candidate's observations
     "lm_damping": None,
     "whitening_shrinkage": 0.0,  # §8.1: pcawhitenlearn's plain eigenvalues
 }
@@ -122,6 +124,7 @@ def test_our_defaults_where_they_differ():
         True,
     )
     assert (ours.pad, ours.whitening, ours.whitening_shrinkage) == (None, "auto", 0.3)
+    assert (ours.retrieval_shortlist, ours.fallback_candidates) == (50, 1)
     db = DatabaseOptions()
     assert (db.resize, db.point_set, db.descriptor, db.multiscale) == (
         "ours",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from types import SimpleNamespace
 
 import pytest
@@ -9,13 +10,14 @@ import torch
 
 from dran_lightning.localization.options import LocalizerOptions, preset_options
 from dran_lightning.localization.retrieval import (
+    SHORTLIST_CELLS,
     SHORTLIST_POINTS,
     ShortlistIndex,
     best_first,
+    best_similarity,
     local_scores,
-    mutual_neighbours,
     projection,
-    rerank_shortlist,
+    query_cells,
 )
 
 
@@ -35,18 +37,19 @@ class _Database:
         return SimpleNamespace(hypercolumn=self.rows[index])
 
 
-def test_mutual_neighbours_counts_the_pairs_that_choose_each_other():
+def test_best_similarity_is_the_mean_of_each_points_best_cosine():
     cells = torch.eye(4)
-    points = torch.tensor([[1.0, 0, 0, 0], [0.9, 0.1, 0, 0], [0, 0, 1.0, 0]])
-    points = torch.nn.functional.normalize(points, dim=1)
-    # points 0 and 1 both pick cell 0, which picks point 0; point 2 and cell 2 pick each other
-    assert mutual_neighbours(points, cells) == 2
+    points = torch.tensor([[1.0, 0, 0, 0], [0.6, 0.8, 0, 0], [0, 0, -1.0, 0]])
+    # best cosines: 1 (cell 0), 0.8 (cell 1), 0 (cells 0, 1 and 3 are orthogonal to point 2)
+    assert best_similarity(points, cells) == pytest.approx((1.0 + 0.8 + 0.0) / 3)
+    assert best_similarity(points[:0], cells) == -math.inf
 
 
 def test_the_projection_is_orthonormal_and_the_same_every_time():
     basis = projection(64)
     torch.testing.assert_close(basis.T @ basis, torch.eye(32), atol=1e-5, rtol=0)
     assert torch.equal(basis, projection.__wrapped__(64))
+    assert projection(12).shape == (12, 12)  # fewer channels than dimensions: all of them
 
 
 def test_a_keyframe_that_sees_the_query_moves_ahead_of_look_alikes():
@@ -67,9 +70,27 @@ def test_a_keyframe_that_sees_the_query_moves_ahead_of_look_alikes():
     assert best_first([0, 1], local_scores(database, [0, 1], hypercolumn)) == [1, 0]
 
 
+def test_query_cells_are_pooled_to_the_cell_budget_and_centred():
+    generator = torch.Generator().manual_seed(4)
+    project = projection(64)
+    whole = torch.randn(64, 60, 80, generator=generator)  # 4,800 cells: kept whole
+    cells, shift = query_cells(whole, project)
+    assert cells.shape == (SHORTLIST_CELLS, 32)
+    torch.testing.assert_close(shift, whole.mean(dim=(1, 2)) @ project)
+    first = whole[:, 0, 0] @ project - shift
+    torch.testing.assert_close(cells[0], first / first.norm())
+    large = torch.randn(64, 150, 190, generator=generator)  # 28,500 cells: 3 x 3 means
+    cells, shift = query_cells(large, project)
+    assert cells.shape == (50 * 63, 32)
+    first = large[:, :3, :3].mean(dim=(1, 2)) @ project - shift
+    torch.testing.assert_close(cells[0], first / first.norm())
+    torch.testing.assert_close(cells.norm(dim=1), torch.ones(len(cells)))
+
+
 def test_the_shortlist_option_is_checked_and_off_in_the_reference_presets():
     with pytest.raises(ValueError, match="retrieval_shortlist"):
         LocalizerOptions(retrieval_shortlist=-1)
+    assert LocalizerOptions().retrieval_shortlist == 50
     assert preset_options("reference", retrieval_shortlist=50).retrieval_shortlist == 50
     assert preset_options("reference").retrieval_shortlist == 0
     assert preset_options("reference-aachen", whitening_file="lw.pth").retrieval_shortlist == 0
@@ -86,8 +107,8 @@ def test_a_compact_database_scores_as_its_rows_in_full():
     full = _Database([c @ basis.T for c in coordinates])
     compact = _Database(coordinates, basis)
     keyframes = [0, 1, 2, 3, 4]
-    assert local_scores(compact, keyframes, hypercolumn) == local_scores(
-        full, keyframes, hypercolumn
+    assert local_scores(compact, keyframes, hypercolumn) == pytest.approx(
+        local_scores(full, keyframes, hypercolumn), abs=1e-5
     )
     assert best_first(keyframes, local_scores(compact, keyframes, hypercolumn))[0] == 4
 
@@ -106,17 +127,22 @@ def test_the_index_scores_as_the_records_and_is_kept_beside_the_database(tmp_pat
     ]  # fmt: skip
     exact = local_scores(database, range(5), hypercolumn)
     indexed = index.scores(range(5), hypercolumn)
-    assert indexed[4] == exact[4] == 0 and indexed[3] == max(indexed)
-    assert all(abs(a - b) <= 2 for a, b in zip(indexed, exact))  # float16 rows
+    assert indexed[4] == exact[4] == -math.inf and indexed[3] == max(indexed)
+    assert indexed[:4] == pytest.approx(exact[:4], abs=2e-3)  # float16 rows
     database.path = tmp_path / "map.h5"
     database.path.write_bytes(b"records")
     first = ShortlistIndex.of(database)
     assert (tmp_path / "map.h5.shortlist.pt").is_file()
-    assert rerank_shortlist(database, [0, 1, 2, 3, 4], hypercolumn)[0] == 3  # from the index
+    assert first.rerank([0, 1, 2, 3, 4], hypercolumn)[0] == 3
+    assert ShortlistIndex.of(database) is first  # one index per open database
     database.rows = [r[:0] for r in rows]  # read again, it would score nothing
-    assert torch.equal(ShortlistIndex.of(database).rows, first.rows)
+    other = _Database(database.rows)
+    other.path = database.path
+    assert torch.equal(ShortlistIndex.of(other).rows, first.rows)  # read from beside the file
     database.path.write_bytes(b"other records")  # a changed file: built again
-    assert ShortlistIndex.of(database).counts.tolist() == [0] * 5
+    changed = _Database(database.rows)
+    changed.path = database.path
+    assert ShortlistIndex.of(changed).counts.tolist() == [0] * 5
 
 
 def test_whitening_shrinkage_is_checked_and_zero_in_the_reference_presets():

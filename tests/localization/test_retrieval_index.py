@@ -1,4 +1,5 @@
-"""The map's retrieval index of ``localization.retrieval_index``: whitening, filter, ranking."""
+"""The map's retrieval index of ``localization.retrieval_index``: whitening, filter, ranking by
+the descriptor alone (``retrieval_shortlist=0``; the shortlist: ``test_retrieval.py``)."""
 
 from __future__ import annotations
 
@@ -51,7 +52,9 @@ def test_auto_whitening_is_learned_on_large_maps_only():
 def test_pca_whitening_needs_two_keyframes(tmp_path):
     database = _Database(["db/0.png"], _descriptors(1, 8, 4), tmp_path / "db.h5")
     with pytest.raises(ValueError, match="needs at least 2 keyframes, the map has 1"):
-        RetrievalIndex.of(database, LocalizerOptions(whitening="pca"), None, "cpu")
+        RetrievalIndex.of(
+            database, LocalizerOptions(retrieval_shortlist=0, whitening="pca"), None, "cpu"
+        )
 
 
 def test_the_index_ranks_the_allowed_keyframes_and_scores_given_ones(tmp_path):
@@ -59,7 +62,9 @@ def test_the_index_ranks_the_allowed_keyframes_and_scores_given_ones(tmp_path):
     names = [f"{'a' if i % 2 else 'b'}/{i}.png" for i in range(6)]
     database = _Database(names, descriptors, tmp_path / "db.h5")
     query = descriptors[3] + 0.1 * descriptors[1]
-    options = LocalizerOptions(retrieval_top_k=3, num_candidates=2, retrieval_filter="^a/")
+    options = LocalizerOptions(
+        retrieval_shortlist=0, retrieval_top_k=3, num_candidates=2, retrieval_filter="^a/"
+    )
     index = RetrievalIndex.of(database, options, None, "cpu")
     assert index.whitening is None and torch.equal(index.descriptors, descriptors)
     assert index.num_allowed == 3 and index.allowed.tolist() == [i % 2 == 1 for i in range(6)]
@@ -70,13 +75,17 @@ def test_the_index_ranks_the_allowed_keyframes_and_scores_given_ones(tmp_path):
     given = index.retrieve(query, torch.zeros(4, 2, 2), (4, 0))
     assert given.keyframes == (4, 0) and given.candidates == (4, 0)
     assert given.scores == pytest.approx([float(descriptors[i] @ query) for i in (4, 0)])
-    whitened = RetrievalIndex.of(database, LocalizerOptions(whitening="pca"), None, "cpu")
+    whitened = RetrievalIndex.of(
+        database, LocalizerOptions(retrieval_shortlist=0, whitening="pca"), None, "cpu"
+    )
     torch.testing.assert_close(
         whitened.descriptors,
         apply_whitening(descriptors, *fit_pca_whitening(descriptors, shrinkage=0.3)),
     )
     with pytest.raises(ValueError, match=r"retrieval filter '\^c/' matches no keyframe"):
-        RetrievalIndex.of(database, LocalizerOptions(retrieval_filter="^c/"), None, "cpu")
+        RetrievalIndex.of(
+            database, LocalizerOptions(retrieval_shortlist=0, retrieval_filter="^c/"), None, "cpu"
+        )
 
 
 def test_the_pca_is_kept_beside_the_database_and_fitted_again_when_it_changes(
@@ -92,13 +101,13 @@ def test_the_pca_is_kept_beside_the_database_and_fitted_again_when_it_changes(
 
     monkeypatch.setattr(retrieval_index, "fit_pca_whitening", counting)
     database = _Database([f"{i}.png" for i in range(20)], _descriptors(20, 8, 6), tmp_path / "d")
-    options = LocalizerOptions(whitening="pca")
+    options = LocalizerOptions(retrieval_shortlist=0, whitening="pca")
     first = RetrievalIndex.of(database, options, None, "cpu")
     again = RetrievalIndex.of(database, options, None, "cpu")
     assert fits == [0.3] and (tmp_path / "d.pca.pt").is_file()  # read back, not fitted
     torch.testing.assert_close(again.descriptors, first.descriptors, rtol=0, atol=0)
-    RetrievalIndex.of(database, LocalizerOptions(whitening="pca", whitening_shrinkage=1.0),
-                      None, "cpu")  # fmt: skip
+    options = LocalizerOptions(retrieval_shortlist=0, whitening="pca", whitening_shrinkage=1.0)
+    RetrievalIndex.of(database, options, None, "cpu")
     database.path.write_bytes(b"other records")  # a rebuilt database
     RetrievalIndex.of(database, options, None, "cpu")
     assert fits == [0.3, 1.0, 0.3]
