@@ -1,4 +1,4 @@
-"""Our default against the reference preset on the demo benchmark (issue 15).
+"""Our default against the reference preset on the demo benchmark.
 
 Renders the benchmark ``dran demo`` localizes (40 day keyframes, 10 day + 10 night queries,
 640x480, seed 0), then localizes it in mode R+P+A with the embedded weights under each preset

@@ -1,4 +1,4 @@
-"""Study of the ratio test of the sparse-to-dense matching on the demo benchmark (issue 15).
+"""Study of the ratio test of the sparse-to-dense matching on the demo benchmark.
 
 Our default centres the hypercolumns by the query map's mean before the correlation and then
 applies the reference's test (accept when ``0.81 * best >= k-th best``) at a smaller rank,

@@ -1,4 +1,4 @@
-"""The benchmark ``dran demo`` localizes, for the studies of issue 15 (``bench_ratio_test.py``,
+"""The benchmark ``dran demo`` localizes, for the studies that run on it (``bench_ratio_test.py``,
 ``bench_presets.py``): the command-line arguments they share and the rendering."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Two ``dran localize`` processes started on one new ``--database`` both finish (issue 13.4)."""
+"""Two ``dran localize`` processes started on one new ``--database`` both finish."""
 
 from __future__ import annotations
 

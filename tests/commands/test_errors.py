@@ -1,5 +1,5 @@
 """One error wrapper for every ``dran`` sub-command: one line naming the file and the problem,
-exit status 2, the traceback only with ``--debug`` or ``DRAN_DEBUG=1`` (issue 13.6 and 13.7)."""
+exit status 2, the traceback only with ``--debug`` or ``DRAN_DEBUG=1``."""
 
 from __future__ import annotations
 

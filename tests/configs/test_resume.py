@@ -1,5 +1,5 @@
 """A fit killed with SIGKILL resumes from the last.ckpt that the shipped configs write every N
-steps (tests/configs/test_configs.py), to the same weights as an uninterrupted fit (issue 13.5)."""
+steps (tests/configs/test_configs.py), to the same weights as an uninterrupted fit."""
 
 from __future__ import annotations
 
