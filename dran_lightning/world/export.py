@@ -70,6 +70,7 @@ def export_scene(
     image_size: tuple[int, int] = (640, 480),
     scene: SceneKind = "street",
     fov_deg: float = 60.0,
+    query_fov_deg: float | None = None,
     db_spacing: float = 1.5,
     perturbation: QueryPerturbation | None = None,
     map_options: MapOptions | None = None,
@@ -86,7 +87,8 @@ def export_scene(
         conditions: appearance conditions of the queries (see `appearance.CONDITIONS`).
         image_size: (width, height) of all views.
         scene: "street", "room" or "courtyard".
-        fov_deg: horizontal field of view of the PINHOLE camera.
+        fov_deg: horizontal field of view of the db views' PINHOLE camera.
+        query_fov_deg: horizontal field of view of the queries' camera (None: ``fov_deg``).
         perturbation: offsets of the queries from the path (default `QueryPerturbation()`).
         map_options: corner/track options of the COLMAP map; the corner budget defaults to one
             corner per 200 pixels.
@@ -110,7 +112,8 @@ def export_scene(
     arc = db_arc_positions(world, num_db, db_spacing)
     db_names = _export_map(world, arc, K, image_size, seed, supersample, map_options, root)
     span = min(arc[-1], path_length(world))
-    views = _QueryViews(world, K, image_size, query_model, perturbation, supersample)
+    K_query = K if query_fov_deg is None else pinhole_K(width, height, query_fov_deg)
+    views = _QueryViews(world, K_query, image_size, query_model, perturbation, supersample)
     shots = [
         (c, f"query/{c}/{k:04d}.png") for c in conditions for k in range(queries_per_condition)
     ]
@@ -184,7 +187,7 @@ def _check_arguments(
 
 @dataclass(frozen=True)
 class _QueryViews:
-    """The queries' camera (the db camera ``K`` with ``model``'s distortion) and their rendering."""
+    """The queries' camera (intrinsics ``K`` with ``model``'s distortion) and their rendering."""
 
     world: Scene
     K: np.ndarray

@@ -122,6 +122,40 @@ def test_bad_arguments(tmp_path):
         export_scene(tmp_path, num_db=4, conditions=("fog!",))
 
 
+def test_queries_take_their_own_field_of_view(tmp_path):
+    """With ``query_fov_deg`` the queries' focal (0.7 W) differs from the map camera's (0.9 W),
+    and the query image is the view through the listed focal."""
+    from dran_lightning.io.lists import read_query_list
+    from dran_lightning.world import pinhole_K, render
+
+    fov = lambda focal: 2 * np.degrees(np.arctan(0.5 / focal))  # noqa: E731
+    bench = export_scene(
+        tmp_path, seed=4, num_db=4, queries_per_condition=1, conditions=("day",),
+        image_size=(160, 120), fov_deg=fov(0.9), query_fov_deg=fov(0.7),
+    )  # fmt: skip
+    camera = pycolmap.Reconstruction(str(bench.sfm)).cameras[1]
+    np.testing.assert_allclose(camera.params[:2], 0.9 * 160)
+    entry = read_query_list(bench.queries)[0]
+    np.testing.assert_allclose(entry.camera().data[2:4].numpy(), 0.7 * 160)
+    pose = _read_table(bench.gt_poses)[entry.name]
+    T = np.eye(4)
+    q = np.array(pose[:4], float)
+    T[:3, :3] = pycolmap.Rotation3d(np.array([q[1], q[2], q[3], q[0]])).matrix()
+    T[:3, 3] = np.array(pose[4:], float)
+    written = read_image(bench.images / entry.name).mean(2)
+    world = make_scene("street", 4)
+    gray = {
+        f: render(world, T, pinhole_K(160, 120, fov(f)), (160, 120), "day").image.mean(2)
+        for f in (0.7, 0.9)
+    }
+    assert _ncc(written, gray[0.7]) > 0.9 > _ncc(written, gray[0.9])
+
+
+def _ncc(x, y):
+    x, y = x - x.mean(), y - y.mean()
+    return float((x * y).sum() / np.sqrt((x * x).sum() * (y * y).sum()))
+
+
 @pytest.mark.parametrize("model", ["SIMPLE_RADIAL", "OPENCV"])
 def test_distorted_queries_match_their_camera(tmp_path, model):
     """Pixels of a distorted query lifted with the listed camera and the GT pose lie on the
