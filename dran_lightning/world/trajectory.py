@@ -15,11 +15,13 @@ class QueryPerturbation:
     """Ranges of the offsets of a query from the path (metres, degrees), drawn uniformly.
 
     Lateral offsets (perpendicular to the path, in the ground plane) and yaw offsets have a random
-    sign and a magnitude in the given (min, max) range; height, pitch and roll are symmetric.
+    sign and a magnitude in the given (min, max) range; pitch and roll are symmetric, and so is
+    the height offset when ``height`` is one number h (U(-h, h)); a pair (lo, hi) draws it from
+    U(lo, hi) (e.g. (-0.6, 1.0) puts a path at 1.6 m between 1.0 and 2.6 m).
     """
 
     lateral: tuple[float, float] = (0.5, 1.5)
-    height: float = 0.3
+    height: float | tuple[float, float] = 0.3
     yaw: tuple[float, float] = (3.0, 12.0)
     pitch: float = 6.0
     roll: float = 3.0
@@ -76,6 +78,7 @@ def query_pose(
     side = np.radians(heading + 90.0)
     lateral = rng.choice([-1.0, 1.0]) * rng.uniform(*p.lateral)
     point = point + lateral * np.array([np.cos(side), np.sin(side), 0.0])
-    point[2] += rng.uniform(-p.height, p.height)
+    low, high = (-p.height, p.height) if np.isscalar(p.height) else p.height
+    point[2] += rng.uniform(low, high)
     yaw = heading + yaw_offset + rng.choice([-1.0, 1.0]) * rng.uniform(*p.yaw)
     return camera_pose(point, yaw, rng.uniform(-p.pitch, p.pitch), rng.uniform(-p.roll, p.roll))

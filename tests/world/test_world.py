@@ -11,7 +11,7 @@ from dran_lightning.world import (
     raycast,
     render,
 )
-from dran_lightning.world.trajectory import db_pose, path_frame
+from dran_lightning.world.trajectory import QueryPerturbation, db_pose, path_frame, query_pose
 
 SIZE = (96, 72)
 
@@ -44,6 +44,21 @@ def test_camera_pose_axes():
     # looking along +y with z up: camera x (right) is world +x, camera y (down) is world -z
     np.testing.assert_allclose(T[:3, :3], [[1, 0, 0], [0, 0, -1], [0, 1, 0]], atol=1e-12)
     np.testing.assert_allclose(T[:3, :3] @ [1.0, 2.0, 1.5] + T[:3, 3], 0.0, atol=1e-12)
+
+
+def test_query_heights_follow_a_symmetric_or_a_given_range(street):
+    """A number h gives heights within the path's +-h, a pair (lo, hi) within [lo, hi] of it."""
+
+    def heights(height):
+        rng = np.random.default_rng(0)
+        poses = [
+            query_pose(street, 10.0, rng, QueryPerturbation(height=height)) for _ in range(200)
+        ]
+        return np.array([(-T[:3, :3].T @ T[:3, 3])[2] for T in poses]) - street.path[0, 2]
+
+    symmetric, shifted = heights(0.8), heights((-0.6, 1.0))
+    assert -0.8 <= symmetric.min() < -0.7 and 0.7 < symmetric.max() <= 0.8
+    assert -0.6 <= shifted.min() < -0.5 and 0.9 < shifted.max() <= 1.0
 
 
 def test_ground_depth_is_exact(street):
