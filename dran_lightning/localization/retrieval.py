@@ -24,6 +24,8 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import os
+import pickle
 import weakref
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -53,18 +55,27 @@ def kept_beside(
     """Tensors derived from a database file, kept beside it (``<database><suffix>``): read back
     while the file's size and time and ``key`` are those they were computed for, else
     ``compute()``d and written there (a warning naming ``what`` when the folder is not
-    writable)."""
+    writable). The file is written whole under another name and then renamed, so that the ranks
+    of a distributed run that compute it at once never read a part of it; one that cannot be
+    read is computed again."""
     stat, path = database.stat(), Path(f"{database}{suffix}")
     full_key = [stat.st_size, stat.st_mtime_ns, *key]
     if path.is_file():
-        saved = torch.load(path, map_location="cpu", weights_only=True)
+        try:
+            saved = torch.load(path, map_location="cpu", weights_only=True)
+        except (RuntimeError, EOFError, pickle.UnpicklingError) as err:
+            logger.warning("%s: %s unreadable (%s), computed again", path, what, err)
+            saved = {}
         if saved.get("key") == full_key:
             return saved
     values = compute()
+    partial = path.with_name(f"{path.name}.{os.getpid()}.partial")
     try:
-        torch.save({"key": full_key, **values}, path)
+        torch.save({"key": full_key, **values}, partial)
+        os.replace(partial, path)
     except OSError as err:
         logger.warning("%s not kept beside the database (%s)", what, err)
+        partial.unlink(missing_ok=True)
     return values
 
 

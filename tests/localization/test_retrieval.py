@@ -143,6 +143,11 @@ def test_the_index_scores_as_the_records_and_is_kept_beside_the_database(tmp_pat
     changed = _Database(database.rows)
     changed.path = database.path
     assert ShortlistIndex.of(changed).counts.tolist() == [0] * 5
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["map.h5", "map.h5.shortlist.pt"]
+    (tmp_path / "map.h5.shortlist.pt").write_bytes(b"cut off")  # unreadable: built again
+    again = _Database(rows)
+    again.path = database.path
+    assert ShortlistIndex.of(again).counts.tolist() == [256, 256, 256, 90, 0]
 
 
 def test_whitening_shrinkage_is_checked_and_zero_in_the_reference_presets():

@@ -106,8 +106,8 @@ def test_the_pca_is_kept_beside_the_database_and_fitted_again_when_it_changes(
     again = RetrievalIndex.of(database, options, None, "cpu")
     assert fits == [0.3] and (tmp_path / "d.pca.pt").is_file()  # read back, not fitted
     torch.testing.assert_close(again.descriptors, first.descriptors, rtol=0, atol=0)
-    options = LocalizerOptions(retrieval_shortlist=0, whitening="pca", whitening_shrinkage=1.0)
-    RetrievalIndex.of(database, options, None, "cpu")
+    stronger = LocalizerOptions(retrieval_shortlist=0, whitening="pca", whitening_shrinkage=1.0)
+    RetrievalIndex.of(database, stronger, None, "cpu")
     database.path.write_bytes(b"other records")  # a rebuilt database
     RetrievalIndex.of(database, options, None, "cpu")
     assert fits == [0.3, 1.0, 0.3]
