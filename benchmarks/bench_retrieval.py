@@ -22,7 +22,6 @@ queries, day and night.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import sys
 import time
 from pathlib import Path
@@ -32,14 +31,6 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-
-
-def _bench_scale():
-    spec = importlib.util.spec_from_file_location("bench_scale", ROOT / "benchmarks/bench_scale.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 @torch.no_grad()
@@ -129,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    bench = _bench_scale()
+    import bench_scale as bench  # this script's folder, on sys.path when it runs
+
     city = bench.City()
     sizes = sorted(int(s) for s in args.sizes.split(","))
     data = bench.generate(city, sizes, args.queries, args.cache)

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import importlib.util
 import json
 import math
 import sys
@@ -61,15 +60,6 @@ CACHE = ROOT / "outputs" / "bench_suite"
 #: the hard suite's query offsets: lateral 0-4 m either side, height 1.0-2.6 m over a path at
 #: 1.6 m, up to 23 deg from a keyframe heading (0 or +-40 deg from the street's direction)
 HARD = QueryPerturbation(lateral=(0.0, 4.0), height=(-0.6, 1.0), yaw=(0.0, 23.0))
-
-
-def _benchmark(name: str):
-    """The module ``benchmarks/<name>.py``, imported by path."""
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up while it runs
-    spec.loader.exec_module(module)
-    return module
 
 
 def fov_of_focal(focal: float) -> float:
@@ -361,11 +351,12 @@ def parse(argv: list[str] | None, bench_real) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import bench_real  # this script's folder, on sys.path when it runs
+    import bench_scale
     import torch
 
     from dran_lightning import hardware
 
-    bench_real, bench_scale = _benchmark("bench_real"), _benchmark("bench_scale")
     args = parse(argv, bench_real)
     if args.real:
         for key in args.sets:

@@ -3,23 +3,16 @@
 from __future__ import annotations
 
 import filecmp
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pycolmap
 
-ROOT = Path(__file__).resolve().parents[1]
+from .benchmark_scripts import load_benchmark
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("bench_scale", ROOT / "benchmarks/bench_scale.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up while it runs
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("bench_scale")
 
 
 def test_the_city_is_deterministic_and_its_streets_lie_apart(tmp_path):

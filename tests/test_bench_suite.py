@@ -3,23 +3,16 @@ and ``--quick`` end to end with the fields of its JSON report."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import sys
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from .benchmark_scripts import load_benchmark
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("bench_suite", ROOT / "benchmarks/bench_suite.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up while it runs
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("bench_suite")
 
 
 def test_metrics_of_hand_made_errors():

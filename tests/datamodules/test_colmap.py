@@ -2,7 +2,6 @@
 Middlebury temple ring triangulated from its ground-truth poses by benchmarks/bench_real.py's
 own code (when ../shared/data is there); fine-tuning through configs/finetune_colmap.yaml."""
 
-import importlib.util
 import shutil
 from pathlib import Path
 
@@ -19,6 +18,7 @@ from dran_lightning.geometry import Camera, Pose
 from dran_lightning.io.checkpoint import DEFAULT_CHECKPOINT, load_dran
 from dran_lightning.world import export_scene
 
+from ..benchmark_scripts import load_benchmark
 from .consistency import photometric_errors
 
 REPO = Path(__file__).resolve().parents[2]
@@ -36,9 +36,7 @@ def temple(tmp_path_factory):
     """The first 12 temple images at their ground-truth poses, SIFT-triangulated (bench_real)."""
     if not (TEMPLE / "gt_cameras_colmap.txt").is_file():
         pytest.skip(f"real data not found: {TEMPLE}")
-    spec = importlib.util.spec_from_file_location("bench_real", REPO / "benchmarks/bench_real.py")
-    bench_real = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench_real)
+    bench_real = load_benchmark("bench_real")
     work = tmp_path_factory.mktemp("temple")
     rows = bench_real.read_gt(TEMPLE)[:12]
     bench_real.prepare(rows, work / "images", 640)

@@ -1,6 +1,5 @@
 """Real photographs as textures of the procedural world, and the real-camera conditions."""
 
-import importlib.util
 import warnings
 from dataclasses import replace
 from pathlib import Path
@@ -24,6 +23,7 @@ from dran_lightning.world.photos import (
 from dran_lightning.world.render import render, sensor
 from dran_lightning.world.trajectory import path_frame
 
+from ..benchmark_scripts import load_benchmark
 from ..datamodules.consistency import photometric_errors
 
 REPO = Path(__file__).resolve().parents[2]
@@ -43,9 +43,7 @@ def _bank(**kwargs) -> PhotoBank:
 
 
 def test_benchmark_sets_cover_what_bench_real_evaluates():
-    spec = importlib.util.spec_from_file_location("bench_real", REPO / "benchmarks/bench_real.py")
-    bench_real = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench_real)
+    bench_real = load_benchmark("bench_real")
     assert set(bench_real.SETS.values()) <= BENCHMARK_SETS
 
 
