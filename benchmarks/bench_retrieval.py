@@ -67,8 +67,9 @@ def mutual_neighbours(points: torch.Tensor, cells: torch.Tensor) -> float:
 
 def reranked(scores: np.ndarray, index, hypercolumns: torch.Tensor, k: int, score) -> np.ndarray:
     """``(Q, M)`` keyframe orders: by ``scores``, the first ``k`` of each query re-ranked by
-    ``score(points, cells)`` over the rows of ``index`` (a ``ShortlistIndex``)."""
-    from dran_lightning.localization.retrieval import best_first, projection, query_cells
+    ``score(points, cells)`` over the rows of ``index`` (a ``ShortlistIndex``) as the localizer
+    orders them (``retrieval.fused_order``: descriptor rank plus score rank)."""
+    from dran_lightning.localization.retrieval import fused_order, projection, query_cells
 
     order = np.argsort(-scores, axis=1, kind="stable")
     for q in range(len(order)):
@@ -81,7 +82,7 @@ def reranked(scores: np.ndarray, index, hypercolumns: torch.Tensor, k: int, scor
                 index.rows[i, : int(index.counts[i])].float() - shift, dim=1
             )
             values.append(score(points, cells))
-        order[q, :k] = best_first(head, values)
+        order[q, :k] = fused_order(head, values)
     return order
 
 

@@ -66,10 +66,11 @@ class LocalizerOptions:
         retrieval_filter: a regular expression (``re.search``) that a keyframe name must match to
             be retrieved, e.g. ``/rear/`` for one camera of a multi-camera map; None = all.
         num_candidates: keyframes re-ranked by matching + PnP (the reference's ``num_dbs`` = 5).
-        retrieval_shortlist: keyframes (most similar by global descriptor) re-ranked by a cheap
-            local score before the first ``num_candidates`` are matched (``retrieval``; not in
-            the reference, 0); at most ``num_candidates`` = the descriptor order alone. Ours: 50
-            (about 65 ms a query on 2 EPYC cores, ``benchmarks/bench_scale.py``).
+        retrieval_shortlist: keyframes (most similar by global descriptor) re-ranked by the sum
+            of their descriptor rank and their rank by a cheap local score before the first
+            ``num_candidates`` are matched (``retrieval``; not in the reference, 0); at most
+            ``num_candidates`` = the descriptor order alone. Ours: 50 (about 65 ms a query on 2
+            EPYC cores, ``benchmarks/bench_scale.py``).
         ratio_factor: the ratio test's rank, a share of the query map's cells: ``k = int(factor
             * h * w)``. Ours: 0.003 on centred hypercolumns (it accepts about half the points;
             the reference's 0.12, 0.006 for RobotCar, accepts all of them once centred).

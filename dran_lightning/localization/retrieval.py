@@ -12,11 +12,13 @@ cosine with a query hypercolumn cell, both centred by the query map's mean hyper
 matching's ``center_hypercolumns``) and projected to ``SHORTLIST_DIMS`` dimensions by a fixed
 random orthonormal projection (its inner products keep the full ones' order on average). A
 keyframe of the place has most of its points in the query; a look-alike elsewhere has the same
-kind of texture but not the same things. On ``benchmarks/bench_scale.py``'s city of 5,000
-keyframes, re-ranking the 50 first by this score puts the place among the 5 first for 88 % of the
-queries, against 78 % by the descriptor alone and 60 % by a count of mutual nearest neighbours
-(docs/results.md §5). A compact database's rows (coordinates in its basis) are projected through
-that basis. A keyframe without points is last. Ties keep the descriptor order.
+kind of texture but not the same things. The shortlist is ordered by the sum of each keyframe's
+rank by that score and its rank by the descriptor (:func:`fused_order`): on
+``benchmarks/bench_scale.py``'s city of 5,000 keyframes and on ``benchmarks/bench_suite.py``'s
+streets, the score alone ranks better by day and at dusk, the descriptor alone better on the
+hard suite's night queries, and the sum keeps most of both (docs/results.md §5, §6). A compact
+database's rows (coordinates in its basis) are projected through that basis. A keyframe without
+points scores last.
 """
 
 from __future__ import annotations
@@ -150,9 +152,9 @@ class ShortlistIndex:
         return cls(torch.stack(rows), torch.tensor(counts))
 
     def rerank(self, keyframes: Sequence[int], hypercolumn: torch.Tensor) -> list[int]:
-        """``keyframes`` (descriptor order) by their scores against the query's ``(C, h, w)``
-        hypercolumn: :func:`best_first`."""
-        return best_first(keyframes, self.scores(keyframes, hypercolumn))
+        """``keyframes`` (descriptor order) re-ranked with their scores against the query's
+        ``(C, h, w)`` hypercolumn: :func:`fused_order`."""
+        return fused_order(keyframes, self.scores(keyframes, hypercolumn))
 
     def scores(self, keyframes: Sequence[int], hypercolumn: torch.Tensor) -> list[float]:
         """:func:`local_scores` from the index."""
@@ -212,3 +214,13 @@ def best_first(keyframes: Sequence[int], scores: Sequence[float]) -> list[int]:
     """``keyframes`` by decreasing score, ties in the given order."""
     order = sorted(range(len(keyframes)), key=lambda i: -scores[i])
     return [keyframes[i] for i in order]
+
+
+def fused_order(keyframes: Sequence[int], scores: Sequence[float]) -> list[int]:
+    """``keyframes`` (in descriptor order) by the sum of their two ranks, the descriptor's and
+    their ``scores``' (best first: rank 0), ties in the descriptor order. Neither ranking alone
+    decides: where the local score misleads (a query with another focal length at night), the
+    descriptor's rank holds the place back, and the other way round."""
+    by_score = best_first(range(len(keyframes)), scores)
+    rank = {i: r for r, i in enumerate(by_score)}
+    return [keyframes[i] for i in sorted(range(len(keyframes)), key=lambda i: i + rank[i])]

@@ -15,6 +15,7 @@ from dran_lightning.localization.retrieval import (
     ShortlistIndex,
     best_first,
     best_similarity,
+    fused_order,
     local_scores,
     projection,
     query_cells,
@@ -43,6 +44,15 @@ def test_best_similarity_is_the_mean_of_each_points_best_cosine():
     # best cosines: 1 (cell 0), 0.8 (cell 1), 0 (cells 0, 1 and 3 are orthogonal to point 2)
     assert best_similarity(points, cells) == pytest.approx((1.0 + 0.8 + 0.0) / 3)
     assert best_similarity(points[:0], cells) == -math.inf
+
+
+def test_the_fused_order_sums_the_descriptor_rank_and_the_score_rank():
+    keyframes = [10, 11, 12, 13]  # descriptor order
+    # score ranks 3, 2, 0, 1: sums 3, 3, 2, 4 -> 12 first, then 10 and 11 in descriptor order
+    assert fused_order(keyframes, [0.1, 0.2, 0.9, 0.5]) == [12, 10, 11, 13]
+    # a keyframe first by both stays first; the last by both stays last
+    assert fused_order(keyframes, [0.9, 0.5, 0.4, 0.1]) == keyframes
+    assert fused_order([], []) == []
 
 
 def test_the_projection_is_orthonormal_and_the_same_every_time():
@@ -133,7 +143,9 @@ def test_the_index_scores_as_the_records_and_is_kept_beside_the_database(tmp_pat
     database.path.write_bytes(b"records")
     first = ShortlistIndex.of(database)
     assert (tmp_path / "map.h5.shortlist.pt").is_file()
-    assert first.rerank([0, 1, 2, 3, 4], hypercolumn)[0] == 3
+    indexed = first.scores([0, 1, 2, 3, 4], hypercolumn)
+    assert first.rerank([0, 1, 2, 3, 4], hypercolumn) == fused_order([0, 1, 2, 3, 4], indexed)
+    assert first.rerank([3, 0, 1, 2, 4], hypercolumn)[0] == 3  # first by both
     assert ShortlistIndex.of(database) is first  # one index per open database
     database.rows = [r[:0] for r in rows]  # read again, it would score nothing
     other = _Database(database.rows)
