@@ -69,20 +69,12 @@ def reranked(scores: np.ndarray, index, hypercolumns: torch.Tensor, k: int, scor
     """``(Q, M)`` keyframe orders: by ``scores``, the first ``k`` of each query re-ranked by
     ``score(points, cells)`` over the rows of ``index`` (a ``ShortlistIndex``) as the localizer
     orders them (``retrieval.fused_order``: descriptor rank plus score rank)."""
-    from dran_lightning.localization.retrieval import fused_order, projection, query_cells
+    from dran_lightning.localization.retrieval import fused_order
 
     order = np.argsort(-scores, axis=1, kind="stable")
     for q in range(len(order)):
-        hypercolumn = hypercolumns[q].float()
-        cells, shift = query_cells(hypercolumn, projection(hypercolumn.shape[0]))
         head = order[q, :k].tolist()
-        values = []
-        for i in head:
-            points = torch.nn.functional.normalize(
-                index.rows[i, : int(index.counts[i])].float() - shift, dim=1
-            )
-            values.append(score(points, cells))
-        order[q, :k] = fused_order(head, values)
+        order[q, :k] = fused_order(head, index.scores(head, hypercolumns[q].float(), score))
     return order
 
 

@@ -69,7 +69,7 @@ class LocalizerOptions:
         retrieval_shortlist: keyframes (most similar by global descriptor) re-ranked by the sum
             of their descriptor rank and their rank by a cheap local score before the first
             ``num_candidates`` are matched (``retrieval``; not in the reference, 0); at most
-            ``num_candidates`` = the descriptor order alone. Ours: 50 (about 65 ms a query on 2
+            ``num_candidates`` = the descriptor order alone. Ours: 50 (about 55 ms a query on 2
             EPYC cores, ``benchmarks/bench_scale.py``).
         ratio_factor: the ratio test's rank, a share of the query map's cells: ``k = int(factor
             * h * w)``. Ours: 0.003 on centred hypercolumns (it accepts about half the points;
@@ -104,9 +104,9 @@ class LocalizerOptions:
         refine_candidates: candidates (best inlier counts first) whose features the LM uses.
         fallback_candidates: without a PnP success, the candidates (retrieval order) whose
             features the LM uses from the first one's pose; None = every candidate (the
-            reference). Ours: 1, the keyframe whose pose the LM starts from: the refinement of a
-            failed PnP rarely passes its checks, and with every candidate's points it costs
-            ``num_candidates`` times a refinement.
+            reference). Ours: 1, the keyframe whose pose the LM starts from: with every
+            candidate's points the refinement costs ``num_candidates`` times as much, for the
+            same recall on ``benchmarks/bench_scale.py``'s city (docs/results.md §5).
         prior_candidates: with a prior pose, the keyframes near it (nearest first) that are
             matched and re-ranked in place of the retrieval's.
         lm_iters: LM iterations per level (reference: 100 CMU, 150 Aachen).

@@ -156,14 +156,21 @@ class ShortlistIndex:
         ``(C, h, w)`` hypercolumn: :func:`fused_order`."""
         return fused_order(keyframes, self.scores(keyframes, hypercolumn))
 
-    def scores(self, keyframes: Sequence[int], hypercolumn: torch.Tensor) -> list[float]:
-        """:func:`local_scores` from the index."""
+    def scores(
+        self,
+        keyframes: Sequence[int],
+        hypercolumn: torch.Tensor,
+        score: Callable[[torch.Tensor, torch.Tensor], float] = best_similarity,
+    ) -> list[float]:
+        """:func:`local_scores` from the index; ``score(points, cells)`` of the projected,
+        centred and normalised rows and cells (:func:`best_similarity`, another for a
+        comparison)."""
         cells, shift = query_cells(hypercolumn.cpu(), projection(hypercolumn.shape[0]))
         scores = []
         for index in keyframes:
             count = int(self.counts[index])
             points = F.normalize(self.rows[index, :count].float() - shift, dim=1)
-            scores.append(best_similarity(points, cells))
+            scores.append(score(points, cells))
         return scores
 
 
