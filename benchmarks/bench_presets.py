@@ -101,10 +101,11 @@ class Probe:
     def pnps(self, hypercolumn, camera, candidates) -> list:
         """Per candidate, its PnP with every gate but the inlier-ratio one: (inliers, matches,
         pose or None when it fails those gates)."""
-        from dran_lightning.localization.rerank import rerank
+        from dran_lightning.localization.rerank import candidate_matches, rerank
 
         options = dataclasses.replace(self.loc.options, pnp_min_inlier_ratio=0.0)
-        reranking = rerank(self.loc.database, candidates, hypercolumn, camera, options)
+        matches = candidate_matches(self.loc.database, candidates, hypercolumn, camera, options)
+        reranking = rerank(candidates, matches, camera, options)
         return [
             (c.pnp.num_inliers, c.pnp.num_matches, c.pnp.q_from_world if c.pnp.success else None)
             for c in reranking.candidates

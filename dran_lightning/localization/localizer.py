@@ -543,13 +543,23 @@ class Localizer:
         key = (tuple(candidates), self.plan.light)
         rerank = None if shared is None else shared.get(key)
         if rerank is None:
-            subset = self.light_subset if self.plan.light else None
-            rerank = rerank_candidates(
-                self.database, candidates, maps.hypercolumn, query.camera, self.options, subset
-            )
+            matches, seconds = self._matches(candidates, maps, query.camera)
+            rerank = rerank_candidates(candidates, matches, query.camera, self.options, seconds)
         if shared is not None:
             shared[key] = rerank
         return rerank
+
+    def _matches(
+        self, keyframes: list[int], maps: QueryMaps, camera: Camera
+    ) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], float]:
+        """The keyframes' matches into the query (the light subset of their points in light
+        mode) and the seconds they took."""
+        tic = time.perf_counter()
+        subset = self.light_subset if self.plan.light else None
+        matches = candidate_matches(
+            self.database, keyframes, maps.hypercolumn, camera, self.options, subset
+        )
+        return matches, time.perf_counter() - tic
 
     def _start(
         self, query: PreparedQuery, candidates: list[int], rerank: Reranking | None, fallback: Start
@@ -598,13 +608,10 @@ class Localizer:
             refinement = self._refine(observers, maps, query.camera, start.pose)
         seconds = StageSeconds(network_seconds, time.perf_counter() - tic)
         if rerank is None and refinement is not None and refinement.pose is not None:
-            tic = time.perf_counter()  # R+A: matches to check the refined pose against
-            subset = self.light_subset if self.plan.light else None
-            support = candidate_matches(
-                self.database, observers, maps.hypercolumn, query.camera, self.options, subset
-            )
+            # R+A: matches to check the refined pose against
+            support, matching = self._matches(observers, maps, query.camera)
             evidence = replace(evidence, support=support)
-            seconds = replace(seconds, matching=time.perf_counter() - tic)
+            seconds = replace(seconds, matching=matching)
         keyframe = winner.keyframe if winner else (candidates[0] if candidates else None)
         outcome = Outcome(
             query, maps, retrieval, start.pose, start.status, start.message, refinement,

@@ -168,17 +168,14 @@ def candidate_matches(
 
 
 def rerank(
-    database: MapDatabase,
     keyframes: Sequence[int],
-    hypercolumn: torch.Tensor,
+    matches: Sequence[tuple[torch.Tensor, torch.Tensor]],
     camera: Camera,
     options: LocalizerOptions,
-    subset: Callable[[int], np.ndarray] | None = None,
+    seconds_matching: float = 0.0,
 ) -> Reranking:
-    """Match the ``keyframes``' points into the query, then PnP per keyframe."""
-    tic = time.perf_counter()
-    problems = candidate_matches(database, keyframes, hypercolumn, camera, options, subset)
-    seconds_matching = time.perf_counter() - tic
+    """PnP per keyframe on its ``matches`` (:func:`candidate_matches`) in the image of
+    ``camera``; ``seconds_matching``: what the matching took, kept in the result."""
     tic = time.perf_counter()
     max_error = pnp_threshold(options, camera)
     estimate = PNP_BACKENDS[options.pnp_backend]
@@ -195,9 +192,9 @@ def rerank(
 
     # pycolmap and OpenCV release the GIL: the keyframes' RANSACs run side by side (seeded or
     # deterministic: the same results as one after the other)
-    with ThreadPoolExecutor(max(1, min(len(problems), torch.get_num_threads()))) as pool:
-        results = list(pool.map(solve, problems))
+    with ThreadPoolExecutor(max(1, min(len(matches), torch.get_num_threads()))) as pool:
+        results = list(pool.map(solve, matches))
     candidates = tuple(
-        Candidate(i, *problem, result) for i, problem, result in zip(keyframes, problems, results)
+        Candidate(i, *problem, result) for i, problem, result in zip(keyframes, matches, results)
     )
     return Reranking(candidates, seconds_matching, time.perf_counter() - tic)

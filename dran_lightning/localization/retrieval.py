@@ -133,8 +133,11 @@ class ShortlistIndex:
         return _INDEXES[database]
 
     @classmethod
-    def build(cls, database: MapDatabase, progress: bool = False) -> ShortlistIndex:
-        """Read every keyframe once; its evenly spaced rows, projected."""
+    def build(
+        cls, database: MapDatabase, progress: bool = False, dtype: torch.dtype = torch.float16
+    ) -> ShortlistIndex:
+        """Read every keyframe once; its evenly spaced rows, projected, in ``dtype`` (float32:
+        the scores without the index's rounding)."""
         basis = getattr(database, "basis", None)
         rows, counts = [], []
         bar = tqdm(range(len(database)), desc="shortlist index", unit="keyframe",
@@ -147,7 +150,7 @@ class ShortlistIndex:
             projected = torch.zeros(SHORTLIST_POINTS, project.shape[1])
             if len(picked):
                 projected[: len(picked)] = picked @ project
-            rows.append(projected.half())
+            rows.append(projected.to(dtype))
             counts.append(len(picked))
         return cls(torch.stack(rows), torch.tensor(counts))
 
@@ -162,9 +165,9 @@ class ShortlistIndex:
         hypercolumn: torch.Tensor,
         score: Callable[[torch.Tensor, torch.Tensor], float] = best_similarity,
     ) -> list[float]:
-        """:func:`local_scores` from the index; ``score(points, cells)`` of the projected,
-        centred and normalised rows and cells (:func:`best_similarity`, another for a
-        comparison)."""
+        """The score of each of ``keyframes`` (module docstring) against the query's ``(C, h,
+        w)`` hypercolumn: ``score(points, cells)`` of the projected, centred and normalised rows
+        and cells (:func:`best_similarity`, another for a comparison)."""
         cells, shift = query_cells(hypercolumn.cpu(), projection(hypercolumn.shape[0]))
         scores = []
         for index in keyframes:
@@ -197,24 +200,6 @@ def _picked(rows: torch.Tensor) -> torch.Tensor:
         return rows
     pick = torch.linspace(0, len(rows) - 1, SHORTLIST_POINTS).round().long()
     return rows[pick.to(rows.device)]
-
-
-def local_scores(
-    database: MapDatabase, keyframes: Sequence[int], hypercolumn: torch.Tensor
-) -> list[float]:
-    """The score of each of ``keyframes`` (module docstring) against the query's ``(C, h, w)``
-    hypercolumn."""
-    project = projection(hypercolumn.shape[0]).to(hypercolumn.device)
-    cells, shift = query_cells(hypercolumn, project)
-    # a compact database stores coordinates in its basis (C, d): rows (N, d) mean rows @ basis.T
-    basis = getattr(database, "basis", None)
-    project_rows = project if basis is None else basis.T.float() @ project
-    scores = []
-    for index in keyframes:
-        rows = _picked(database.keyframe(index).hypercolumn)
-        points = F.normalize(rows.float() @ project_rows - shift, dim=1)
-        scores.append(best_similarity(points, cells))
-    return scores
 
 
 def best_first(keyframes: Sequence[int], scores: Sequence[float]) -> list[int]:

@@ -187,7 +187,7 @@ def test_the_storage_is_in_the_fingerprint_and_a_change_rebuilds(tmp_path, small
 def test_the_retrieval_shortlist_reads_a_compact_map_in_its_channels():
     from types import SimpleNamespace
 
-    from dran_lightning.localization.retrieval import local_scores
+    from dran_lightning.localization.retrieval import ShortlistIndex
 
     rng = np.random.default_rng(3)
     rows = [torch.from_numpy(_record(rng, 300, 128, relu=False).hypercolumn) for _ in range(3)]
@@ -196,10 +196,17 @@ def test_the_retrieval_shortlist_reads_a_compact_map_in_its_channels():
     inside = [r @ basis @ basis.T for r in rows]  # rows the subspace holds exactly
     query = torch.cat(inside)[::2].T.reshape(128, 15, 30)
 
-    def database(hypercolumns, basis):
-        keyframe = lambda i: SimpleNamespace(hypercolumn=hypercolumns[i])  # noqa: E731
-        return SimpleNamespace(keyframe=keyframe, basis=basis)
+    class Database(list):  # the keyframes' hypercolumns, as a MapDatabase gives them
+        def __init__(self, hypercolumns, basis):
+            super().__init__(hypercolumns)
+            self.basis = basis
 
-    exact = local_scores(database(inside, None), [0, 1, 2], query)
-    compact = local_scores(database([r @ basis for r in inside], basis), [0, 1, 2], query)
+        def keyframe(self, index):
+            return SimpleNamespace(hypercolumn=self[index])
+
+    def scores(database):
+        return ShortlistIndex.build(database, dtype=torch.float32).scores([0, 1, 2], query)
+
+    exact = scores(Database(inside, None))
+    compact = scores(Database([r @ basis for r in inside], basis))
     assert min(exact) > 0.5 and compact == pytest.approx(exact, abs=1e-5)

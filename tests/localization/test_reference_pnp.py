@@ -146,14 +146,17 @@ def test_preset_matches_arrive_in_the_reference_order_and_pixels(scene):
 def test_preset_pnp_keeps_the_reference_inliers(scene):
     database, query, camera, _ = scene
     options = preset_options("reference")
-    candidate = rerank(database, [0, 1], query, camera, options).candidates[1]
+    matches = candidate_matches(database, [0, 1], query, camera, options)
+    candidate = rerank([0, 1], matches, camera, options).candidates[1]
     index, R, t = reference_pnp(candidate.p2d.numpy(), candidate.p3d.numpy(), camera)
     assert candidate.pnp.success and candidate.pnp.num_inliers == len(index)
     assert np.flatnonzero(candidate.pnp.inlier_mask).tolist() == sorted(index.tolist())
     np.testing.assert_array_equal(candidate.pnp.q_from_world.R.numpy(), R)
     np.testing.assert_array_equal(candidate.pnp.q_from_world.t.numpy(), t)
     # in the keyframe's stored order, RANSAC draws other samples and keeps other inliers
-    stored = rerank(database, [0, 1], query, camera, replace(options, match_order="keyframe"))
+    stored_order = replace(options, match_order="keyframe")
+    matches = candidate_matches(database, [0, 1], query, camera, stored_order)
+    stored = rerank([0, 1], matches, camera, stored_order)
     inliers = {tuple(p) for p in candidate.p3d[candidate.pnp.inlier_mask].tolist()}
     other = stored.candidates[1]
     assert inliers != {tuple(p) for p in other.p3d[other.pnp.inlier_mask].tolist()}

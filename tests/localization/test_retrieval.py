@@ -16,7 +16,6 @@ from dran_lightning.localization.retrieval import (
     best_first,
     best_similarity,
     fused_order,
-    local_scores,
     projection,
     query_cells,
 )
@@ -36,6 +35,23 @@ class _Database:
 
     def keyframe(self, index: int):
         return SimpleNamespace(hypercolumn=self.rows[index])
+
+
+def local_scores(database, keyframes, hypercolumn) -> list[float]:
+    """The scores without the index's float16 rounding."""
+    index = ShortlistIndex.build(database, dtype=torch.float32)
+    return index.scores(keyframes, hypercolumn)
+
+
+def formula_score(rows: torch.Tensor, hypercolumn: torch.Tensor) -> float:
+    """The module docstring's score, written out for a query of at most ``SHORTLIST_CELLS``
+    cells: ``SHORTLIST_POINTS`` of the rows, evenly spaced, against every cell."""
+    if len(rows) > SHORTLIST_POINTS:
+        rows = rows[torch.linspace(0, len(rows) - 1, SHORTLIST_POINTS).round().long()]
+    project, cells = projection(len(hypercolumn)), hypercolumn.reshape(len(hypercolumn), -1).T
+    mean = cells.mean(dim=0)
+    centred = lambda x: torch.nn.functional.normalize((x - mean) @ project, dim=1)  # noqa: E731
+    return float((centred(rows) @ centred(cells).T).max(dim=1).values.mean())
 
 
 def test_best_similarity_is_the_mean_of_each_points_best_cosine():
@@ -135,10 +151,11 @@ def test_the_index_scores_as_the_records_and_is_kept_beside_the_database(tmp_pat
     assert index.rows.shape == (5, SHORTLIST_POINTS, 32) and index.counts.tolist() == [
         256, 256, 256, 90, 0,
     ]  # fmt: skip
-    exact = local_scores(database, range(5), hypercolumn)
+    exact = [formula_score(r, hypercolumn) for r in rows[:4]]
     indexed = index.scores(range(5), hypercolumn)
-    assert indexed[4] == exact[4] == -math.inf and indexed[3] == max(indexed)
-    assert indexed[:4] == pytest.approx(exact[:4], abs=2e-3)  # float16 rows
+    assert indexed[4] == -math.inf and indexed[3] == max(indexed)
+    assert indexed[:4] == pytest.approx(exact, abs=2e-3)  # float16 rows
+    assert local_scores(database, range(4), hypercolumn) == pytest.approx(exact, abs=1e-5)
     database.path = tmp_path / "map.h5"
     database.path.write_bytes(b"records")
     first = ShortlistIndex.of(database)
