@@ -22,8 +22,11 @@ database's LRU). Stage seconds come from ``QueryResult.timings``; keyframe reads
 ``MapDatabase.keyframe`` and taken out of matching, where they happen (the refinement uses the
 re-ranked keyframes, already read). ``peak_rss_mb`` is the localizing process's peak resident
 memory (``VmHWM``). ``far`` is the share of queries whose re-ranked candidates all lie more than
-10 m from the query. ``full_width`` builds a database of ``--full-width-keyframes`` with a
-random-weight ``DRANNet(width=1.0)`` and reports its bytes per point observation.
+10 m from the query. ``wrong_refined`` and ``wrong_reliable`` name the queries whose pose is
+``refined``, or flagged reliable, and not within (5 m, 10 deg) of the truth (the details JSON
+lists them; the table counts them). ``full_width`` builds a database of
+``--full-width-keyframes`` with a random-weight ``DRANNet(width=1.0)`` and reports its bytes per
+point observation.
 
 Generated streets, queries and maps are cached under ``--cache`` (default
 ``outputs/bench_scale``) and reused by later runs.
@@ -306,7 +309,7 @@ def localize_worker(spec: dict) -> dict:
 
     from dran_lightning.geometry import Pose
     from dran_lightning.io.lists import read_poses, read_query_list
-    from dran_lightning.localization import evaluate_poses
+    from dran_lightning.localization import QueryStatus, evaluate_poses
 
     localizer = _localizer(spec)
     tic = time.perf_counter()
@@ -328,7 +331,7 @@ def localize_worker(spec: dict) -> dict:
     entries = read_query_list(Path(spec["queries"]) / "queries_with_intrinsics.txt")
     gt = read_poses(Path(spec["queries"]) / "gt_poses.txt")
     stages = {"cold": [], "warm": []}
-    estimates, far, statuses = {}, 0, {}
+    estimates, far, statuses, trusted = {}, 0, {}, {}
     for entry in entries:
         for run in ("cold", "warm"):
             if run == "cold":
@@ -342,6 +345,7 @@ def localize_worker(spec: dict) -> dict:
         if result.q_from_world is not None:
             estimates[entry.name] = result.colmap_pose()
         statuses[str(result.status)] = statuses.get(str(result.status), 0) + 1
+        trusted[entry.name] = (result.status is QueryStatus.REFINED, bool(result.reliable))
         qvec, tvec = gt[entry.name]
         q_from_world = Pose.from_colmap(torch.tensor(qvec), torch.tensor(tvec))
         centre = q_from_world.inv().t.to(torch.float64)
@@ -365,7 +369,26 @@ def localize_worker(spec: dict) -> dict:
         "recall_by_condition": day_night,
         "far_share": far / len(entries),
         "statuses": statuses,
+        **wrong_poses(evaluation.errors, trusted),
         "queries": len(entries),
+    }
+
+
+def wrong_poses(
+    errors: dict[str, tuple[float, float]], trusted: dict[str, tuple[bool, bool]]
+) -> dict[str, list[str]]:
+    """The queries whose pose a user would trust and should not: ``wrong_refined`` (status
+    ``refined``) and ``wrong_reliable`` (flagged reliable), outside the loosest threshold.
+
+    Args:
+        errors: per query name, its translation and rotation (degrees) errors.
+        trusted: per query name, (refined, reliable).
+    """
+    t_max, R_max = THRESHOLDS[-1]
+    wrong = sorted(n for n, (t, R) in errors.items() if not (t <= t_max and R <= R_max))
+    return {
+        "wrong_refined": [n for n in wrong if trusted[n][0]],
+        "wrong_reliable": [n for n in wrong if trusted[n][1]],
     }
 
 
@@ -503,7 +526,8 @@ def run(args: argparse.Namespace) -> dict:
 def table(report: dict, details: list[dict], processes: int) -> str:
     lines = [
         "keyframes  obs/kf  B/obs   total GB  build s/kf  2-proc s/kf  open s  peak RSS MB  "
-        "far>10m  recall % (0.25m,2d / 0.5m,5d / 5m,10d)  day | night (0.25m,2d)"
+        "far>10m  recall % (0.25m,2d / 0.5m,5d / 5m,10d)  day | night (0.25m,2d)  "
+        "wrong refined | reliable"
     ]
     for d in details:
         two = d.get("build_s_per_keyframe_2proc")
@@ -515,7 +539,8 @@ def table(report: dict, details: list[dict], processes: int) -> str:
             f"{d['build_s_per_keyframe']:10.3f}  {two:>11}  {d['open_s']:6.2f}  "
             f"{d['peak_rss_mb']:11.0f}  {100 * d['far_share']:6.1f}%  "
             f"{' / '.join(f'{r:.1f}' for r in d['recall']):>37}  "
-            f"{_condition(cond, 'day'):.1f} | {_condition(cond, 'night'):.1f}"
+            f"{_condition(cond, 'day'):.1f} | {_condition(cond, 'night'):.1f}  "
+            f"{len(d['wrong_refined']):13d} | {len(d['wrong_reliable'])}"
         )
     lines.append("")
     lines.append("per-query seconds by stage (mean), cold | warm keyframe cache:")

@@ -175,7 +175,8 @@ def metrics(
 
 def localize(localizer, sfm: Path, images: Path, database: Path, entries, gt, thresholds):
     """Localize ``entries`` on the map ``sfm`` (its map database at ``database``): per query a
-    record of its condition (the image's folder), errors, status and reliable flag."""
+    record of its condition (the image's folder), errors, status, reliable flag and the PnP
+    inliers and inlier share its confidence holds (None without a PnP pose)."""
     from dran_lightning.localization import evaluate_poses
 
     localizer.load_map(sfm, images, database, rebuild=True, progress=False)
@@ -190,6 +191,8 @@ def localize(localizer, sfm: Path, images: Path, database: Path, entries, gt, th
             "R": errors[r.name][1],
             "status": str(r.status.value),
             "reliable": bool(r.reliable),
+            "inliers": None if r.confidence is None else r.confidence.num_inliers,
+            "inlier_ratio": None if r.confidence is None else r.confidence.inlier_ratio,
         }
         for r in results
     ]

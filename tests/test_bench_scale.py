@@ -35,6 +35,15 @@ def test_the_city_is_deterministic_and_its_streets_lie_apart(tmp_path):
     assert np.abs(xyz(a)[:, :2].mean(0) - xyz(zero)[:, :2].mean(0)).max() > 100.0
 
 
+def test_wrong_poses_names_the_trusted_poses_outside_the_loosest_threshold():
+    wrong_poses = _script().wrong_poses
+    errors = {"a": (0.1, 1.0), "b": (5.5, 3.0), "c": (1.0, 12.0), "d": (9.0, 90.0),
+              "e": (5.0, 10.0)}  # fmt: skip
+    trusted = {"a": (True, True), "b": (True, True), "c": (True, False), "d": (False, False),
+               "e": (True, True)}  # fmt: skip
+    assert wrong_poses(errors, trusted) == {"wrong_refined": ["b", "c"], "wrong_reliable": ["b"]}
+
+
 def test_the_json_report_has_the_required_keys(tmp_path):
     """A tiny city through every step, with a two-process build."""
     bench = _script()
