@@ -102,7 +102,8 @@ def rules():
 
         return kept
 
-    relaxed = {"min_inliers": 0, "min_inlier_ratio": 0.0}
+    relaxed = {"min_inliers": 0, "min_inlier_ratio": 0.0, "few_inliers": 0,
+               "few_inliers_ratio": 0.0}  # fmt: skip
     out = [("all queries", lambda r: True), ("status refined", lambda r: r["status"] == "refined"),
            ("default rule", judge(DEFAULT_RULE))]  # fmt: skip
     for f in fields(ReliabilityRule):

@@ -26,7 +26,8 @@ Every localized query gets a :class:`Confidence`, measured at the pose it return
 
 1. its status is ``refined`` or ``pnp_only`` (a pose from the sparse matches: never the top-1
    keyframe's pose or a prior returned unrefined);
-2. the PnP has at least ``min_inliers`` inliers and ``min_inlier_ratio`` of its matches;
+2. the PnP has at least ``min_inliers`` inliers and ``min_inlier_ratio`` of its matches, and
+   at least ``few_inliers_ratio`` of them when it has fewer than ``few_inliers`` inliers;
 3. those inliers reproject within ``max_reprojection`` pixels (at 1024) with the returned pose;
 4. the PnP covariance exists and its 1-sigma position is at most ``max_sigma_position`` of the
    depth and its 1-sigma rotation at most ``max_sigma_rotation`` degrees;
@@ -34,7 +35,11 @@ Every localized query gets a :class:`Confidence`, measured at the pose it return
    ``max_shift_rotation`` degrees.
 
 The defaults were chosen on the street of ``dran demo`` and checked on a second street
-(``benchmarks/bench_confidence.py``, docs/trust.md §4).
+(``benchmarks/bench_confidence.py``, docs/trust.md §4). The bound on few inliers comes from maps
+of thousands of keyframes (``benchmarks/bench_scale.py``) and the held-out streets of
+``benchmarks/bench_suite.py``: there a look-alike place elsewhere in the map gives a PnP pose
+hundreds of metres off with 13 to 36 inliers, at most 27 % of its matches, while every correct
+pose with fewer than 40 inliers had at least 29 % of them.
 """
 
 from __future__ import annotations
@@ -164,6 +169,7 @@ class ReliabilityRule:
 
     Attributes:
         min_inliers, min_inlier_ratio: PnP inliers and their share of the matches.
+        few_inliers, few_inliers_ratio: below ``few_inliers`` inliers, the share they need.
         max_reprojection: median reprojection error of the inliers, pixels at 1024.
         max_sigma_position: the PnP's 1-sigma position over the depth; max_sigma_rotation: its
             1-sigma rotation, degrees.
@@ -173,6 +179,8 @@ class ReliabilityRule:
 
     min_inliers: int = 20
     min_inlier_ratio: float = 0.1
+    few_inliers: int = 40
+    few_inliers_ratio: float = 0.25
     max_reprojection: float = 8.0
     max_sigma_position: float = 0.007
     max_sigma_rotation: float = 0.6
@@ -192,6 +200,11 @@ class ReliabilityRule:
             (
                 c.inlier_ratio >= self.min_inlier_ratio,
                 f"inlier ratio {c.inlier_ratio:.3f} < {self.min_inlier_ratio}",
+            ),
+            (
+                c.num_inliers >= self.few_inliers or c.inlier_ratio >= self.few_inliers_ratio,
+                f"{c.num_inliers} PnP inliers, {c.inlier_ratio:.3f} of the matches: fewer than "
+                f"{self.few_inliers} need {self.few_inliers_ratio}",
             ),
             (
                 c.reprojection <= self.max_reprojection,

@@ -63,6 +63,10 @@ def test_rule_keeps_a_supported_pose_and_names_each_failed_bound():
     cases = {
         "PnP inliers": {"num_inliers": r.min_inliers - 1},
         "inlier ratio": {"inlier_ratio": 0.99 * r.min_inlier_ratio},
+        "fewer than": {
+            "num_inliers": r.few_inliers - 1,
+            "inlier_ratio": 0.99 * r.few_inliers_ratio,
+        },
         "reproject": {"reprojection": 1.01 * r.max_reprojection},
         "PnP 1-sigma position": {"pnp_sigma_position": 1.01 * r.max_sigma_position * GOOD.depth},
         "PnP 1-sigma rotation": {"pnp_sigma_rotation": 1.01 * r.max_sigma_rotation},
@@ -75,6 +79,12 @@ def test_rule_keeps_a_supported_pose_and_names_each_failed_bound():
     # the junk queries' PnP (a few tens of consistent matches among thousands) is never reliable
     junk = replace(GOOD, num_inliers=60, num_matches=1200, inlier_ratio=0.05)
     assert "inlier ratio" in r.problem("refined", junk)
+    # a look-alike place's PnP (tens of inliers, under a quarter of its matches) is not
+    # reliable; as many inliers with a larger share, or that share with many inliers, are
+    look_alike = replace(GOOD, num_inliers=31, num_matches=170, inlier_ratio=31 / 170)
+    assert "fewer than 40" in r.problem("refined", look_alike)
+    assert r.problem("refined", replace(look_alike, num_matches=100, inlier_ratio=0.31)) == ""
+    assert r.problem("pnp_only", replace(GOOD, num_inliers=147, inlier_ratio=0.18)) == ""
     # the LM's covariance is reported, not judged (see the module docstring)
     assert r.problem("refined", replace(GOOD, sigma_position=1e3, sigma_rotation=90.0)) == ""
     # a singular covariance (inf) and a missing PnP (inf reprojection and shift) fail
