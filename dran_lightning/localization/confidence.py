@@ -20,14 +20,17 @@ Every localized query gets a :class:`Confidence`, measured at the pose it return
 - ``shift_position``, ``shift_rotation``: how far the returned pose is from the PnP pose it
   started from (camera centres, map units; angle, degrees);
 - ``depth``: the median depth of the winning keyframe's points in the returned camera, the map's
-  unit of length for the relative bounds below; ``cost``: the LM's final cost at the finest level.
+  unit of length for the relative bounds below; ``cost``: the LM's final cost at the finest level;
+- ``unconfirmed``: a PnP pose returned after the refinement from it ran and failed or was
+  rejected: the dense features did not confirm it.
 
 :class:`ReliabilityRule` turns them into the ``reliable`` flag. A pose is reliable when **all** of:
 
 1. its status is ``refined`` or ``pnp_only`` (a pose from the sparse matches: never the top-1
    keyframe's pose or a prior returned unrefined);
 2. the PnP has at least ``min_inliers`` inliers and ``min_inlier_ratio`` of its matches, and
-   at least ``few_inliers_ratio`` of them when it has fewer than ``few_inliers`` inliers;
+   at least ``few_inliers_ratio`` of them when it has fewer than ``few_inliers`` inliers or
+   when it is ``unconfirmed``;
 3. those inliers reproject within ``max_reprojection`` pixels (at 1024) with the returned pose;
 4. the PnP covariance exists and its 1-sigma position is at most ``max_sigma_position`` of the
    depth and its 1-sigma rotation at most ``max_sigma_rotation`` degrees;
@@ -38,8 +41,10 @@ The defaults were chosen on the street of ``dran demo`` and checked on a second 
 (``benchmarks/bench_confidence.py``, docs/trust.md §4). The bound on few inliers comes from maps
 of thousands of keyframes (``benchmarks/bench_scale.py``) and the held-out streets of
 ``benchmarks/bench_suite.py``: there a look-alike place elsewhere in the map gives a PnP pose
-hundreds of metres off with 13 to 36 inliers, at most 27 % of its matches, while every correct
-pose with fewer than 40 inliers had at least 29 % of them.
+hundreds of metres off with 13 to 51 inliers, at most 27 % of its matches, while every correct
+pose with fewer than 40 inliers had at least 29 % of them; every one of those wrong poses that
+passed the other bounds was unconfirmed, and every correct unconfirmed one that passed them had
+at least 27 %.
 """
 
 from __future__ import annotations
@@ -75,6 +80,7 @@ class Confidence:
             pose to the pose (0 for the PnP pose itself; inf without a PnP pose).
         depth: median depth of the winning keyframe's points in the camera, map units.
         cost: the LM's final cost at its finest level (nan without a refinement).
+        unconfirmed: a PnP pose whose refinement failed or was rejected.
     """
 
     num_inliers: int
@@ -89,6 +95,7 @@ class Confidence:
     shift_rotation: float
     depth: float
     cost: float
+    unconfirmed: bool = False
 
     def to_record(self) -> dict:
         """Plain data (JSON-serialisable; inf and nan as JSON's Infinity and NaN)."""
@@ -96,8 +103,8 @@ class Confidence:
 
     @classmethod
     def from_record(cls, record: Mapping) -> Confidence:
-        """The inverse of :meth:`to_record`."""
-        return cls(**{name: record[name] for name in cls.__dataclass_fields__})
+        """The inverse of :meth:`to_record` (a record without ``unconfirmed``: False)."""
+        return cls(**{name: record[name] for name in cls.__dataclass_fields__ if name in record})
 
 
 def covariance_sizes(covariance: np.ndarray | None) -> tuple[float, float]:
@@ -121,6 +128,7 @@ def measure(
     inliers: tuple[torch.Tensor, torch.Tensor] | None = None,
     num_matches: int = 0,
     cost: float = math.nan,
+    unconfirmed: bool = False,
 ) -> Confidence:
     """The :class:`Confidence` of the pose ``q_from_world``.
 
@@ -132,6 +140,7 @@ def measure(
             ``(p2d (K, 2), p3d (K, 3))``; num_matches: its matches (None / 0 without a PnP
             pose).
         cost: the LM's final cost at the finest level.
+        unconfirmed: the pose is ``pnp_pose`` after its refinement failed or was rejected.
     """
     num_inliers = 0 if inliers is None else len(inliers[0])
     reprojection = math.inf
@@ -156,6 +165,7 @@ def measure(
         shift_rotation=shift_rotation,
         depth=float(depth),
         cost=float(cost),
+        unconfirmed=bool(unconfirmed),
     )
 
 
@@ -169,7 +179,8 @@ class ReliabilityRule:
 
     Attributes:
         min_inliers, min_inlier_ratio: PnP inliers and their share of the matches.
-        few_inliers, few_inliers_ratio: below ``few_inliers`` inliers, the share they need.
+        few_inliers, few_inliers_ratio: below ``few_inliers`` inliers, or unconfirmed, the share
+            of the matches the inliers need.
         max_reprojection: median reprojection error of the inliers, pixels at 1024.
         max_sigma_position: the PnP's 1-sigma position over the depth; max_sigma_rotation: its
             1-sigma rotation, degrees.
@@ -205,6 +216,11 @@ class ReliabilityRule:
                 c.num_inliers >= self.few_inliers or c.inlier_ratio >= self.few_inliers_ratio,
                 f"{c.num_inliers} PnP inliers, {c.inlier_ratio:.3f} of the matches: fewer than "
                 f"{self.few_inliers} need {self.few_inliers_ratio}",
+            ),
+            (
+                not c.unconfirmed or c.inlier_ratio >= self.few_inliers_ratio,
+                f"a PnP pose its refinement did not confirm, {c.inlier_ratio:.3f} of the matches "
+                f"inliers < {self.few_inliers_ratio}",
             ),
             (
                 c.reprojection <= self.max_reprojection,

@@ -146,6 +146,7 @@ def _confidence(
         winner.pnp.covariance if winner else None, outcome.evidence.inliers,
         winner.pnp.num_matches if winner else 0,
         refinement.costs[-1][1] if refinement and refinement.costs else math.nan,
+        unconfirmed=refinement is not None and winner is not None and pose is not refinement.pose,
     )  # fmt: skip
 
 

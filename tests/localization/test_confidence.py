@@ -85,6 +85,12 @@ def test_rule_keeps_a_supported_pose_and_names_each_failed_bound():
     assert "fewer than 40" in r.problem("refined", look_alike)
     assert r.problem("refined", replace(look_alike, num_matches=100, inlier_ratio=0.31)) == ""
     assert r.problem("pnp_only", replace(GOOD, num_inliers=147, inlier_ratio=0.18)) == ""
+    # a PnP pose that its refinement did not confirm needs a quarter of its matches as inliers
+    unconfirmed = replace(GOOD, num_inliers=51, num_matches=261, inlier_ratio=51 / 261,
+                          unconfirmed=True)  # fmt: skip
+    assert "did not confirm" in r.problem("pnp_only", unconfirmed)
+    assert r.problem("pnp_only", replace(unconfirmed, unconfirmed=False)) == ""
+    assert r.problem("pnp_only", replace(unconfirmed, inlier_ratio=0.27)) == ""
     # the LM's covariance is reported, not judged (see the module docstring)
     assert r.problem("refined", replace(GOOD, sigma_position=1e3, sigma_rotation=90.0)) == ""
     # a singular covariance (inf) and a missing PnP (inf reprojection and shift) fail
@@ -100,3 +106,5 @@ def test_confidence_record_round_trips_through_json():
     back = Confidence.from_record(json.loads(json.dumps(c.to_record())))
     assert back.reprojection == math.inf and math.isnan(back.cost)
     assert replace(back, cost=0.01) == replace(c, cost=0.01)
+    older = {k: v for k, v in c.to_record().items() if k != "unconfirmed"}  # an earlier record
+    assert Confidence.from_record(older).unconfirmed is False

@@ -87,6 +87,10 @@ def test_junk_queries_are_never_refined(embedded, mode):
         assert not result.reliable and result.reliability, what
         if result.refinement is not None and result.refinement.pose is not None:
             assert "refinement rejected" in result.message, what
+        if result.status == "pnp_only" and result.refinement is not None:
+            assert result.confidence.unconfirmed, what  # the dense features disagreed
+    real = loc.localize(image, entry.camera(), entry.name)
+    assert real.confidence.unconfirmed == (real.status == "pnp_only")
     params = list(entry.params)
     params[:2] = [1e9, 1e9]  # a focal length that puts the camera absurdly far away
     far = QueryEntry(entry.name, entry.model, entry.width, entry.height, tuple(params))
