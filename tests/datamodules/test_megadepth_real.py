@@ -96,4 +96,6 @@ def test_real_pairs_land_on_the_same_content(fountain):
             err, shuffled, n = photometric_errors(batch, b)
             if n >= 16:
                 ratios.append(err / shuffled)
-    assert len(ratios) >= 3 and np.mean(ratios) < 0.35 and max(ratios) < 0.5, ratios
+    # pycolmap's multi-threaded SIFT and triangulation give other points from run to run: a
+    # pair's ratio has been seen from 0.09 to 0.56, a shuffled (unrelated) pair's is about 1
+    assert len(ratios) >= 3 and np.mean(ratios) < 0.35 and max(ratios) < 0.7, ratios
