@@ -3,7 +3,7 @@
 # what it learns from:
 #
 #   photos (default)  the recipe of the shipped dran_lightning/weights/dran_synthetic.ckpt, runs
-#                   in outputs/photos/outputs/training/, about 45 CPU minutes:
+#                   in outputs/photos/outputs/training/, about 55 CPU minutes:
 #     1. localization training: encoder blocks 0-3 + head + decoder + damping, through the
 #        unrolled LM plus a dense hypercolumn matching loss (configs/synthetic_localization.yaml,
 #        LOCALIZATION_STEPS, default 2000), on the photo-textured world with camera effects
@@ -11,18 +11,21 @@
 #        0.5) of the surfaces photo-textured;
 #     2. retrieval training of conv5 + GeM on the frozen blocks (configs/synthetic_retrieval.yaml),
 #        on the same world (RETRIEVAL_WORLD=procedural: on the procedural world);
-#     3. with MAP_STEPS set: the localization branch continues on real photographs with SfM
+#     3. stage 1's trainables continue on the procedural world, CONTINUATION_STEPS (default
+#        1000; 0: none) steps of configs/synthetic_continuation.yaml from the float16 export of
+#        stages 1-2 (outputs/photos/dran_photos_stages12.ckpt): the procedural streets' recall
+#        that the photo-textured world loses, back (the config says what it measured);
+#     4. with MAP_STEPS set: the localization branch continues on real photographs with SfM
 #        supervision, MAP_STEPS steps of configs/finetune_colmap.yaml on the Sacre-Coeur map (as
-#        stage 4 of RECIPE=real below, from the float16 export of stages 1-2,
-#        outputs/photos/dran_photos_stages12.ckpt);
+#        stage 4 of RECIPE=real below), from stage 3 (from stages 1-2 without it);
 #     then the float16 export (python -m dran_lightning.commands.export), its description naming
 #     the recipe and every stage's run recorded (--stage), with the localizer options of
 #     LOCALIZER_OPTIONS (every recipe's export records them). The configs explain why the order
 #     differs from the paper (no ImageNet/SfM-120k encoder here). Only the defaults write the
 #     weights file; a recipe with other values writes outputs/photos/dran_photos.ckpt.
-#   procedural      stages 1-2 on the procedural world (1000 stage-1 steps): the embedded model
-#                   before the photo-trained one, runs in outputs/procedural/, about 25 CPU minutes,
-#                   written to outputs/procedural/dran_procedural.ckpt.
+#   procedural      stages 1-2 on the procedural world (1000 stage-1 steps), runs in
+#                   outputs/procedural/, about 25 CPU minutes, written to
+#                   outputs/procedural/dran_procedural.ckpt.
 #   real            the procedural stages 1-2 (exported to outputs/real/dran_procedural.ckpt),
 #                   then the localization branch (head, decoder, damping) continues on real
 #                   appearance, in outputs/real/, written to outputs/real/dran_real.ckpt:
@@ -69,7 +72,7 @@ LOCALIZER_OPTIONS="{lm_damping: 0.0, lm_iters: 50}"
 PROCEDURAL=(synthetic_localization synthetic_retrieval)
 # the description of the shipped dran_lightning/weights/dran_synthetic.ckpt: the photos recipe's
 # defaults write that file
-SHIPPED="scripts/train_default_weights.sh RECIPE=photos (configs/synthetic_*.yaml, textures: photos, camera_effects: true, photo_fraction: 0.5), stage 1 2000 steps"
+SHIPPED="scripts/train_default_weights.sh RECIPE=photos (configs/synthetic_*.yaml, textures: photos, camera_effects: true, photo_fraction: 0.5), stage 1 2000 steps, stage 3 configs/synthetic_continuation.yaml 1000 steps"
 case "$RECIPE" in
   procedural)
     RUN_DIR=${RUN_DIR:-$ROOT/outputs/procedural}
@@ -120,8 +123,12 @@ if [ -n "${LOCALIZATION_STEPS:-}" ]; then
   DESCRIPTION="$DESCRIPTION, stage 1 $LOCALIZATION_STEPS steps"
 fi
 MAP=${MAP:-$RUN_DIR/maps/sacre_coeur}
+CONTINUATION_STEPS=${CONTINUATION_STEPS:-1000}
+if [ "$RECIPE" = photos ] && [ "$CONTINUATION_STEPS" != 0 ]; then
+  DESCRIPTION="$DESCRIPTION, stage 3 configs/synthetic_continuation.yaml $CONTINUATION_STEPS steps"
+fi
 if [ "$RECIPE" = photos ] && [ -n "${MAP_STEPS:-}" ]; then
-  DESCRIPTION="$DESCRIPTION, stage 3 configs/finetune_colmap.yaml on a map of ../shared/data/sacre_coeur, $MAP_STEPS steps"
+  DESCRIPTION="$DESCRIPTION, then configs/finetune_colmap.yaml on a map of ../shared/data/sacre_coeur, $MAP_STEPS steps"
 fi
 if [ "$DESCRIPTION" = "$SHIPPED" ]; then
   OUTPUT=${OUTPUT:-$ROOT/dran_lightning/weights/dran_synthetic.ckpt}
@@ -157,11 +164,18 @@ if [ "$RECIPE" = real ]; then
     --data.init_args.photo_root "$PHOTO_ROOT" --model.init_args.init_from dran_procedural.ckpt
   STAGES+=(photos_localization)
   map_stage "$OUT/photos_localization/checkpoints/last.ckpt"
-elif [ "$RECIPE" = photos ] && [ -n "${MAP_STEPS:-}" ]; then
+elif [ "$RECIPE" = photos ] && { [ "$CONTINUATION_STEPS" != 0 ] || [ -n "${MAP_STEPS:-}" ]; }; then
   "$PYTHON" -m dran_lightning.commands.export --half \
     --description "scripts/train_default_weights.sh RECIPE=photos, stages 1-2" \
     "$OUT/synthetic_retrieval/checkpoints/last.ckpt" dran_photos_stages12.ckpt
-  map_stage dran_photos_stages12.ckpt
+  FROM=dran_photos_stages12.ckpt
+  if [ "$CONTINUATION_STEPS" != 0 ]; then
+    fit synthetic_continuation --trainer.max_steps "$CONTINUATION_STEPS" \
+      --model.init_args.init_from dran_photos_stages12.ckpt
+    STAGES+=(synthetic_continuation)
+    FROM=$OUT/synthetic_continuation/checkpoints/last.ckpt
+  fi
+  if [ -n "${MAP_STEPS:-}" ]; then map_stage "$FROM"; fi
 fi
 RECORDS=()
 for stage in "${STAGES[@]}"; do RECORDS+=(--stage "$OUT/$stage/checkpoints/last.ckpt"); done

@@ -84,6 +84,8 @@ step "dran fit synthetic_retrieval.yaml (fast_dev_run, from random weights)"
 # without the [textures] extra (scikit-image's photographs) the scenes keep procedural textures
 step "dran fit photos_localization.yaml (fast_dev_run, from random weights)"
 "$BIN/dran" fit --config photos_localization.yaml "${FAST[@]}" --model.init_args.init_from null
+step "dran fit synthetic_continuation.yaml (fast_dev_run, from random weights)"
+"$BIN/dran" fit --config synthetic_continuation.yaml "${FAST[@]}" --model.init_args.init_from null
 
 step "a procedural street (COLMAP map, images, queries) for finetune_colmap and the Localizer"
 "$BIN/python" - <<'EOF'

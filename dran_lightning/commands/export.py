@@ -6,9 +6,11 @@ python -m dran_lightning.commands.export SOURCE.ckpt OUTPUT.ckpt [--half] [--des
 ``--stage`` names the Lightning training checkpoints of the runs that made SOURCE, in order; what
 each says about its run (module and datamodule with their arguments, the steps trained, and for
 a COLMAP-map datamodule the map's size) is recorded as the ``training`` metadata: the recipe
-travels with the weights. ``--localizer-options`` (a YAML mapping of ``LocalizerOptions`` fields)
-records the options the weights localize best with (``io.checkpoint``'s ``localizer_options``;
-without it, those SOURCE records): the localizer takes them in place of its defaults.
+travels with the weights. An exported checkpoint given as a stage stands for the stages it
+records (the weights a later stage started from). ``--localizer-options`` (a YAML mapping of
+``LocalizerOptions`` fields) records the options the weights localize best with
+(``io.checkpoint``'s ``localizer_options``; without it, those SOURCE records): the localizer
+takes them in place of its defaults.
 """
 
 from __future__ import annotations
@@ -63,6 +65,26 @@ def stage_record(path: str | Path) -> dict:
     return record
 
 
+def stage_records(path: str | Path) -> list[dict]:
+    """The records of the runs that made ``path``: a Lightning training checkpoint's own
+    (`stage_record`), or the ``training`` records an exported checkpoint carries (the stages
+    that made the weights a later stage started from).
+
+    Raises:
+        FileNotFoundError: no file. ValueError: neither, or an export that records no stages.
+    """
+    path = Path(path)
+    if path.is_file():
+        saved = torch.load(path, map_location="cpu", weights_only=True)
+        run = "datamodule_hyper_parameters"  # what an export does not keep
+        if isinstance(saved, dict) and "dran_lightning" in saved and run not in saved:
+            records = saved.get("hyper_parameters", {}).get("training")
+            if not records:
+                raise ValueError(f"{path} is an exported checkpoint that records no stages")
+            return list(records)
+    return [stage_record(path)]
+
+
 def export_checkpoint(
     source: str | Path,
     output: str | Path,
@@ -80,7 +102,8 @@ def export_checkpoint(
             ``load_from_checkpoint`` load them back into the float32 network.
         description: recorded as the checkpoint's ``source``.
         stages: the training checkpoints of the runs that made ``source``, in order, recorded
-            as the ``training`` metadata (`stage_record`).
+            as the ``training`` metadata (`stage_records`: an exported checkpoint gives the
+            stages it records).
         localizer_options: ``LocalizerOptions`` fields recorded with the weights (checked);
             None: those ``source`` records.
     Raises:
@@ -91,7 +114,7 @@ def export_checkpoint(
     if localizer_options is None:
         localizer_options = read_localizer_options(source)
     checked_options(localizer_options, f"export to {output}")
-    records = [stage_record(stage) for stage in stages]
+    records = [record for stage in stages for record in stage_records(stage)]
     model = load_dran(source)
     if half:
         model = copy.deepcopy(model).half()
@@ -113,7 +136,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--description", default="", help="recorded as the checkpoint's source")
     parser.add_argument(
         "--stage", action="append", default=[],
-        help="a training checkpoint of the recipe (repeat, in order): recorded with the weights",
+        help="a training checkpoint of the recipe, or an export standing for the stages it "
+        "records (repeat, in order): recorded with the weights",
     )  # fmt: skip
     parser.add_argument(
         "--localizer-options", type=_yaml_mapping, default=None,

@@ -58,6 +58,24 @@ def test_export_records_each_stage_of_the_recipe(tmp_path):
     assert model.extractor.config["width"] == 0.125
 
 
+def test_an_export_given_as_a_stage_stands_for_the_stages_it_records(tmp_path):
+    _run_checkpoint(tmp_path / "one.ckpt", 40, {"_class_path": "Photos"})
+    _run_checkpoint(tmp_path / "two.ckpt", 30, {"_class_path": "Retrieval"})
+    _run_checkpoint(tmp_path / "three.ckpt", 20, {"_class_path": "Procedural"})
+    save_dran(DRAN(width=0.125), tmp_path / "source.ckpt")
+    export_main([str(tmp_path / "source.ckpt"), str(tmp_path / "stages12.ckpt"), "--stage",
+                 str(tmp_path / "one.ckpt"), "--stage", str(tmp_path / "two.ckpt")])  # fmt: skip
+    stages = ["--stage", str(tmp_path / "stages12.ckpt"), "--stage", str(tmp_path / "three.ckpt")]
+    export_main([str(tmp_path / "source.ckpt"), str(tmp_path / "out.ckpt"), *stages])
+    records = torch.load(tmp_path / "out.ckpt", weights_only=True)["hyper_parameters"]["training"]
+    assert [(r["steps"], r["data"]["_class_path"]) for r in records] == [
+        (40, "Photos"), (30, "Retrieval"), (20, "Procedural"),
+    ]  # fmt: skip
+    with pytest.raises(ValueError, match=r"source\.ckpt is an exported checkpoint that records no"):
+        export_main([str(tmp_path / "source.ckpt"), str(tmp_path / "x.ckpt"), "--stage",
+                     str(tmp_path / "source.ckpt")])  # fmt: skip
+
+
 def test_a_stage_that_is_not_a_training_checkpoint_is_named(tmp_path):
     save_dran(DRAN(width=0.125), tmp_path / "dran.ckpt")
     with pytest.raises(ValueError, match=r"dran\.ckpt is not a Lightning training checkpoint"):

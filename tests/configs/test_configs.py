@@ -25,9 +25,11 @@ OURS = {
     "synthetic_localization.yaml": DRANLocalizationModule,
     "synthetic_retrieval.yaml": DRANRetrievalModule,
     "photos_localization.yaml": DRANLocalizationModule,
+    "synthetic_continuation.yaml": DRANLocalizationModule,
 }
 LAST_EVERY = {"synthetic_localization.yaml": 50, "synthetic_retrieval.yaml": 100,
-              "photos_localization.yaml": 50, "dran_megadepth.yaml": 250,
+              "photos_localization.yaml": 50, "synthetic_continuation.yaml": 50,
+              "dran_megadepth.yaml": 250,
               "dran_cmu.yaml": 250}  # fmt: skip
 TINY = {
     "synthetic_retrieval.yaml": [
@@ -49,6 +51,8 @@ TINY = {
 }
 # stage 3 of the real recipe: the same tiny network on the photo-textured world
 TINY["photos_localization.yaml"] = TINY["synthetic_localization.yaml"]
+# stage 3 of the photos recipe: the same tiny network on the procedural world, from random weights
+TINY["synthetic_continuation.yaml"] = TINY["synthetic_localization.yaml"]
 
 
 @pytest.fixture(autouse=True)
@@ -162,7 +166,8 @@ def _described(script: Path, **variables: str) -> list[str]:
     a recipe (``DESCRIBE=1``: nothing is trained)."""
     env = {**os.environ, **variables, "DESCRIBE": "1"}
     recipe_variables = ("RECIPE", "PHOTO_FRACTION", "LOCALIZATION_STEPS", "SEED", "OUTPUT",
-                        "RUN_DIR", "RETRIEVAL_WORLD", "MAP_STEPS", "MAP")  # fmt: skip
+                        "RUN_DIR", "RETRIEVAL_WORLD", "MAP_STEPS", "MAP",
+                        "CONTINUATION_STEPS")  # fmt: skip
     for name in recipe_variables:
         if name not in variables:
             env.pop(name, None)
@@ -190,6 +195,7 @@ def test_the_shipped_checkpoint_records_its_recipe():
         {"PHOTO_FRACTION": "0.75"},
         {"SEED": "1"},
         {"MAP_STEPS": "9"},
+        {"CONTINUATION_STEPS": "0"},
     )
     for other in others:
         description, output, _ = _described(path, **other)
