@@ -26,8 +26,9 @@ from ..io.checkpoint import load_dran, read_localizer_options, save_dran
 _NOT_RECORDED = ("_instantiator",)
 
 
-def stage_record(path: str | Path) -> dict:
-    """What a Lightning training checkpoint says about its run (plain data).
+def stage_record(path: str | Path, checkpoint: dict | None = None) -> dict:
+    """What a Lightning training checkpoint says about its run (plain data); ``checkpoint``:
+    the file's contents when already read.
 
     Returns:
         ``{"checkpoint", "steps", "model": {"_class_path", init args...}, "data": {...}}``;
@@ -37,9 +38,10 @@ def stage_record(path: str | Path) -> dict:
         FileNotFoundError: no file. ValueError: not a Lightning training checkpoint of a run.
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"training checkpoint not found: {path}")
-    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    if checkpoint is None:
+        if not path.is_file():
+            raise FileNotFoundError(f"training checkpoint not found: {path}")
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     keys = ("global_step", "hyper_parameters", "datamodule_hyper_parameters")
     if not isinstance(checkpoint, dict) or any(k not in checkpoint for k in keys):
         raise ValueError(
@@ -74,15 +76,16 @@ def stage_records(path: str | Path) -> list[dict]:
         FileNotFoundError: no file. ValueError: neither, or an export that records no stages.
     """
     path = Path(path)
-    if path.is_file():
-        saved = torch.load(path, map_location="cpu", weights_only=True)
-        run = "datamodule_hyper_parameters"  # what an export does not keep
-        if isinstance(saved, dict) and "dran_lightning" in saved and run not in saved:
-            records = saved.get("hyper_parameters", {}).get("training")
-            if not records:
-                raise ValueError(f"{path} is an exported checkpoint that records no stages")
-            return list(records)
-    return [stage_record(path)]
+    if not path.is_file():
+        raise FileNotFoundError(f"training checkpoint not found: {path}")
+    saved = torch.load(path, map_location="cpu", weights_only=True)
+    run = "datamodule_hyper_parameters"  # what an export does not keep
+    if isinstance(saved, dict) and "dran_lightning" in saved and run not in saved:
+        records = saved.get("hyper_parameters", {}).get("training")
+        if not records:
+            raise ValueError(f"{path} is an exported checkpoint that records no stages")
+        return list(records)
+    return [stage_record(path, saved)]
 
 
 def export_checkpoint(
