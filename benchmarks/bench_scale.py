@@ -24,7 +24,11 @@ re-ranked keyframes, already read). ``peak_rss_mb`` is the localizing process's 
 memory (``VmHWM``). ``far`` is the share of queries whose re-ranked candidates all lie more than
 10 m from the query. ``wrong_refined`` and ``wrong_reliable`` name the queries whose pose is
 ``refined``, or flagged reliable, and not within (5 m, 10 deg) of the truth (the details JSON
-lists them; the table counts them). ``full_width`` builds a database of
+lists them; the table counts them). The details JSON also keeps, per query, its status, the
+distance of its nearest re-ranked candidate and its stage seconds, cold and warm. Every size is
+localized ``--rounds`` times, the sizes in turn, and each query's seconds are those of its fastest
+round: on a shared host one run's seconds move by 20 % from one run to the next, the same
+queries on the same map (`fastest_round`). ``full_width`` builds a database of
 ``--full-width-keyframes`` with a random-weight ``DRANNet(width=1.0)`` and reports its bytes per
 point observation.
 
@@ -59,6 +63,7 @@ GRID = (10, 150.0, 100.0)  # streets per row, x and y distance between streets (
 FAR = 10.0  # metres: a candidate farther than this from the query does not see its place
 THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
 #: ``QueryResult.timings`` keys (a failed query has none: zeros) and the keyframe reads
+RUNS = ("cold", "warm")
 STAGES = ("image", "network", "retrieval", "reads", "matching", "pnp", "refinement", "total")
 
 
@@ -330,10 +335,10 @@ def localize_worker(spec: dict) -> dict:
     index = {name: i for i, name in enumerate(database.names)}
     entries = read_query_list(Path(spec["queries"]) / "queries_with_intrinsics.txt")
     gt = read_poses(Path(spec["queries"]) / "gt_poses.txt")
-    stages = {"cold": [], "warm": []}
-    estimates, far, statuses, trusted = {}, 0, {}, {}
+    stages = {run: [] for run in RUNS}
+    estimates, far, statuses, trusted, per_query = {}, 0, {}, {}, []
     for entry in entries:
-        for run in ("cold", "warm"):
+        for run in RUNS:
             if run == "cold":
                 database._cache.clear()
             reads[0] = 0.0
@@ -352,6 +357,18 @@ def localize_worker(spec: dict) -> dict:
         names = [name for name, _ in result.candidates] or list(result.retrieved)
         distances = [float(torch.linalg.vector_norm(centres[index[n]] - centre)) for n in names]
         far += bool(distances) and min(distances) > FAR
+        seconds = {
+            run: {k: round(ts[-1].get(k, 0.0), 4) for k in STAGES} for run, ts in stages.items()
+        }
+        nearest = round(min(distances), 2) if distances else None
+        per_query.append(
+            {
+                "name": entry.name,
+                "status": str(result.status),
+                "nearest_candidate_m": nearest,
+                **seconds,
+            }
+        )
     evaluation = evaluate_poses(gt, estimates, THRESHOLDS)
     day_night = {
         condition: [round(100 * r, 1) for r in stats.recall]
@@ -371,6 +388,37 @@ def localize_worker(spec: dict) -> dict:
         "statuses": statuses,
         **wrong_poses(evaluation.errors, trusted),
         "queries": len(entries),
+        "per_query": per_query,
+    }
+
+
+def fastest_round(rounds: list[dict]) -> dict:
+    """One size's localizations of ``--rounds`` rounds as one: each query's stage seconds (cold
+    and warm apart) from the round where its total was least, their means, the least open time
+    and the largest peak memory; the rest (recall, statuses) from the first round, with
+    ``rounds_agree`` saying whether every round gave the same statuses and recall."""
+    first = rounds[0]
+    per_query = []
+    for i, query in enumerate(first["per_query"]):
+        runs = [r["per_query"][i] for r in rounds]
+        best = {run: min((q[run] for q in runs), key=lambda t: t["total"]) for run in RUNS}
+        per_query.append({**query, **best})
+    agree = all(
+        r["recall"] == first["recall"] and r["statuses"] == first["statuses"] for r in rounds
+    )
+    return {
+        **first,
+        "open_s": min(r["open_s"] for r in rounds),
+        "peak_rss_mb": max(r["peak_rss_mb"] for r in rounds),
+        "stages": {
+            run: {k: float(np.mean([q[run][k] for q in per_query])) for k in STAGES} for run in RUNS
+        },
+        "per_query": per_query,
+        "rounds": len(rounds),
+        "rounds_agree": agree,
+        "query_s_warm_by_round": [
+            round(float(np.mean([q["warm"]["total"] for q in r["per_query"]])), 4) for r in rounds
+        ],
     }
 
 
@@ -409,7 +457,10 @@ def run_worker(kind: str, spec: dict, in_process: bool) -> dict:
         str(out),
     ]
     subprocess.run(command, check=True)
-    return json.loads(out.read_text())
+    try:
+        return json.loads(out.read_text())
+    finally:
+        out.unlink()
 
 
 def multi_process_build(spec: dict, processes: int) -> dict:
@@ -495,30 +546,37 @@ def run(args: argparse.Namespace) -> dict:
         per = built["bytes"] / built["observations"]
         print(f"full width (random DRANNet(width=1.0)): {built['keyframes']} keyframes, "
               f"{built['observations']} observations, {per:.0f} B each", flush=True)  # fmt: skip
+    specs, built, two = {}, {}, {}
     for n in sizes:
         spec = {**base, "sfm": str(data["maps"][n])}
         label = f"k{n}" + ("" if args.checkpoint is None else f"-{Path(args.checkpoint).stem}")
         spec["database"] = database_path(args.cache, city, label, database_options)
-        built = run_worker("build", spec, args.in_process)
-        two = multi_process_build(spec, args.processes) if args.processes > 1 else None
-        local = run_worker("localize", spec, args.in_process)
+        specs[n] = spec
+        built[n] = run_worker("build", spec, args.in_process)
+        two[n] = multi_process_build(spec, args.processes) if args.processes > 1 else None
+    rounds = {n: [] for n in sizes}
+    for r in range(args.rounds):
+        for n in sizes:
+            rounds[n].append(run_worker("localize", specs[n], args.in_process))
+            print(f"size {n}: round {r + 1} of {args.rounds} done", flush=True)
+    for n in sizes:
+        local, b = fastest_round(rounds[n]), built[n]
         row = {
-            "keyframes": built["keyframes"],
-            "observations": built["observations"],
-            "bytes_per_observation": round(built["bytes"] / built["observations"], 1),
-            "build_s_per_keyframe": round(built["build_s"] / built["keyframes"], 4),
+            "keyframes": b["keyframes"],
+            "observations": b["observations"],
+            "bytes_per_observation": round(b["bytes"] / b["observations"], 1),
+            "build_s_per_keyframe": round(b["build_s"] / b["keyframes"], 4),
             "open_s": round(local["open_s"], 3),
             "query_s_warm": round(local["stages"]["warm"]["total"], 4),
             "query_s_cold": round(local["stages"]["cold"]["total"], 4),
             "peak_rss_mb": round(local["peak_rss_mb"], 1),
             "recall": local["recall"],
         }
-        if two is not None:
-            row["build_s_per_keyframe_2proc"] = round(two["seconds"] / built["keyframes"], 4)
-            row["build_2proc_identical"] = two["identical"]
+        if two[n] is not None:
+            row["build_s_per_keyframe_2proc"] = round(two[n]["seconds"] / b["keyframes"], 4)
+            row["build_2proc_identical"] = two[n]["identical"]
         report["sizes"].append(row)
-        details.append({**row, "bytes": built["bytes"], **local})
-        print(f"size {n}: done", flush=True)
+        details.append({**row, "bytes": b["bytes"], **local})
     report.setdefault("full_width", None)
     return report, details
 
@@ -611,6 +669,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--processes", type=int, default=2,
                         help="also time a build by this many processes (1: skip)")  # fmt: skip
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="localize every size this many times, the sizes in turn; "
+                        "each query's seconds are its fastest round's")  # fmt: skip
     parser.add_argument("--in-process", action="store_true",
                         help="run the builds and localizations in this process (for tests: "
                         "peak memory is then the whole run's)")  # fmt: skip

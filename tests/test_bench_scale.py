@@ -44,6 +44,39 @@ def test_wrong_poses_names_the_trusted_poses_outside_the_loosest_threshold():
     assert wrong_poses(errors, trusted) == {"wrong_refined": ["b", "c"], "wrong_reliable": ["b"]}
 
 
+def _round(totals, recall, open_s, rss):
+    """A localize worker's result: per query, cold seconds all in the network, warm seconds (half
+    as many) all in PnP."""
+    stages = _script().STAGES
+    per_query = [
+        {
+            "name": f"q{i}",
+            "cold": {k: t if k in ("network", "total") else 0.0 for k in stages},
+            "warm": {k: t / 2 if k in ("pnp", "total") else 0.0 for k in stages},
+        }
+        for i, t in enumerate(totals)
+    ]
+    return {"per_query": per_query, "recall": recall, "statuses": {"refined": len(totals)},
+            "open_s": open_s, "peak_rss_mb": rss}  # fmt: skip
+
+
+def test_fastest_round_takes_each_querys_fastest_seconds_and_flags_rounds_that_disagree():
+    fastest_round = _script().fastest_round
+    rounds = [
+        _round([1.0, 4.0], [50.0] * 3, 0.3, 700.0),
+        _round([2.0, 2.0], [50.0] * 3, 0.2, 720.0),
+    ]
+    merged = fastest_round(rounds)
+    # query 0 from round 1, query 1 from round 2: the means of (1, 2), stage by stage
+    assert merged["stages"]["cold"]["total"] == merged["stages"]["cold"]["network"] == 1.5
+    assert merged["stages"]["warm"]["total"] == merged["stages"]["warm"]["pnp"] == 0.75
+    assert merged["stages"]["warm"]["network"] == 0.0
+    assert (merged["open_s"], merged["peak_rss_mb"], merged["rounds"]) == (0.2, 720.0, 2)
+    assert merged["rounds_agree"] is True and merged["query_s_warm_by_round"] == [1.25, 1.0]
+    rounds[1]["recall"] = [60.0, 50.0, 50.0]
+    assert fastest_round(rounds)["rounds_agree"] is False
+
+
 def test_the_json_report_has_the_required_keys(tmp_path):
     """A tiny city through every step, with a two-process build."""
     bench = _script()
@@ -52,7 +85,7 @@ def test_the_json_report_has_the_required_keys(tmp_path):
         ["--sizes", "4,8", "--queries", "2", "--street-keyframes", "4", "--image-size", "128",
          "96", "--max-corners", "400", "--full-width-keyframes", "4", "--threads", "1",
          "--cache", str(tmp_path / "cache"), "--json", str(out), "--in-process",
-         "--processes", "2"]
+         "--processes", "2", "--rounds", "2"]
     )  # fmt: skip
     report = json.loads(out.read_text())
     assert set(report) == {"full_width", "sizes"}
@@ -68,6 +101,12 @@ def test_the_json_report_has_the_required_keys(tmp_path):
         assert all(0.0 <= r <= 100.0 for r in row["recall"])
         # two ranks of `dran predict` built the one-process file byte for byte
         assert row["build_2proc_identical"] is True and row["build_s_per_keyframe_2proc"] > 0
+    details = json.loads(out.with_suffix(".details.json").read_text())
+    for size in details:
+        # the localizations are deterministic: both rounds give the same statuses and recall
+        assert size["rounds"] == 2 and size["rounds_agree"] is True
+        assert len({q["name"] for q in size["per_query"]}) == 2
+        assert all(q["warm"]["total"] > 0 for q in size["per_query"])
     # the full-width hypercolumns (2048 channels) take more bytes than the embedded model's
     assert (
         report["full_width"]["bytes_per_observation"] > report["sizes"][0]["bytes_per_observation"]
