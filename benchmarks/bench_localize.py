@@ -5,7 +5,9 @@ retrieved candidates, the same options (the ratio-test factor the reference's Aa
 configurations use, 0.12, unless ``--ratio-factor``), the same PnP and the same LM, so they must
 give the same PnP poses, and the same refined poses where ours accepts the refinement (checked):
 
-- ours: the map database cache (built once, not timed per query), one channels-last forward pass
+- ours: the map database cache (built once, not timed per query; the exact float32 storage unless
+  ``--storage compact``: the compact storage's int8 samples move some matches, and so the poses,
+  away from the reference design's), one channels-last forward pass
   per query, all candidates matched in one batched product with the counting ratio test, the
   candidates' PnP on parallel threads;
 - reference design (docs/reference.md §9): no cache: the query and each of the N candidates go
@@ -198,7 +200,10 @@ def worker(args) -> dict:
         ratio_factor=args.ratio_factor,
     )  # fmt: skip
     hardware.retain_freed_memory()  # the allocator the dran command sets up
-    loc = Localizer(make_model(args.checkpoint, args.width), options, device=args.device)
+    loc = Localizer(
+        make_model(args.checkpoint, args.width), options, args.device, None,
+        {"storage": args.storage},
+    )  # fmt: skip
     build = 0.0
     if args.design == "ours":
         tic = time.perf_counter()
@@ -275,6 +280,8 @@ def run_worker(
         args.device,
         "--ratio-factor",
         str(args.ratio_factor),
+        "--storage",
+        args.storage,
     ] + (["--checkpoint", args.checkpoint] if args.checkpoint else [])
     env = dict(os.environ, **({hardware.ALLOCATOR_ENV: "system"} if design == "reference" else {}))
     out = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env)
@@ -343,6 +350,14 @@ def main() -> None:
         "0.003",
     )
     p.add_argument(
+        "--storage",
+        choices=("exact", "compact"),
+        default="exact",
+        help="our map database's storage: exact (the float32 samples the reference design "
+        "computes, so that both give the same PnP poses) or compact (the default of "
+        "DatabaseOptions; benchmarks/bench_compact.py measures what it changes)",
+    )
+    p.add_argument(
         "--screens",
         nargs="+",
         choices=("auto", *SCREENS),
@@ -382,7 +397,8 @@ def main() -> None:
         f"bench_localize: {net}, {args.device}, {args.threads} threads, "
         f"{args.num_queries} queries, N=5, ratio factor "
         f"{args.ratio_factor}, "
-        f"LM {args.lm_iters} iters/level; seconds per query (mean)"
+        f"LM {args.lm_iters} iters/level, our map database {args.storage}; "
+        "seconds per query (mean)"
     )
     print(machine_description(args.device))
     if not (args.no_bf16 or native_bf16):
