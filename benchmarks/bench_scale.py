@@ -27,7 +27,7 @@ memory (``VmHWM``). ``far`` is the share of queries whose re-ranked candidates a
 lists them; the table counts them). The details JSON also keeps, per query, its status, the
 distance of its nearest re-ranked candidate and its stage seconds, cold and warm. Every size is
 localized ``--rounds`` times, the sizes in turn, and each query's seconds are those of its fastest
-round: on a shared host one run's seconds move by 20 % from one run to the next, the same
+round: on a shared host one run's mean moves by up to 30 % from one run to the next, the same
 queries on the same map (`fastest_round`). ``full_width`` builds a database of
 ``--full-width-keyframes`` with a random-weight ``DRANNet(width=1.0)`` and reports its bytes per
 point observation.
@@ -63,8 +63,9 @@ GRID = (10, 150.0, 100.0)  # streets per row, x and y distance between streets (
 FAR = 10.0  # metres: a candidate farther than this from the query does not see its place
 THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
 #: ``QueryResult.timings`` keys (a failed query has none: zeros) and the keyframe reads
-RUNS = ("cold", "warm")
 STAGES = ("image", "network", "retrieval", "reads", "matching", "pnp", "refinement", "total")
+#: Each query is localized with an empty keyframe cache, then again with its keyframes cached.
+RUNS = ("cold", "warm")
 
 
 @dataclass(frozen=True)
@@ -679,6 +680,8 @@ def main(argv: list[str] | None = None) -> int:
         "--worker", nargs=3, metavar=("KIND", "SPEC", "OUT"), help=argparse.SUPPRESS
     )
     args = parser.parse_args(argv)
+    if args.rounds < 1:
+        parser.error(f"--rounds must be at least 1, got {args.rounds}")
     if args.worker:
         kind, spec, out = args.worker
         Path(out).write_text(json.dumps(WORKERS[kind](json.loads(spec))))
