@@ -26,22 +26,18 @@ from ..io.checkpoint import load_dran, read_localizer_options, save_dran
 _NOT_RECORDED = ("_instantiator",)
 
 
-def stage_record(path: str | Path, checkpoint: dict | None = None) -> dict:
-    """What a Lightning training checkpoint says about its run (plain data); ``checkpoint``:
-    the file's contents when already read.
+def stage_record(path: str | Path, checkpoint) -> dict:
+    """What a Lightning training checkpoint says about its run (plain data), from the file's
+    contents ``checkpoint`` (`stage_records` reads them).
 
     Returns:
         ``{"checkpoint", "steps", "model": {"_class_path", init args...}, "data": {...}}``;
         a datamodule with an ``sfm`` model that can still be read adds ``"map": {"images",
         "points3D"}``.
     Raises:
-        FileNotFoundError: no file. ValueError: not a Lightning training checkpoint of a run.
+        ValueError: not a Lightning training checkpoint of a run.
     """
     path = Path(path)
-    if checkpoint is None:
-        if not path.is_file():
-            raise FileNotFoundError(f"training checkpoint not found: {path}")
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     keys = ("global_step", "hyper_parameters", "datamodule_hyper_parameters")
     if not isinstance(checkpoint, dict) or any(k not in checkpoint for k in keys):
         raise ValueError(

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from dran_lightning.commands.export import main as export_main
-from dran_lightning.commands.export import stage_record
+from dran_lightning.commands.export import stage_record, stage_records
 from dran_lightning.io.checkpoint import load_dran, save_dran
 from dran_lightning.io.colmap import read_model
 from dran_lightning.models import DRAN
@@ -79,9 +79,9 @@ def test_an_export_given_as_a_stage_stands_for_the_stages_it_records(tmp_path):
 def test_a_stage_that_is_not_a_training_checkpoint_is_named(tmp_path):
     save_dran(DRAN(width=0.125), tmp_path / "dran.ckpt")
     with pytest.raises(ValueError, match=r"dran\.ckpt is not a Lightning training checkpoint"):
-        stage_record(tmp_path / "dran.ckpt")
+        stage_record(tmp_path / "dran.ckpt", torch.load(tmp_path / "dran.ckpt", weights_only=True))
     with pytest.raises(FileNotFoundError, match=r"training checkpoint not found: .*none\.ckpt"):
-        stage_record(tmp_path / "none.ckpt")
+        stage_records(tmp_path / "none.ckpt")
 
 
 def test_export_records_the_localizer_options_or_keeps_the_sources(tmp_path):
