@@ -336,9 +336,9 @@ def localize_worker(spec: dict) -> dict:
     index = {name: i for i, name in enumerate(database.names)}
     entries = read_query_list(Path(spec["queries"]) / "queries_with_intrinsics.txt")
     gt = read_poses(Path(spec["queries"]) / "gt_poses.txt")
-    stages = {run: [] for run in RUNS}
     estimates, far, statuses, trusted, per_query = {}, 0, {}, {}, []
     for entry in entries:
+        seconds = {}
         for run in RUNS:
             if run == "cold":
                 database._cache.clear()
@@ -347,7 +347,7 @@ def localize_worker(spec: dict) -> dict:
             timings = dict(result.timings)
             timings["reads"] = reads[0]
             timings["matching"] = max(0.0, timings.get("matching", 0.0) - reads[0])
-            stages[run].append(timings)
+            seconds[run] = {k: round(timings.get(k, 0.0), 4) for k in STAGES}
         if result.q_from_world is not None:
             estimates[entry.name] = result.colmap_pose()
         statuses[str(result.status)] = statuses.get(str(result.status), 0) + 1
@@ -358,9 +358,6 @@ def localize_worker(spec: dict) -> dict:
         names = [name for name, _ in result.candidates] or list(result.retrieved)
         distances = [float(torch.linalg.vector_norm(centres[index[n]] - centre)) for n in names]
         far += bool(distances) and min(distances) > FAR
-        seconds = {
-            run: {k: round(ts[-1].get(k, 0.0), 4) for k in STAGES} for run, ts in stages.items()
-        }
         nearest = round(min(distances), 2) if distances else None
         per_query.append(
             {
@@ -375,13 +372,8 @@ def localize_worker(spec: dict) -> dict:
         condition: [round(100 * r, 1) for r in stats.recall]
         for condition, stats in evaluation.stats.items()
     }
-    mean = {
-        run: {k: float(np.mean([t.get(k, 0.0) for t in ts])) for k in STAGES}
-        for run, ts in stages.items()
-    }
     return {
         "open_s": open_s,
-        "stages": mean,
         "peak_rss_mb": _peak_rss_mb(),
         "recall": [round(100 * r, 1) for r in evaluation.stats["all"].recall],
         "recall_by_condition": day_night,
