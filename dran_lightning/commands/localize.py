@@ -382,10 +382,13 @@ def run_demo(args: argparse.Namespace) -> int:
           f"{size[1]} in {time.perf_counter() - tic:.1f} s -> {bench.root}")  # fmt: skip
     localizer = _make_localizer(args, mode="full")
     tic = time.perf_counter()
-    # the demo's own database: one made with other weights (an updated checkpoint) is rebuilt
-    localizer.load_map(
-        bench.sfm, bench.images, out / "database.h5", rebuild=True, **_database_options(args)
-    )
+    try:  # the demo's own database, kept between runs
+        localizer.load_map(bench.sfm, bench.images, out / "database.h5", **_database_options(args))
+    except ValueError as err:  # made with other weights (an updated checkpoint) or kind: replaced
+        print(f"{err}: the demo rebuilds its own database")
+        localizer.load_map(
+            bench.sfm, bench.images, out / "database.h5", rebuild=True, **_database_options(args)
+        )
     print(f"map database: {len(localizer.database)} keyframes in {time.perf_counter() - tic:.1f} s")
     print(compute_summary(localizer, args.recommended))
     entries, gt = read_query_list(bench.queries), read_poses(bench.gt_poses)

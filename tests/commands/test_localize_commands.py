@@ -138,3 +138,26 @@ def test_demo_runs_end_to_end(tmp_path, capsys):
             "query__day__0000.png", "query__night__0000.png"
         ]  # fmt: skip
     assert (pictures / "map_3d.png").is_file()
+
+
+def test_demo_keeps_its_database_and_replaces_one_of_other_weights(tmp_path, capsys):
+    torch.manual_seed(0)
+    save_dran(DRAN(width=0.125), tmp_path / "a.ckpt")
+    save_dran(DRAN(width=0.125), tmp_path / "b.ckpt")  # other random weights
+    database = tmp_path / "demo" / "database.h5"
+
+    def demo(checkpoint: str) -> str:
+        args = ["demo", "--output", str(tmp_path / "demo"),
+                "--checkpoint", str(tmp_path / checkpoint),
+                "--num-db", "4", "--queries-per-condition", "1", "--image-size", "160", "120",
+                "--lm-iters", "2", "--num-candidates", "2"]  # fmt: skip
+        assert main(args) == 0
+        return capsys.readouterr().out
+
+    assert "rebuilds its own database" not in demo("a.ckpt")
+    built = database.stat().st_mtime_ns
+    assert "rebuilds its own database" not in demo("a.ckpt")
+    assert database.stat().st_mtime_ns == built  # the same weights: the kept file is used
+    text = demo("b.ckpt")
+    assert "built with other network weights" in text and "rebuilds its own database" in text
+    assert database.stat().st_mtime_ns != built
